@@ -2,6 +2,7 @@
 
     python benchmarks/benchmark.py [--quick] [--out out/benchmark] [--overwrite]
         [--device cpu|cuda] [--dtype float64|float32] [--threads T] [--max-case-s S] [--skip SUITES]
+        [--compile]
 
 Suites (each case: warm-up, then timed solves; see `measure`):
 
@@ -19,7 +20,8 @@ A case whose one solve, extrapolated from the suite's smaller sizes, would excee
 ``--max-case-s`` is skipped with a note.
 
 Timing: before each case one warm-up solve of the same size with ``max_iter=2`` (first-call
-overheads: thread pools, allocator, lazy initialisation), then solves until ``--repeats``
+overheads: thread pools, allocator, lazy initialisation; with ``--compile`` a full solve, which
+compiles), then solves until ``--repeats``
 solves or ``--min-time`` seconds, whichever first (at least one); the median is reported.
 Memory: on CUDA, ``torch.cuda.max_memory_allocated`` above the allocation before the solve;
 on the CPU, the process' resident-set high-water mark (VmHWM, reset through
@@ -209,7 +211,9 @@ def _ours(problem_at: Callable[[int], object], options: SolverOptions) -> Callab
 
     def runner(B: int) -> Callable[[bool], dict]:
         problem = problem_at(B)
-        warm = dataclasses.replace(options, max_iter=min(2, options.max_iter))
+        # A compiled solve warms up in full, so that every batch size the running subset
+        # shrinks through is compiled before the timed solves.
+        warm = options if options.compile else dataclasses.replace(options, max_iter=min(2, options.max_iter))
 
         def run(warmup: bool) -> dict:
             result = solve(problem, options=warm if warmup else options)
@@ -375,7 +379,7 @@ def run_comparison(sizes, args, record: dict, save: Callable[[], None]) -> list[
     problem_at = lambda B: pendulum_problem(  # noqa: E731
         dt=DT, batch=B, adversary=False, theta0=torch.full((B,), math.pi), **factory
     )
-    options = SolverOptions(max_iter=args.max_iter, gamma=args.gamma)
+    options = SolverOptions(max_iter=args.max_iter, gamma=args.gamma, compile=args.compile)
     ours_runner = _ours(problem_at, options)
     mpc_runner = _mpc_runner(x0_at, args.max_iter, args.mpc_eps, round(1.0 / DT)) if have_mpc else None
     rows: list[dict] = []
@@ -383,7 +387,7 @@ def run_comparison(sizes, args, record: dict, save: Callable[[], None]) -> list[
         "settings": {
             "problem": "pendulum, m_v = 0, dt = 0.01, t_f = 1, every member x0 = [pi, 0], J* = 3.91763",
             "ours": {"gamma": args.gamma, "max_iter": args.max_iter, "tol_cost": options.tol_cost,
-                     "tol_control": options.tol_control},
+                     "tol_control": options.tol_control, "compile": options.compile},
             "mpc": {"available": have_mpc, "lqr_iter": args.max_iter, "eps": args.mpc_eps,
                     "grad_method": "ANALYTIC", "u_lower/u_upper": None,
                     "stop": "max over batch of ||full du||_2 < eps, or 5 iterations without improvement"}
@@ -603,12 +607,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int,
                         help="torch.set_num_threads (default: torch's, here one per core); on a shared machine "
                              "2 threads on 2 busy cores are many times slower than 1")
+    parser.add_argument("--compile", action="store_true",
+                        help="SolverOptions(compile=True) for the discrete suites (compile time is in the warm-up, "
+                             "reported as warmup_s, not in the timed solves)")
     parser.add_argument("--skip", default="", help="suites to leave out, comma separated: "
                         "gtddp_discrete,gtddp_continuous,quadrotor_gtddp,ddp_vs_mpc")
     args = parser.parse_args(argv)
 
     if args.threads is not None:
         torch.set_num_threads(args.threads)
+    if args.compile:
+        # Every suite and batch size is a new set of shapes for the same compiled functions;
+        # dynamo's default limit of 8 would drop the later cases back to eager.
+        torch._dynamo.config.recompile_limit = 64
     q = args.quick
     args.sizes = args.sizes or (QUICK_SIZES if q else FULL_SIZES)
     args.repeats = args.repeats or (3 if q else 5)
@@ -653,13 +664,13 @@ def main(argv: list[str] | None = None) -> int:
              "other processes compete for the cores and CPU timings will be inflated"
              + (" (try --threads 1)" if m["torch_threads"] > 1 else ""))
     factory = dict(dtype=args.torch_dtype, device=args.torch_device)
-    base = SolverOptions(max_iter=args.max_iter, gamma=args.gamma)
+    base = SolverOptions(max_iter=args.max_iter, gamma=args.gamma, compile=args.compile)
 
     if "gtddp_discrete" not in skip:
         runner = _ours(lambda B: pendulum_problem(dt=DT, batch=B, adversary=True, **factory), base)
         run_suite("gtddp_discrete", args.sizes, runner, args, record, save,
                   {"problem": "pendulum game, dt = 0.01, theta0 spread over pi +- 0.25", "method": "discrete",
-                   "gamma": args.gamma, "max_iter": args.max_iter})
+                   "gamma": args.gamma, "max_iter": args.max_iter, "compile": args.compile})
 
     if "gtddp_continuous" not in skip:
         methods = getattr(sys.modules.get("torch_gtddp.solve"), "METHODS", {})
@@ -680,12 +691,13 @@ def main(argv: list[str] | None = None) -> int:
             flip = importlib.import_module("torch_gtddp.models.quadrotor_flip")
             spec = getattr(flip, "CLI_SPEC", None)
             gamma = spec.defaults.get("gamma", args.gamma) if spec is not None else args.gamma
-            options = SolverOptions(max_iter=args.quadrotor_max_iter, gamma=gamma)
+            options = SolverOptions(max_iter=args.quadrotor_max_iter, gamma=gamma, compile=args.compile)
             sizes = (1, 16) if q else (1, 16, 256)
             runner = _ours(lambda B: flip.quadrotor_flip_problem(dt=DT, batch=B, **factory), options)
             run_suite("quadrotor_gtddp", sizes, runner, args, record, save,
                       {"problem": "quadrotor flip game (n = 16, m_u = m_v = 4), dt = 0.01, library defaults",
                        "method": "discrete", "gamma": gamma, "max_iter": args.quadrotor_max_iter,
+                       "compile": args.compile,
                        "note": f"timing case: max_iter capped at {args.quadrotor_max_iter}, not a converged solve"})
         except ImportError as error:
             note(f"torch_gtddp.models.quadrotor_flip not importable ({error}): quadrotor not benchmarked")

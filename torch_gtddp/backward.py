@@ -5,9 +5,50 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from torch_gtddp import smallmat
+from torch_gtddp.compiled import compiled
 from torch_gtddp.regularization import regularize_hessian
 from torch_gtddp.saddle import saddle_point_policy, value_expansion
 from torch_gtddp.trajectory import Policy
+
+
+def knot_step(
+    F_k: Tensor,
+    cost_grad_k: Tensor,
+    cost_hess_k: Tensor,
+    V_x: Tensor,
+    V_xx: Tensor,
+    m_u: int,
+    xi_u: float,
+    xi_v: float,
+    fused: bool = False,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """One knot of the recursion: from V at t_{k+1} to the policy at t_k and V at t_k.
+
+    With F = [A, B_u, B_v] all nine Theta blocks of (27d-j) are one product F' V_xx F and
+    the three gradients (27a-c) one F' V_x.
+
+    Args:
+        F_k: (B, n, n+m) step-map Jacobian [A, B_u, B_v] at the knot.
+        cost_grad_k: (B, n+m), cost_hess_k: (B, n+m, n+m) of the stage cost L*dt in z.
+        V_x: (B, n), V_xx: (B, n, n) at t_{k+1}.
+        m_u: minimiser size; xi_u, xi_v: Remark 2 constants.
+        fused: small-matrix forms that torch.compile fuses (`smallmat`).
+
+    Returns:
+        l (B, m), K (B, m, n), dV (B,), V_x (B, n), V_xx (B, n, n) at t_k and the Remark 2
+        flags (3, B): Theta_uu clamped, Theta_vv clamped, no saddle point.
+    """
+    n = V_x.shape[-1]
+    matmul = smallmat.matmul if fused else torch.matmul
+    Theta = cost_hess_k + matmul(F_k.mT, matmul(V_xx, F_k))  # (27d-j)
+    theta = cost_grad_k + (F_k * V_x.unsqueeze(-1)).sum(-2)  # (27a-c)
+    g_x, g_c = theta[:, :n], theta[:, n:]
+    H_xx, H_cx, H_cc = Theta[:, :n, :n], Theta[:, n:, :n], Theta[:, n:, n:]
+    H_cc, *flags = regularize_hessian(H_cc, m_u, xi_u, xi_v)  # Remark 2
+    l, K = saddle_point_policy(H_cc, g_c, H_cx, fused)  # (29)-(33)
+    dV, V_x, V_xx = value_expansion(g_x, H_xx, g_c, H_cx, l, K, fused)  # (34)-(36)
+    return l, K, dV, V_x, V_xx, torch.stack(flags)
 
 
 def backward_pass(
@@ -20,6 +61,7 @@ def backward_pass(
     m_u: int,
     xi_u: float,
     xi_v: float,
+    fused: bool = False,
 ) -> Policy:
     """Sweep eqs. (27) and (34)-(36) from t_N back to t_0.
 
@@ -31,30 +73,24 @@ def backward_pass(
         V_x: (B, n), V_xx: (B, n, n) the terminal conditions (37b-c).
         m_u: minimiser size, to split the control blocks.
         xi_u, xi_v: Remark 2 constants.
+        fused: run each knot as one torch.compile'd `knot_step` (same values).
 
     Returns:
         the policy at the N knots, with per-member regularisation counts.
     """
-    N, n = A.shape[1], A.shape[-1]
-    # With F = [A, B_u, B_v] all nine Theta blocks of (27d-j) are one product F' V_xx F and
-    # the three gradients (27a-c) one F' V_x: three kernels a knot instead of fifteen.
+    N = A.shape[1]
     F = torch.cat([A, B_c], dim=-1)
+    step = compiled(knot_step) if fused else knot_step
     ls, Ks, dVs, flags = [], [], [], []
     for k in reversed(range(N)):
-        F_k = F[:, k]
-        Theta = cost_hess[:, k] + F_k.mT @ (V_xx @ F_k)  # (27d-j)
-        theta = cost_grad[:, k] + (F_k.mT @ V_x.unsqueeze(-1)).squeeze(-1)  # (27a-c)
-        g_x, g_c = theta[:, :n], theta[:, n:]
-        H_xx, H_cx, H_cc = Theta[:, :n, :n], Theta[:, n:, :n], Theta[:, n:, n:]
-        H_cc, *flag = regularize_hessian(H_cc, m_u, xi_u, xi_v)  # Remark 2
-        l, K = saddle_point_policy(H_cc, g_c, H_cx)  # (29)-(33)
-        dV, V_x, V_xx = value_expansion(g_x, H_xx, g_c, H_cx, l, K)  # (34)-(36)
+        l, K, dV, V_x, V_xx, flag = step(F[:, k], cost_grad[:, k], cost_hess[:, k], V_x, V_xx, m_u, xi_u, xi_v, fused)
         ls.append(l)
         Ks.append(K)
         dVs.append(dV)
-        flags.append(torch.stack(flag))
-    l = torch.stack(ls[::-1], dim=1)
-    K = torch.stack(Ks[::-1], dim=1)
+        flags.append(flag)
+    # Stacked time-major (contiguous copies), read batch-first through a transposed view.
+    l = torch.stack(ls[::-1]).transpose(0, 1)
+    K = torch.stack(Ks[::-1]).transpose(0, 1)
     clamped_u, clamped_v, no_saddle = torch.stack(flags).sum(dim=0).round().long()
     finite = torch.isfinite(l).flatten(1).all(1) & torch.isfinite(K).flatten(1).all(1)
     finite &= torch.isfinite(V_x).all(1) & torch.isfinite(V_xx).flatten(1).all(1)

@@ -90,6 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--batch", type=int, default=1, help="B members with spread-out starts")
     s.add_argument("--spread", type=float, default=None, help="width of the spread of starts")
     s.add_argument("--no-adversary", action="store_true", help="drop the maximiser: standard DDP")
+    s.add_argument("--compile", action="store_true",
+                   help="torch.compile the discrete method's hot loops (one-off compile, faster large batches)")
     s.add_argument("--device", default="cpu")
     s.add_argument("--dtype", choices=sorted(DTYPES), default="float64")
     s.add_argument("--out", type=Path, default=None, help="folder for the PNG plots")
@@ -122,6 +124,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             step_rule=args.step_rule,
             forward_pass=args.forward_pass,
             integrator=args.integrator,
+            compile=args.compile,
         )
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)

@@ -9,6 +9,7 @@ import torch
 from torch import Tensor
 
 from torch_gtddp.backward import backward_pass
+from torch_gtddp.compiled import compiled
 from torch_gtddp.derivatives import (
     cost_expansion,
     dynamics_jacobians,
@@ -29,10 +30,17 @@ def step_map(problem: Problem, options: SolverOptions) -> Callable:
     return STEP_MAPS[options.integrator](problem.dynamics, problem.dt)
 
 
-def trajectory_cost(problem: Problem, traj: Trajectory, params: Tensor | None) -> Tensor:
+def _maybe_compiled(fn: Callable, options: SolverOptions) -> Callable:
+    return compiled(fn) if options.compile else fn
+
+
+def trajectory_cost(
+    problem: Problem, traj: Trajectory, params: Tensor | None, options: SolverOptions
+) -> Tensor:
     """J = sum_k L(x_k, u_k, v_k, t_k) dt + phi(x_N), (B,)."""
     t = problem.times[:-1]
-    running = evaluate_at_knots(problem.running_cost, traj.x[:, :-1], traj.u, traj.v, t, params)
+    evaluate = _maybe_compiled(evaluate_at_knots, options)
+    running = evaluate(problem.running_cost, traj.x[:, :-1], traj.u, traj.v, t, params)
     terminal = evaluate_over_members(problem.terminal_cost, traj.x[:, -1], params=params)
     return running.sum(dim=1) * problem.dt + terminal
 
@@ -42,7 +50,7 @@ def initial(problem: Problem, options: SolverOptions) -> tuple[Trajectory, Tenso
     step = over_members(step_map(problem, options), problem.params, problem.batched)
     x = rollout(step, problem.x0, problem.u_init, problem.v_init, problem.times)
     traj = Trajectory(x, problem.u_init, problem.v_init)
-    return traj, trajectory_cost(problem, traj, problem.params)
+    return traj, trajectory_cost(problem, traj, problem.params, options)
 
 
 def backward(
@@ -51,12 +59,14 @@ def backward(
     """Linearise and quadratise along ``nominal``, then run the Theta recursion."""
     t = problem.times[:-1]
     x = nominal.x[:, :-1]
-    A, B_u, B_v = dynamics_jacobians(step_map(problem, options), x, nominal.u, nominal.v, t, params)
-    _, grad, hess = cost_expansion(problem.running_cost, x, nominal.u, nominal.v, t, params)
-    _, V_x, V_xx = terminal_expansion(problem.terminal_cost, nominal.x[:, -1], params)  # (37)
+    jacobians = _maybe_compiled(dynamics_jacobians, options)
+    A, B_u, B_v = jacobians(step_map(problem, options), x, nominal.u, nominal.v, t, params)
+    _, grad, hess = _maybe_compiled(cost_expansion, options)(problem.running_cost, x, nominal.u, nominal.v, t, params)
+    _, V_x, V_xx = _maybe_compiled(terminal_expansion, options)(problem.terminal_cost, nominal.x[:, -1], params)  # (37)
     B_c = torch.cat([B_u, B_v], dim=-1)
     policy = backward_pass(
-        A, B_c, grad * problem.dt, hess * problem.dt, V_x, V_xx, problem.m_u, options.xi_u, options.xi_v
+        A, B_c, grad * problem.dt, hess * problem.dt, V_x, V_xx, problem.m_u, options.xi_u, options.xi_v,
+        fused=options.compile,
     )
     if options.forward_pass == "linearized":
         policy = dataclasses.replace(policy, linearization=(A, B_c))
@@ -69,8 +79,8 @@ def forward(
     """The next nominal: the nonlinear policy rollout, or Algorithm 1's linearised update."""
     step = over_members(step_map(problem, options), params, problem.batched)
     if options.forward_pass == "nonlinear":
-        traj = policy_rollout(step, nominal, policy, options.gamma, problem.times)
+        traj = policy_rollout(step, nominal, policy, options.gamma, problem.times, fused=options.compile)
     else:
         u, v = linearized_update(nominal, policy, options.gamma)
         traj = Trajectory(rollout(step, nominal.x[:, 0], u, v, problem.times), u, v)
-    return traj, trajectory_cost(problem, traj, params)
+    return traj, trajectory_cost(problem, traj, params, options)

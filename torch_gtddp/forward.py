@@ -7,6 +7,7 @@ from typing import Callable
 import torch
 from torch import Tensor
 
+from torch_gtddp.compiled import compiled
 from torch_gtddp.trajectory import Policy, Trajectory
 
 
@@ -26,18 +27,35 @@ def rollout(step: Callable, x0: Tensor, u: Tensor, v: Tensor, times: Tensor) -> 
     return torch.stack(xs, dim=1)
 
 
+def policy_knot(
+    step: Callable, x: Tensor, x_bar: Tensor, feedforward: Tensor, K: Tensor, t: Tensor, m_u: int
+) -> tuple[Tensor, Tensor]:
+    """One knot of the policy rollout: c = feedforward + K (x - x_bar), then x' = step(x, c).
+
+    Args:
+        x, x_bar: (B, n); feedforward: (B, m); K: (B, m, n); t: ().
+
+    Returns:
+        x' (B, n) and c (B, m).
+    """
+    c = feedforward + (K * (x - x_bar).unsqueeze(-2)).sum(-1)
+    return step(x, c[:, :m_u], c[:, m_u:], t), c
+
+
 def policy_rollout(
-    step: Callable, nominal: Trajectory, policy: Policy, gamma: float, times: Tensor
+    step: Callable, nominal: Trajectory, policy: Policy, gamma: float, times: Tensor, fused: bool = False
 ) -> Trajectory:
-    """Nonlinear forward pass: c_k = c_bar_k + gamma*l_k + K_k (x_k - x_bar_k), c = [u, v]."""
+    """Nonlinear forward pass: c_k = c_bar_k + gamma*l_k + K_k (x_k - x_bar_k), c = [u, v].
+
+    ``fused`` runs each knot as one torch.compile'd `policy_knot` (same values).
+    """
     m_u = nominal.u.shape[-1]
+    knot = compiled(policy_knot) if fused else policy_knot
     feedforward = torch.cat([nominal.u, nominal.v], dim=-1) + gamma * policy.l
     x = nominal.x[:, 0]
     xs, cs = [x], []
     for k in range(feedforward.shape[1]):
-        dx = x - nominal.x[:, k]
-        c = feedforward[:, k] + (policy.K[:, k] @ dx.unsqueeze(-1)).squeeze(-1)
-        x = step(x, c[:, :m_u], c[:, m_u:], times[k])
+        x, c = knot(step, x, nominal.x[:, k], feedforward[:, k], policy.K[:, k], times[k], m_u)
         xs.append(x)
         cs.append(c)
     c = torch.stack(cs, dim=1)

@@ -36,6 +36,9 @@ class SolverOptions:
         xi_v: Remark 2 ceiling -xi_v on the eigenvalues of Theta_vv.
         max_state: a rollout with any |x| above this, or non-finite, marks the member diverged.
         rtol, atol: dopri5 tolerances of the continuous method's integrations.
+        compile: run the discrete method's derivative evaluations, knot recursion and
+            rollout knots through torch.compile (`torch_gtddp.compiled`); same values to
+            rounding, faster for large batches after a one-off compile of tens of seconds.
     """
 
     method: str = "discrete"
@@ -53,6 +56,7 @@ class SolverOptions:
     max_state: float = 1e8
     rtol: float = 1e-8
     atol: float = 1e-10
+    compile: bool = False
 
     def __post_init__(self) -> None:
         _require_choice("method", self.method, METHODS)
@@ -65,6 +69,10 @@ class SolverOptions:
             raise ValueError(
                 "step_rule: 'backtracking' is only available with method='discrete', got method='continuous'"
             )
+        if not isinstance(self.compile, bool):
+            raise ValueError(f"compile: expected True or False, got {self.compile!r}")
+        if self.compile and self.method == "continuous":
+            raise ValueError("compile: only available with method='discrete', got method='continuous'")
         if not isinstance(self.backtracks, int) or isinstance(self.backtracks, bool) or self.backtracks < 0:
             raise ValueError(f"backtracks: expected an integer >= 0, got {self.backtracks!r}")
         if not isinstance(self.max_iter, int) or isinstance(self.max_iter, bool) or self.max_iter < 0:

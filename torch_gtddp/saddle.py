@@ -10,8 +10,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from torch_gtddp import smallmat
 
-def saddle_point_policy(H_cc: Tensor, g_c: Tensor, H_cx: Tensor) -> tuple[Tensor, Tensor]:
+
+def saddle_point_policy(H_cc: Tensor, g_c: Tensor, H_cx: Tensor, fused: bool = False) -> tuple[Tensor, Tensor]:
     """Feed-forward and feedback gains of the local game (eqs. 29-33, or 12-16).
 
     Solving ``H_cc [l, K] = -[g_c, H_cx]`` is (28a-b) with both players' conditions at once;
@@ -20,17 +22,21 @@ def saddle_point_policy(H_cc: Tensor, g_c: Tensor, H_cx: Tensor) -> tuple[Tensor
 
     Args:
         H_cc: (B, m, m); g_c: (B, m); H_cx: (B, m, n).
+        fused: solve by `smallmat.solve_quasidefinite` (for torch.compile) instead of LAPACK.
 
     Returns:
         l (B, m) and K (B, m, n), rows ordered [u, v].
     """
     rhs = torch.cat([g_c.unsqueeze(-1), H_cx], dim=-1)
-    solution = torch.linalg.solve_ex(H_cc, -rhs, check_errors=False).result
+    if fused:
+        solution = smallmat.solve_quasidefinite(H_cc, -rhs)
+    else:
+        solution = torch.linalg.solve_ex(H_cc, -rhs, check_errors=False).result
     return solution[..., 0], solution[..., 1:]
 
 
 def value_expansion(
-    g_x: Tensor, H_xx: Tensor, g_c: Tensor, H_cx: Tensor, l: Tensor, K: Tensor
+    g_x: Tensor, H_xx: Tensor, g_c: Tensor, H_cx: Tensor, l: Tensor, K: Tensor, fused: bool = False
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Zeroth-, first- and second-order change of the value under the policy (eqs. 34-36, 17a-c).
 
@@ -42,12 +48,14 @@ def value_expansion(
     Args:
         g_x (B, n), H_xx (B, n, n), g_c (B, m), H_cx (B, m, n): the local game.
         l (B, m), K (B, m, n): its saddle-point policy.
+        fused: products as `smallmat.matmul` (for torch.compile).
 
     Returns:
         dV (B,): the expected change of the value beyond the nominal; V_x (B, n);
         V_xx (B, n, n), symmetrised.
     """
+    matmul = smallmat.matmul if fused else torch.matmul
     dV = 0.5 * (l * g_c).sum(-1)
-    V_x = g_x + (H_cx.mT @ l.unsqueeze(-1)).squeeze(-1)
-    V_xx = H_xx + H_cx.mT @ K
+    V_x = g_x + (H_cx * l.unsqueeze(-1)).sum(-2)
+    V_xx = H_xx + matmul(H_cx.mT, K)
     return dV, V_x, 0.5 * (V_xx + V_xx.mT)

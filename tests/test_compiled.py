@@ -1,0 +1,72 @@
+"""``SolverOptions(compile=True)`` computes what the plain path computes; its algebra is exact."""
+
+import dataclasses
+import math
+
+import pytest
+import torch
+
+from test_batching import _exploding_pendulum
+from torch_gtddp import SolverOptions, Status, solve
+from torch_gtddp import smallmat
+from torch_gtddp.models.pendulum import pendulum_problem
+
+FIELDS = ("x", "u", "v", "l_u", "K_u", "l_v", "K_v", "cost", "cost_history")
+
+
+def _random_quasidefinite(B, m_u, m_v):
+    def definite(m):
+        a = torch.randn(B, m, m, dtype=torch.float64)
+        return a @ a.mT + 0.1 * torch.eye(m, dtype=torch.float64)
+
+    cross = torch.randn(B, m_u, m_v, dtype=torch.float64)
+    top = torch.cat([definite(m_u), cross], dim=-1)
+    bottom = torch.cat([cross.mT, -definite(m_v)], dim=-1)
+    return torch.cat([top, bottom], dim=-2)
+
+
+@pytest.mark.parametrize("m_u, m_v", [(1, 0), (1, 1), (3, 2), (4, 4)])
+def test_unpivoted_quasidefinite_solve_matches_lapack(m_u, m_v):
+    H = _random_quasidefinite(64, m_u, m_v)
+    rhs = torch.randn(64, m_u + m_v, 5, dtype=torch.float64)
+    torch.testing.assert_close(smallmat.solve_quasidefinite(H, rhs), torch.linalg.solve(H, rhs), rtol=1e-10, atol=1e-10)
+
+
+def test_broadcast_matmul_matches_matmul():
+    a, b = torch.randn(7, 3, 5, dtype=torch.float64), torch.randn(7, 5, 2, dtype=torch.float64)
+    torch.testing.assert_close(smallmat.matmul(a, b), a @ b, rtol=1e-13, atol=1e-13)
+
+
+def _assert_same_solve(plain, fused):
+    assert plain.status == fused.status
+    assert torch.equal(plain.iterations, fused.iterations)
+    for name in FIELDS:
+        torch.testing.assert_close(getattr(fused, name), getattr(plain, name), rtol=1e-10, atol=1e-10)
+
+
+def test_compiled_game_equals_the_plain_path_while_members_converge_apart():
+    # Starts spread over +-0.6 rad converge after different numbers of iterations, so the
+    # running batch shrinks and the compiled functions see several batch sizes.
+    problem = pendulum_problem(theta0=math.pi + torch.linspace(-0.6, 0.6, 8, dtype=torch.float64))
+    options = SolverOptions(max_iter=30, step_rule="backtracking")
+    plain = solve(problem, options=options)
+    fused = solve(problem, options=dataclasses.replace(options, compile=True))
+    assert len(set(plain.iterations.tolist())) > 1
+    _assert_same_solve(plain, fused)
+
+
+def test_compiled_per_sample_model_with_params_keeps_a_divergence_local():
+    problem = _exploding_pendulum(blow_up=True)
+    options = SolverOptions(max_iter=30)
+    plain = solve(problem, options=options)
+    fused = solve(problem, options=dataclasses.replace(options, compile=True))
+    assert fused.status[3] is Status.DIVERGED
+    others = [b for b in range(8) if b != 3]
+    assert all(fused.status[b] is Status.CONVERGED for b in others)
+    for name in FIELDS:
+        torch.testing.assert_close(getattr(fused, name)[others], getattr(plain, name)[others], rtol=1e-10, atol=1e-10)
+
+
+def test_compile_is_refused_with_the_continuous_method():
+    with pytest.raises(ValueError, match="compile"):
+        SolverOptions(method="continuous", compile=True)
