@@ -14,6 +14,10 @@ and prints a table: final cost, position and attitude errors, iterations, wall t
 
     python examples/quadrotor_flip.py [--out out/quadrotor_flip] [--quick] [--overwrite]
                                       [--dt 0.01] [--tf 2.0] [--max-iter 50] [--gamma 0.5]
+                                      [--continuous-max-iter K] [--paper-steps]
+
+The discrete runs use ``step_rule="backtracking"`` and ``regularization="adaptive"``: with
+the paper's fixed gamma and Remark 2 alone (``--paper-steps``) both diverge at iteration 2.
 """
 
 from __future__ import annotations
@@ -176,6 +180,9 @@ def main(argv: list[str] | None = None) -> int:
                              "machine one iteration at dt = 0.05 took 408 s (its value ODEs are stiff with "
                              "Q_f = 1e7) and diverged")
     parser.add_argument("--rtol", type=float, default=1e-5, help="dopri5 rtol of the continuous method")
+    parser.add_argument("--paper-steps", action="store_true",
+                        help="discrete runs with the paper's fixed gamma and Remark 2 only (they diverge at "
+                             "iteration 2) instead of backtracking with adaptive state-space regularisation")
     args = parser.parse_args(argv)
     dt = args.dt if args.dt is not None else (0.05 if args.quick else 0.01)
     max_iter = args.max_iter if args.max_iter is not None else (10 if args.quick else 50)
@@ -197,8 +204,10 @@ def main(argv: list[str] | None = None) -> int:
             continue
         problem = quadrotor_flip_problem(dt=dt, t_f=args.tf, adversary=adversary)
         iterations = args.continuous_max_iter if method == "continuous" else max_iter
+        robust = method == "discrete" and not args.paper_steps
         options = SolverOptions(method=method, max_iter=iterations, gamma=args.gamma, rtol=args.rtol,
-                                atol=args.rtol * 1e-2)
+                                atol=args.rtol * 1e-2, step_rule="backtracking" if robust else "fixed",
+                                regularization="adaptive" if robust else "remark2")
         print(f"solving: {label} (dt={dt:g}, t_f={args.tf:g}, N={problem.num_steps}, {iterations} iterations) ...",
               flush=True)
         result = solve(problem, options=options)
@@ -210,6 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     plot_snapshots(results, paths[1], QuadrotorParams().arm_length)
     plot_states(results, goal, paths[2])
     settings = {"dt": dt, "t_f": args.tf, "max_iter": max_iter, "gamma": args.gamma,
+                "discrete_steps": "fixed gamma, Remark 2" if args.paper_steps else "backtracking, adaptive",
                 "dtype": "float64", "device": "cpu", "torch_threads": torch.get_num_threads()}
     paths[3].write_text(json.dumps({"settings": settings, "runs": rows}, indent=2))
 

@@ -165,6 +165,9 @@ def _describe_member(problem: Problem, b: int) -> str:
 CLI_SPEC = ProblemSpec(
     factory=quadrotor_flip_problem,
     state_names=STATE_NAMES,
-    defaults=dict(dt=0.01, tf=2.0, Rv=5e-4, gamma=0.5, max_iter=50, spread=0.5),
+    # With the paper's fixed gamma and Remark 2 alone the discrete flip diverges at
+    # iteration 2 (README); backtracking with adaptive regularisation completes it.
+    defaults=dict(dt=0.01, tf=2.0, Rv=5e-4, gamma=0.5, max_iter=50, spread=0.5,
+                  step_rule="backtracking", regularization="adaptive"),
     describe_member=_describe_member,
 )

@@ -70,7 +70,8 @@ def test_batch_of_starts_and_the_ddp_problem():
 
 def test_cli_spec():
     assert len(CLI_SPEC.state_names) == 16 and CLI_SPEC.state_names == STATE_NAMES
-    assert CLI_SPEC.defaults == dict(dt=0.01, tf=2.0, Rv=5e-4, gamma=0.5, max_iter=50, spread=0.5)
+    assert CLI_SPEC.defaults == dict(dt=0.01, tf=2.0, Rv=5e-4, gamma=0.5, max_iter=50, spread=0.5,
+                                     step_rule="backtracking", regularization="adaptive")
 
 
 def test_cli_solve_quadrotor_writes_json(tmp_path, capsys):
@@ -82,3 +83,44 @@ def test_cli_solve_quadrotor_writes_json(tmp_path, capsys):
     assert len(data["final_state"]) == 1 and len(data["final_state"][0]) == 16
     assert all(math.isfinite(c) for c in data["cost"])
     assert "quadrotor" in capsys.readouterr().out
+
+
+ROBUST = dict(step_rule="backtracking", regularization="adaptive")
+
+
+def _independent_cost(problem, result):
+    """eq. (45) on the returned trajectory, summed here from the weights of eq. (46)."""
+    w = torch.zeros(16, dtype=F64)
+    w[[0, 1, 2, 4]] = 1e7
+    w[[3, 5, 6, 7, 8]] = 1e6
+    w[[9, 10, 11]] = 1e5
+    e = result.x[0] - problem.terminal_cost.x_goal
+    running = 0.01 * (e[:-1] ** 2 * w).sum(-1) + 1e-4 * (result.u[0] ** 2).sum(-1) - 5e-4 * (result.v[0] ** 2).sum(-1)
+    return 0.5 * float(running.sum()) * problem.dt + 0.5 * float((e[-1] ** 2 * w).sum())
+
+
+def _check_flip(problem, result, reduction):
+    hover = 0.5 * 1e7 * TWO_PI**2 + 0.5 * 1e5 * TWO_PI**2 * problem.t_f  # closed form, see above
+    cost = _independent_cost(problem, result)
+    assert cost == pytest.approx(float(result.cost[0]), rel=1e-9)
+    assert hover / cost > reduction
+    assert abs(float(result.x[0, -1, 4]) - TWO_PI) < 0.2
+    assert float(result.x[0, -1, :3].norm()) < 0.1  # back over the origin
+
+
+def test_reduced_ddp_flip_lowers_the_cost_over_100x_and_loops_2_pi():
+    problem = quadrotor_flip_problem(dt=0.05, adversary=False)
+    result = solve(problem, options=SolverOptions(max_iter=30, gamma=1.0, **ROBUST))
+    _check_flip(problem, result, reduction=100)
+
+
+def test_reduced_gtddp_flip_loops_2_pi_against_the_adversary():
+    # The game's value stays above the DDP optimum: the maximiser pushes back (README).
+    problem = quadrotor_flip_problem(dt=0.02)
+    result = solve(problem, options=SolverOptions(max_iter=10, gamma=0.5, **ROBUST))
+    _check_flip(problem, result, reduction=50)
+    assert float(result.v.abs().max()) > 1e-3  # the maximiser is active
+    assert float(result.x[0, :, 12:].min()) > 0  # no rotor reverses (the DDP optimum does: README)
+    # In discrete time Theta_vv = -R_v dt + B_v' V_xx B_v is not negative definite here, and
+    # the result says so rather than hiding it behind the regularisation.
+    assert result.status[0].value == "no_saddle_point" and "mu_v" in result.messages[0]

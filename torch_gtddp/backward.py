@@ -21,6 +21,7 @@ def knot_step(
     m_u: int,
     xi_u: float,
     xi_v: float,
+    damping: tuple[Tensor, Tensor] | None = None,
     fused: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """One knot of the recursion: from V at t_{k+1} to the policy at t_k and V at t_k.
@@ -28,11 +29,18 @@ def knot_step(
     With F = [A, B_u, B_v] all nine Theta blocks of (27d-j) are one product F' V_xx F and
     the three gradients (27a-c) one F' V_x.
 
+    ``damping = (mu_u, mu_v)`` is state-space regularisation (Tassa, Erez and Todorov, IROS
+    2012) for each player: the minimiser's rows of Theta use V_xx + mu_u I, the maximiser's
+    V_xx - mu_v I, so each player's step is penalised for moving x_{k+1}. Theta_uu grows by
+    mu_u B_u'B_u, Theta_vv falls by mu_v B_v'B_v (a large enough mu_v makes it negative
+    definite), Theta_ux and Theta_vx change alike; Theta_uv and Theta_xx are left alone.
+
     Args:
         F_k: (B, n, n+m) step-map Jacobian [A, B_u, B_v] at the knot.
         cost_grad_k: (B, n+m), cost_hess_k: (B, n+m, n+m) of the stage cost L*dt in z.
         V_x: (B, n), V_xx: (B, n, n) at t_{k+1}.
         m_u: minimiser size; xi_u, xi_v: Remark 2 constants.
+        damping: None, or (mu_u, mu_v), each (B,) >= 0.
         fused: small-matrix forms that torch.compile fuses (`smallmat`).
 
     Returns:
@@ -45,6 +53,17 @@ def knot_step(
     theta = cost_grad_k + (F_k * V_x.unsqueeze(-1)).sum(-2)  # (27a-c)
     g_x, g_c = theta[:, :n], theta[:, n:]
     H_xx, H_cx, H_cc = Theta[:, :n, :n], Theta[:, n:, :n], Theta[:, n:, n:]
+    if damping is not None:
+        mu_u, mu_v = damping
+        m = F_k.shape[-1] - n
+        B_c = F_k[:, :, n:]
+        rows = torch.cat([mu_u.unsqueeze(-1).expand(-1, m_u), -mu_v.unsqueeze(-1).expand(-1, m - m_u)], dim=-1)
+        own = torch.zeros(m, m, dtype=F_k.dtype, device=F_k.device)  # 1 on each player's own block
+        own[:m_u, :m_u] = 1
+        own[m_u:, m_u:] = 1
+        shift = rows.unsqueeze(-1) * matmul(B_c.mT, F_k)  # (B, m, n+m): +-mu B_c' F
+        H_cx = H_cx + shift[:, :, :n]
+        H_cc = H_cc + shift[:, :, n:] * own
     H_cc, *flags = regularize_hessian(H_cc, m_u, xi_u, xi_v)  # Remark 2
     l, K = saddle_point_policy(H_cc, g_c, H_cx, fused)  # (29)-(33)
     dV, V_x, V_xx = value_expansion(g_x, H_xx, g_c, H_cx, l, K, fused)  # (34)-(36)
@@ -61,6 +80,7 @@ def backward_pass(
     m_u: int,
     xi_u: float,
     xi_v: float,
+    damping: tuple[Tensor, Tensor] | None = None,
     fused: bool = False,
 ) -> Policy:
     """Sweep eqs. (27) and (34)-(36) from t_N back to t_0.
@@ -73,6 +93,8 @@ def backward_pass(
         V_x: (B, n), V_xx: (B, n, n) the terminal conditions (37b-c).
         m_u: minimiser size, to split the control blocks.
         xi_u, xi_v: Remark 2 constants.
+        damping: None, or per-member state-space regularisation (mu_u, mu_v), each (B,);
+            see `knot_step`.
         fused: run each knot as one torch.compile'd `knot_step` (same values).
 
     Returns:
@@ -83,7 +105,9 @@ def backward_pass(
     step = compiled(knot_step) if fused else knot_step
     ls, Ks, dVs, flags = [], [], [], []
     for k in reversed(range(N)):
-        l, K, dV, V_x, V_xx, flag = step(F[:, k], cost_grad[:, k], cost_hess[:, k], V_x, V_xx, m_u, xi_u, xi_v, fused)
+        l, K, dV, V_x, V_xx, flag = step(
+            F[:, k], cost_grad[:, k], cost_hess[:, k], V_x, V_xx, m_u, xi_u, xi_v, damping, fused
+        )
         ls.append(l)
         Ks.append(K)
         dVs.append(dV)

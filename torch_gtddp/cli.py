@@ -12,7 +12,7 @@ from typing import Callable, Sequence
 import torch
 
 from torch_gtddp.models.pendulum import pendulum_problem
-from torch_gtddp.options import FORWARD_PASSES, INTEGRATORS, METHODS, STEP_RULES, SolverOptions
+from torch_gtddp.options import FORWARD_PASSES, INTEGRATORS, METHODS, REGULARIZATIONS, STEP_RULES, SolverOptions
 from torch_gtddp.problem import Problem
 from torch_gtddp.result import SolveResult, Status
 from torch_gtddp.solve import solve
@@ -28,7 +28,8 @@ class ProblemSpec:
         factory: makes the Problem from the keywords every ready-made problem takes:
             dt, t_f, R_v, adversary, batch, spread, dtype, device.
         state_names: plot titles of the states.
-        defaults: the problem's own defaults for dt, t_f, R_v, gamma, max_iter, spread.
+        defaults: the problem's own defaults for dt, t_f, R_v, gamma, max_iter, spread, and
+            optionally step_rule and regularization (used with the discrete method only).
         describe_member: a short label of a member's start for the summary table.
     """
 
@@ -84,8 +85,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--tf", type=float, default=None, help="final time [s]")
     s.add_argument("--Rv", type=float, default=None, help="maximiser control weight R_v")
     s.add_argument("--gamma", type=float, default=None, help="step multiplier in (0, 1]")
-    s.add_argument("--step-rule", choices=STEP_RULES, default="fixed",
-                   help="fixed gamma (the paper), or backtracking on the local model's prediction")
+    s.add_argument("--regularization", choices=REGULARIZATIONS, default=None,
+                   help="remark2 (the paper's) or adaptive state-space regularisation (discrete); "
+                        "default: the problem's")
+    s.add_argument("--step-rule", choices=STEP_RULES, default=None,
+                   help="fixed gamma (the paper), or backtracking on the local model's prediction; "
+                        "default: the problem's")
     s.add_argument("--max-iter", type=int, default=None)
     s.add_argument("--batch", type=int, default=1, help="B members with spread-out starts")
     s.add_argument("--spread", type=float, default=None, help="width of the spread of starts")
@@ -104,7 +109,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     spec = PROBLEMS[args.problem]
-    for key, value in spec.defaults.items():
+    if args.method == "continuous":  # the discrete-only defaults of a problem do not apply
+        args.step_rule = args.step_rule or "fixed"
+        args.regularization = args.regularization or "remark2"
+    for key, value in {"step_rule": "fixed", "regularization": "remark2", **spec.defaults}.items():
         if getattr(args, key, None) is None:
             setattr(args, key, value)
     if args.device.startswith("cuda") and not torch.cuda.is_available():
@@ -125,6 +133,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             forward_pass=args.forward_pass,
             integrator=args.integrator,
             compile=args.compile,
+            regularization=args.regularization,
         )
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)

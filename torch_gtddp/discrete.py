@@ -54,9 +54,16 @@ def initial(problem: Problem, options: SolverOptions) -> tuple[Trajectory, Tenso
 
 
 def backward(
-    problem: Problem, nominal: Trajectory, params: Tensor | None, options: SolverOptions
+    problem: Problem,
+    nominal: Trajectory,
+    params: Tensor | None,
+    options: SolverOptions,
+    damping: tuple[Tensor, Tensor] | None = None,
 ) -> Policy:
-    """Linearise and quadratise along ``nominal``, then run the Theta recursion."""
+    """Linearise and quadratise along ``nominal``, then run the Theta recursion.
+
+    ``damping``: per-member state-space regularisation (mu_u, mu_v), each (B,), or None.
+    """
     t = problem.times[:-1]
     x = nominal.x[:, :-1]
     jacobians = _maybe_compiled(dynamics_jacobians, options)
@@ -66,7 +73,7 @@ def backward(
     B_c = torch.cat([B_u, B_v], dim=-1)
     policy = backward_pass(
         A, B_c, grad * problem.dt, hess * problem.dt, V_x, V_xx, problem.m_u, options.xi_u, options.xi_v,
-        fused=options.compile,
+        damping=damping, fused=options.compile,
     )
     if options.forward_pass == "linearized":
         policy = dataclasses.replace(policy, linearization=(A, B_c))

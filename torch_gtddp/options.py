@@ -9,6 +9,7 @@ METHODS = ("discrete", "continuous")
 STEP_RULES = ("fixed", "backtracking")
 FORWARD_PASSES = ("nonlinear", "linearized")
 INTEGRATORS = ("euler", "rk4")
+REGULARIZATIONS = ("remark2", "adaptive")
 
 
 @dataclass(frozen=True)
@@ -34,6 +35,14 @@ class SolverOptions:
             Tolerances below 100 machine epsilons of the problem's dtype are raised to that.
         xi_u: Remark 2 floor on the eigenvalues of Theta_uu (Q_uu in continuous time).
         xi_v: Remark 2 ceiling -xi_v on the eigenvalues of Theta_vv.
+        regularization: "remark2" is the paper's (Remark 2 eigenvalue clamping only);
+            "adaptive" (discrete method) adds per-member, per-player state-space
+            regularisation mu_u, mu_v (`backward.knot_step`): mu_v is raised (x10, from
+            ``mu_min``) and the backward pass redone while Theta_vv is not negative definite;
+            mu_u is raised when no step is accepted (needs ``step_rule="backtracking"`` to
+            detect). mu_v is halved after an accepted step, mu_u after a full one (gamma as
+            given); either drops to 0 below ``mu_min``. A member whose mu_u would pass ``mu_max`` is stalled.
+        mu_min, mu_max: the smallest non-zero and the largest mu of "adaptive".
         max_state: a rollout with any |x| above this, or non-finite, marks the member diverged.
         rtol, atol: dopri5 tolerances of the continuous method's integrations.
         compile: run the discrete method's derivative evaluations, knot recursion and
@@ -57,12 +66,18 @@ class SolverOptions:
     rtol: float = 1e-8
     atol: float = 1e-10
     compile: bool = False
+    regularization: str = "remark2"
+    mu_min: float = 1e-2
+    mu_max: float = 1e10
 
     def __post_init__(self) -> None:
         _require_choice("method", self.method, METHODS)
         _require_choice("forward_pass", self.forward_pass, FORWARD_PASSES)
         _require_choice("integrator", self.integrator, INTEGRATORS)
         _require_choice("step_rule", self.step_rule, STEP_RULES)
+        _require_choice("regularization", self.regularization, REGULARIZATIONS)
+        if self.regularization == "adaptive" and self.method == "continuous":
+            raise ValueError("regularization: 'adaptive' is only available with method='discrete', got method='continuous'")
         if self.step_rule == "backtracking" and self.method == "continuous":
             # Its actual cost differs from the value ODEs' prediction by the O(dt^2) error of
             # re-sampling the controls on the grid, so the agreement test stalls near the end.
@@ -73,13 +88,16 @@ class SolverOptions:
             raise ValueError(f"compile: expected True or False, got {self.compile!r}")
         if self.compile and self.method == "continuous":
             raise ValueError("compile: only available with method='discrete', got method='continuous'")
+        if self.mu_max < self.mu_min:
+            raise ValueError(f"mu_max: expected >= mu_min = {self.mu_min!r}, got {self.mu_max!r}")
         if not isinstance(self.backtracks, int) or isinstance(self.backtracks, bool) or self.backtracks < 0:
             raise ValueError(f"backtracks: expected an integer >= 0, got {self.backtracks!r}")
         if not isinstance(self.max_iter, int) or isinstance(self.max_iter, bool) or self.max_iter < 0:
             raise ValueError(f"max_iter: expected an integer >= 0, got {self.max_iter!r}")
         if not (isinstance(self.gamma, (int, float)) and 0 < self.gamma <= 1):
             raise ValueError(f"gamma: expected a number in (0, 1], got {self.gamma!r}")
-        for name in ("tol_cost", "tol_control", "xi_u", "xi_v", "max_state", "rtol", "atol", "model_agreement"):
+        for name in ("tol_cost", "tol_control", "xi_u", "xi_v", "max_state", "rtol", "atol", "model_agreement",
+                     "mu_min", "mu_max"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")

@@ -12,6 +12,7 @@ from torch import Tensor
 from torch_gtddp import continuous, discrete
 from torch_gtddp.options import SolverOptions
 from torch_gtddp.problem import Problem
+from torch_gtddp.regularization import lowered_damping, raised_damping
 from torch_gtddp.result import SolveResult, Status
 from torch_gtddp.step import take_step
 from torch_gtddp.trajectory import Policy, Trajectory
@@ -51,6 +52,9 @@ def solve(problem: Problem, *, options: SolverOptions = SolverOptions(), progres
     iterations = torch.zeros(B, dtype=torch.long, device=device)
     clamped_u = torch.zeros(B, dtype=torch.long, device=device)
     clamped_v = clamped_u.clone()
+    adaptive = options.regularization == "adaptive"
+    mu_u = torch.zeros(B, dtype=problem.dtype, device=device)
+    mu_v = mu_u.clone()
     history, iteration_times, method_stats = [cost.clone()], [], []
 
     for it in range(1, options.max_iter + 1):
@@ -60,23 +64,31 @@ def solve(problem: Problem, *, options: SolverOptions = SolverOptions(), progres
         tic = time.perf_counter()
         params = None if problem.params is None else problem.params[idx]
         old = nominal.select(idx)
-        policy = method.backward(problem, old, params, options)
-        new, new_cost, gamma = take_step(method, problem, old, cost[idx], policy, params, options)
-        ok = policy.finite & new.is_sane(options.max_state) & torch.isfinite(new_cost)
-        stalled = ok & (gamma == 0)
+        if adaptive:
+            policy, new, new_cost, gamma = _damped_step(method, problem, old, cost[idx], params, options, idx, mu_u, mu_v)
+        else:
+            policy = method.backward(problem, old, params, options)
+            new, new_cost, gamma = take_step(method, problem, old, cost[idx], policy, params, options)
+        diverged = ~policy.finite | ~(new.is_sane(options.max_state) & torch.isfinite(new_cost))
+        stalled = ~diverged & (gamma == 0)
+        accepted = ~diverged & ~stalled
+        if adaptive:
+            full = accepted & (gamma == options.gamma)
+            mu_u[idx[full]] = lowered_damping(mu_u[idx[full]], options.mu_min)
+            mu_v[idx[accepted]] = lowered_damping(mu_v[idx[accepted]], options.mu_min)
 
-        nominal = nominal.scatter(idx[ok], new.select(ok))
+        nominal = nominal.scatter(idx[accepted], new.select(accepted))
         change[idx] = (new_cost - cost[idx]).abs() / cost[idx].abs().clamp_min(torch.finfo(problem.dtype).tiny)
         step[idx] = _largest_step(old, new)
-        cost[idx[ok]] = new_cost[ok]
+        cost[idx[accepted]] = new_cost[accepted]
         iterations[idx] = it
         clamped_u[idx] += policy.clamped_u
         clamped_v[idx] += policy.clamped_v
-        done = ok & (change[idx] <= tol_cost) & (step[idx] <= tol_control)
-        code[idx[done & ~stalled]] = _CONVERGED
+        done = accepted & (change[idx] <= tol_cost) & (step[idx] <= tol_control)
+        code[idx[done]] = _CONVERGED
         code[idx[stalled]] = _STALLED
-        code[idx[~ok]] = _DIVERGED
-        stopped_at[idx[~ok]] = it
+        code[idx[diverged]] = _DIVERGED
+        stopped_at[idx[diverged]] = it
 
         history.append(cost.clone())
         iteration_times.append(time.perf_counter() - tic)
@@ -85,9 +97,12 @@ def solve(problem: Problem, *, options: SolverOptions = SolverOptions(), progres
             progress(it, cost, int((code == _RUNNING).sum()))
     code[code == _RUNNING] = _MAX_ITER
 
-    final = method.backward(problem, nominal, problem.params, options)
+    # The gains are those of the game the last steps were taken in (regularised if adaptive);
+    # the saddle-point check is on the game itself, without the regularisation.
+    bare = method.backward(problem, nominal, problem.params, options)
+    final = method.backward(problem, nominal, problem.params, options, (mu_u, mu_v)) if adaptive else bare
     code[~final.finite] = _DIVERGED
-    messages, status = _describe(code, final, iterations, stopped_at, change, step, options)
+    messages, status = _describe(code, bare.no_saddle, iterations, stopped_at, change, step, mu_v, options)
     m_u = problem.m_u
     return SolveResult(
         x=nominal.x,
@@ -105,11 +120,82 @@ def solve(problem: Problem, *, options: SolverOptions = SolverOptions(), progres
         messages=messages,
         clamped_u=clamped_u,
         clamped_v=clamped_v,
-        no_saddle_knots=final.no_saddle,
+        no_saddle_knots=bare.no_saddle,
         wall_time_s=time.perf_counter() - started,
         method=options.method,
-        stats={"iteration_time_s": iteration_times, **_collect(method_stats)},
+        stats={"iteration_time_s": iteration_times, **_collect(method_stats),
+               **({"mu_u": mu_u.tolist(), "mu_v": mu_v.tolist()} if adaptive else {})},
     )
+
+
+def _damped_step(
+    method: ModuleType,
+    problem: Problem,
+    old: Trajectory,
+    cost: Tensor,
+    params: Tensor | None,
+    options: SolverOptions,
+    idx: Tensor,
+    mu_u: Tensor,
+    mu_v: Tensor,
+) -> tuple[Policy, Trajectory, Tensor, Tensor]:
+    """One iteration of members ``idx`` under ``regularization="adaptive"``.
+
+    Backward pass (with mu_v raised until there is a saddle point) and step; a member whose
+    step rule accepts no gamma gets a raised mu_u and tries again, until it steps or its
+    mu_u passes ``mu_max`` (then gamma is 0: stalled). Updates ``mu_u``, ``mu_v`` in place.
+
+    Returns what `take_step` returns, with the policy the accepted step used.
+    """
+    pending = torch.arange(idx.numel(), device=idx.device)
+    policy = new = new_cost = gamma = None
+    while True:
+        members = idx[pending]
+        sub_params = None if params is None else params[pending]
+        sub_old = old.select(pending)
+        trial_policy = _backward_with_saddle(method, problem, sub_old, sub_params, options, members, mu_u, mu_v)
+        trial, trial_cost, trial_gamma = take_step(
+            method, problem, sub_old, cost[pending], trial_policy, sub_params, options
+        )
+        if policy is None:
+            policy, new, new_cost, gamma = trial_policy, trial, trial_cost, trial_gamma
+        else:
+            policy = policy.scatter(pending, trial_policy)
+            new = new.scatter(pending, trial)
+            new_cost[pending], gamma[pending] = trial_cost, trial_gamma
+        retry = trial_policy.finite & (trial_gamma == 0) & (mu_u[members] <= options.mu_max)
+        if not bool(retry.any()):
+            return policy, new, new_cost, gamma
+        mu_u[members[retry]] = raised_damping(mu_u[members[retry]], options.mu_min)
+        pending = pending[retry]
+
+
+def _backward_with_saddle(
+    method: ModuleType,
+    problem: Problem,
+    old: Trajectory,
+    params: Tensor | None,
+    options: SolverOptions,
+    idx: Tensor,
+    mu_u: Tensor,
+    mu_v: Tensor,
+) -> Policy:
+    """The backward pass of members ``idx`` with mu_v raised until Theta_vv < 0 at every knot.
+
+    Raises ``mu_v[idx]`` in place; a member that reaches ``mu_max`` keeps Remark 2's clamp.
+    """
+    policy = method.backward(problem, old, params, options, (mu_u[idx], mu_v[idx]))
+    while True:
+        retry = (policy.finite & (policy.no_saddle > 0) & (mu_v[idx] < options.mu_max)).nonzero().flatten()
+        if retry.numel() == 0:
+            return policy
+        members = idx[retry]
+        mu_v[members] = raised_damping(mu_v[members], options.mu_min).clamp(max=options.mu_max)
+        again = method.backward(
+            problem, old.select(retry), None if params is None else params[retry], options,
+            (mu_u[members], mu_v[members]),
+        )
+        policy = policy.scatter(retry, again)
 
 
 def _largest_step(old: Trajectory, new: Trajectory) -> Tensor:
@@ -129,22 +215,24 @@ def _collect(stats: list[dict]) -> dict:
 
 def _describe(
     code: Tensor,
-    final: Policy,
+    no_saddle_knots: Tensor,
     iterations: Tensor,
     stopped_at: Tensor,
     change: Tensor,
     step: Tensor,
+    mu_v: Tensor,
     options: SolverOptions,
 ) -> tuple[tuple[str, ...], tuple[Status, ...]]:
     messages, status = [], []
     for b, c in enumerate(code.tolist()):
         it, dJ, dc = int(iterations[b]), float(change[b]), float(step[b])
-        no_saddle = int(final.no_saddle[b])
+        no_saddle = int(no_saddle_knots[b])
         if c == _STALLED:
             status.append(Status.STALLED)
+            damped = f" even with mu_u above mu_max={options.mu_max:g}" if options.regularization == "adaptive" else ""
             messages.append(
                 f"stalled at iteration {it}: no gamma down to {options.gamma * 0.5**options.backtracks:.1e} "
-                f"gave a cost change that the local model predicts; returned the last accepted iterate"
+                f"gave a cost change that the local model predicts{damped}; returned the last accepted iterate"
             )
             continue
         if c == _DIVERGED:
@@ -163,9 +251,13 @@ def _describe(
         )
         if no_saddle:
             status.append(Status.NO_SADDLE_POINT)
+            how = (
+                f"the returned gains are those of the regularised game, mu_v = {float(mu_v[b]):.2g}"
+                if options.regularization == "adaptive" else "Remark 2 regularised it"
+            )
             messages.append(
                 f"no saddle point: Theta_vv is not negative definite at {no_saddle} knots of the returned "
-                f"trajectory (Remark 2 regularised it); {ending}"
+                f"trajectory ({how}); {ending}"
             )
         else:
             status.append(Status.CONVERGED if c == _CONVERGED else Status.MAX_ITERATIONS)

@@ -77,3 +77,18 @@ class Policy:
             self.clamped_v[index], self.no_saddle[index], self.finite[index], self.stats,
             None if self.linearization is None else tuple(a[index] for a in self.linearization),
         )
+
+    def scatter(self, index: Tensor, part: "Policy") -> "Policy":
+        """A copy with members ``index`` replaced by ``part`` (this policy's stats are kept)."""
+
+        def put(whole: Tensor, piece: Tensor) -> Tensor:
+            whole = whole.clone()
+            whole[index] = piece
+            return whole
+
+        tensors = ("l", "K", "expected_change", "clamped_u", "clamped_v", "no_saddle", "finite")
+        out = {name: put(getattr(self, name), getattr(part, name)) for name in tensors}
+        linearization = None
+        if self.linearization is not None:
+            linearization = tuple(put(a, b) for a, b in zip(self.linearization, part.linearization))
+        return Policy(**out, stats=self.stats, linearization=linearization)
