@@ -211,6 +211,10 @@ def _ours(problem_at: Callable[[int], object], options: SolverOptions) -> Callab
 
     def runner(B: int) -> Callable[[bool], dict]:
         problem = problem_at(B)
+        if options.compile:
+            # Each case compiles afresh, as one batch size in a new process would; otherwise
+            # the earlier sizes leave dynamic-shape kernels, which are slower.
+            torch._dynamo.reset()
         # A compiled solve warms up in full, so that every batch size the running subset
         # shrinks through is compiled before the timed solves.
         warm = options if options.compile else dataclasses.replace(options, max_iter=min(2, options.max_iter))
@@ -616,10 +620,6 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    if args.compile:
-        # Every suite and batch size is a new set of shapes for the same compiled functions;
-        # dynamo's default limit of 8 would drop the later cases back to eager.
-        torch._dynamo.config.recompile_limit = 64
     q = args.quick
     args.sizes = args.sizes or (QUICK_SIZES if q else FULL_SIZES)
     args.repeats = args.repeats or (3 if q else 5)
@@ -691,13 +691,17 @@ def main(argv: list[str] | None = None) -> int:
             flip = importlib.import_module("torch_gtddp.models.quadrotor_flip")
             spec = getattr(flip, "CLI_SPEC", None)
             gamma = spec.defaults.get("gamma", args.gamma) if spec is not None else args.gamma
-            options = SolverOptions(max_iter=args.quadrotor_max_iter, gamma=gamma, compile=args.compile)
+            defaults = spec.defaults if spec is not None else {}
+            options = SolverOptions(max_iter=args.quadrotor_max_iter, gamma=gamma, compile=args.compile,
+                                    step_rule=defaults.get("step_rule", "fixed"),
+                                    regularization=defaults.get("regularization", "remark2"))
             sizes = (1, 16) if q else (1, 16, 256)
             runner = _ours(lambda B: flip.quadrotor_flip_problem(dt=DT, batch=B, **factory), options)
             run_suite("quadrotor_gtddp", sizes, runner, args, record, save,
                       {"problem": "quadrotor flip game (n = 16, m_u = m_v = 4), dt = 0.01, library defaults",
                        "method": "discrete", "gamma": gamma, "max_iter": args.quadrotor_max_iter,
-                       "compile": args.compile,
+                       "compile": args.compile, "step_rule": options.step_rule,
+                       "regularization": options.regularization,
                        "note": f"timing case: max_iter capped at {args.quadrotor_max_iter}, not a converged solve"})
         except ImportError as error:
             note(f"torch_gtddp.models.quadrotor_flip not importable ({error}): quadrotor not benchmarked")

@@ -170,10 +170,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("out/quadrotor_flip"))
     parser.add_argument("--overwrite", action="store_true", help="replace existing outputs")
-    parser.add_argument("--quick", action="store_true", help="reduced run: dt = 0.05 s, 10 iterations")
+    parser.add_argument("--quick", action="store_true", help="reduced run: dt = 0.05 s, 30 iterations")
     parser.add_argument("--dt", type=float, default=None, help="knot spacing [s] (default 0.01; quick 0.05)")
     parser.add_argument("--tf", type=float, default=2.0, help="final time [s]")
-    parser.add_argument("--max-iter", type=int, default=None, help="iterations (default 50, the paper's; quick 10)")
+    parser.add_argument("--max-iter", type=int, default=None, help="iterations (default 50, the paper's; quick 30)")
     parser.add_argument("--gamma", type=float, default=0.5, help="step multiplier (the paper: 0.5)")
     parser.add_argument("--continuous-max-iter", type=int, default=0,
                         help="iterations of the continuous method; 0 (default) skips it: on this 2-core "
@@ -185,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
                              "iteration 2) instead of backtracking with adaptive state-space regularisation")
     args = parser.parse_args(argv)
     dt = args.dt if args.dt is not None else (0.05 if args.quick else 0.01)
-    max_iter = args.max_iter if args.max_iter is not None else (10 if args.quick else 50)
+    max_iter = args.max_iter if args.max_iter is not None else (30 if args.quick else 50)
 
     paths = [args.out / name for name in OUTPUTS]
     clash = [p for p in paths if p.exists()]
