@@ -40,8 +40,9 @@ class SolverOptions:
             regularisation mu_u, mu_v (`backward.knot_step`): mu_v is raised (x10, from
             ``mu_min``) and the backward pass redone while Theta_vv is not negative definite;
             mu_u is raised when no step is accepted (needs ``step_rule="backtracking"`` to
-            detect). mu_v is halved after an accepted step, mu_u after a full one (gamma as
-            given); either drops to 0 below ``mu_min``. A member whose mu_u would pass ``mu_max`` is stalled.
+            detect), and the step retried. mu_v is halved after an accepted step, mu_u after
+            a full one (gamma as given); either drops to 0 below ``mu_min``. A member whose
+            mu_u passes ``mu_max`` is stalled. See `torch_gtddp.damping`.
         mu_min, mu_max: the smallest non-zero and the largest mu of "adaptive".
         max_state: a rollout with any |x| above this, or non-finite, marks the member diverged.
         rtol, atol: dopri5 tolerances of the continuous method's integrations.

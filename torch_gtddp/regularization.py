@@ -44,13 +44,3 @@ def regularize_hessian(
     flags = torch.stack([min_neg_v < xi_v, min_neg_v <= 0]).to(H_cc.dtype)
     return torch.cat([top, bottom], dim=-2), clamped_u, flags[0], flags[1]
 
-
-def raised_damping(mu: Tensor, mu_min: float) -> Tensor:
-    """The next, larger state-space regularisation after a failure: 10 mu, at least mu_min. (B,)."""
-    return torch.clamp(10.0 * mu, min=mu_min)
-
-
-def lowered_damping(mu: Tensor, mu_min: float) -> Tensor:
-    """The regularisation after an accepted step: mu / 2, or 0 once below mu_min. (B,)."""
-    half = 0.5 * mu
-    return torch.where(half < mu_min, torch.zeros_like(half), half)

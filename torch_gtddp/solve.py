@@ -10,9 +10,9 @@ import torch
 from torch import Tensor
 
 from torch_gtddp import continuous, discrete
+from torch_gtddp.damping import damped_step, relax_after_step
 from torch_gtddp.options import SolverOptions
 from torch_gtddp.problem import Problem
-from torch_gtddp.regularization import lowered_damping, raised_damping
 from torch_gtddp.result import SolveResult, Status
 from torch_gtddp.step import take_step
 from torch_gtddp.trajectory import Policy, Trajectory
@@ -65,7 +65,7 @@ def solve(problem: Problem, *, options: SolverOptions = SolverOptions(), progres
         params = None if problem.params is None else problem.params[idx]
         old = nominal.select(idx)
         if adaptive:
-            policy, new, new_cost, gamma = _damped_step(method, problem, old, cost[idx], params, options, idx, mu_u, mu_v)
+            policy, new, new_cost, gamma = damped_step(method, problem, old, cost[idx], params, options, idx, mu_u, mu_v)
         else:
             policy = method.backward(problem, old, params, options)
             new, new_cost, gamma = take_step(method, problem, old, cost[idx], policy, params, options)
@@ -73,9 +73,7 @@ def solve(problem: Problem, *, options: SolverOptions = SolverOptions(), progres
         stalled = ~diverged & (gamma == 0)
         accepted = ~diverged & ~stalled
         if adaptive:
-            full = accepted & (gamma == options.gamma)
-            mu_u[idx[full]] = lowered_damping(mu_u[idx[full]], options.mu_min)
-            mu_v[idx[accepted]] = lowered_damping(mu_v[idx[accepted]], options.mu_min)
+            relax_after_step(mu_u, mu_v, idx, accepted, gamma, options)
 
         nominal = nominal.scatter(idx[accepted], new.select(accepted))
         change[idx] = (new_cost - cost[idx]).abs() / cost[idx].abs().clamp_min(torch.finfo(problem.dtype).tiny)
@@ -126,76 +124,6 @@ def solve(problem: Problem, *, options: SolverOptions = SolverOptions(), progres
         stats={"iteration_time_s": iteration_times, **_collect(method_stats),
                **({"mu_u": mu_u.tolist(), "mu_v": mu_v.tolist()} if adaptive else {})},
     )
-
-
-def _damped_step(
-    method: ModuleType,
-    problem: Problem,
-    old: Trajectory,
-    cost: Tensor,
-    params: Tensor | None,
-    options: SolverOptions,
-    idx: Tensor,
-    mu_u: Tensor,
-    mu_v: Tensor,
-) -> tuple[Policy, Trajectory, Tensor, Tensor]:
-    """One iteration of members ``idx`` under ``regularization="adaptive"``.
-
-    Backward pass (with mu_v raised until there is a saddle point) and step; a member whose
-    step rule accepts no gamma gets a raised mu_u and tries again, until it steps or its
-    mu_u passes ``mu_max`` (then gamma is 0: stalled). Updates ``mu_u``, ``mu_v`` in place.
-
-    Returns what `take_step` returns, with the policy the accepted step used.
-    """
-    pending = torch.arange(idx.numel(), device=idx.device)
-    policy = new = new_cost = gamma = None
-    while True:
-        members = idx[pending]
-        sub_params = None if params is None else params[pending]
-        sub_old = old.select(pending)
-        trial_policy = _backward_with_saddle(method, problem, sub_old, sub_params, options, members, mu_u, mu_v)
-        trial, trial_cost, trial_gamma = take_step(
-            method, problem, sub_old, cost[pending], trial_policy, sub_params, options
-        )
-        if policy is None:
-            policy, new, new_cost, gamma = trial_policy, trial, trial_cost, trial_gamma
-        else:
-            policy = policy.scatter(pending, trial_policy)
-            new = new.scatter(pending, trial)
-            new_cost[pending], gamma[pending] = trial_cost, trial_gamma
-        retry = trial_policy.finite & (trial_gamma == 0) & (mu_u[members] <= options.mu_max)
-        if not bool(retry.any()):
-            return policy, new, new_cost, gamma
-        mu_u[members[retry]] = raised_damping(mu_u[members[retry]], options.mu_min)
-        pending = pending[retry]
-
-
-def _backward_with_saddle(
-    method: ModuleType,
-    problem: Problem,
-    old: Trajectory,
-    params: Tensor | None,
-    options: SolverOptions,
-    idx: Tensor,
-    mu_u: Tensor,
-    mu_v: Tensor,
-) -> Policy:
-    """The backward pass of members ``idx`` with mu_v raised until Theta_vv < 0 at every knot.
-
-    Raises ``mu_v[idx]`` in place; a member that reaches ``mu_max`` keeps Remark 2's clamp.
-    """
-    policy = method.backward(problem, old, params, options, (mu_u[idx], mu_v[idx]))
-    while True:
-        retry = (policy.finite & (policy.no_saddle > 0) & (mu_v[idx] < options.mu_max)).nonzero().flatten()
-        if retry.numel() == 0:
-            return policy
-        members = idx[retry]
-        mu_v[members] = raised_damping(mu_v[members], options.mu_min).clamp(max=options.mu_max)
-        again = method.backward(
-            problem, old.select(retry), None if params is None else params[retry], options,
-            (mu_u[members], mu_v[members]),
-        )
-        policy = policy.scatter(retry, again)
 
 
 def _largest_step(old: Trajectory, new: Trajectory) -> Tensor:

@@ -8,7 +8,8 @@ parts are 2*gamma*E and -gamma^2*E) to within ``options.model_agreement`` of the
 those parts.
 As gamma shrinks the model error falls like gamma^2 while the terms fall like gamma, so a
 smooth problem accepts some step; a member that accepts none keeps its nominal and is
-reported stalled: the local model no longer predicts its game.
+reported stalled: the local model no longer predicts its game (with
+``regularization="adaptive"`` it first retries under a larger mu_u, `torch_gtddp.damping`).
 """
 
 from __future__ import annotations
