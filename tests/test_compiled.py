@@ -70,3 +70,14 @@ def test_compiled_per_sample_model_with_params_keeps_a_divergence_local():
 def test_compile_is_refused_with_the_continuous_method():
     with pytest.raises(ValueError, match="compile"):
         SolverOptions(method="continuous", compile=True)
+
+
+def test_compiled_adaptive_regularisation_equals_the_plain_path():
+    # dt = 0.05, R_v = 0.0082 has no discrete saddle point, so mu_v is raised and applied.
+    problem = pendulum_problem(dt=0.05, R_v=0.0082, batch=3)
+    options = SolverOptions(max_iter=20, step_rule="backtracking", regularization="adaptive")
+    plain = solve(problem, options=options)
+    fused = solve(problem, options=dataclasses.replace(options, compile=True))
+    assert max(plain.stats["mu_v"]) > 0
+    assert fused.stats["mu_v"] == pytest.approx(plain.stats["mu_v"], rel=1e-12)
+    _assert_same_solve(plain, fused)
