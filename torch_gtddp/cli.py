@@ -12,7 +12,15 @@ from typing import Callable, Sequence
 import torch
 
 from torch_gtddp.models.pendulum import pendulum_problem
-from torch_gtddp.options import FORWARD_PASSES, INTEGRATORS, METHODS, REGULARIZATIONS, STEP_RULES, SolverOptions
+from torch_gtddp.options import (
+    DISCRETE_ONLY,
+    FORWARD_PASSES,
+    INTEGRATORS,
+    METHODS,
+    REGULARIZATIONS,
+    STEP_RULES,
+    SolverOptions,
+)
 from torch_gtddp.problem import Problem
 from torch_gtddp.result import SolveResult, Status
 from torch_gtddp.solve import solve
@@ -109,10 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     spec = PROBLEMS[args.problem]
-    if args.method == "continuous":  # the discrete-only defaults of a problem do not apply
-        args.step_rule = args.step_rule or "fixed"
-        args.regularization = args.regularization or "remark2"
-    for key, value in {"step_rule": "fixed", "regularization": "remark2", **spec.defaults}.items():
+    defaults = {**DISCRETE_ONLY, **spec.defaults}
+    if args.method == "continuous":  # a problem's discrete-only defaults do not apply
+        defaults.update(DISCRETE_ONLY)
+    for key, value in defaults.items():
         if getattr(args, key, None) is None:
             setattr(args, key, value)
     if args.device.startswith("cuda") and not torch.cuda.is_available():

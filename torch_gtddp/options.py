@@ -10,6 +10,11 @@ STEP_RULES = ("fixed", "backtracking")
 FORWARD_PASSES = ("nonlinear", "linearized")
 INTEGRATORS = ("euler", "rk4")
 REGULARIZATIONS = ("remark2", "adaptive")
+# Settings the continuous method does not take, with the value it runs with. Backtracking:
+# its actual cost differs from the value ODEs' prediction by the O(dt^2) error of
+# re-sampling the controls on the grid, so the agreement test stalls near the end. Adaptive
+# regularisation and compile work on the discrete knot recursion.
+DISCRETE_ONLY = {"step_rule": "fixed", "regularization": "remark2", "compile": False}
 
 
 @dataclass(frozen=True)
@@ -77,20 +82,15 @@ class SolverOptions:
         _require_choice("integrator", self.integrator, INTEGRATORS)
         _require_choice("step_rule", self.step_rule, STEP_RULES)
         _require_choice("regularization", self.regularization, REGULARIZATIONS)
-        if self.regularization == "adaptive" and self.method == "continuous":
-            raise ValueError("regularization: 'adaptive' is only available with method='discrete', got method='continuous'")
-        if self.step_rule == "backtracking" and self.method == "continuous":
-            # Its actual cost differs from the value ODEs' prediction by the O(dt^2) error of
-            # re-sampling the controls on the grid, so the agreement test stalls near the end.
-            raise ValueError(
-                "step_rule: 'backtracking' is only available with method='discrete', got method='continuous'"
-            )
         if not isinstance(self.compile, bool):
             raise ValueError(f"compile: expected True or False, got {self.compile!r}")
-        if self.compile and self.method == "continuous":
-            raise ValueError("compile: only available with method='discrete', got method='continuous'")
-        if self.mu_max < self.mu_min:
-            raise ValueError(f"mu_max: expected >= mu_min = {self.mu_min!r}, got {self.mu_max!r}")
+        if self.method == "continuous":
+            for name, plain in DISCRETE_ONLY.items():
+                if getattr(self, name) != plain:
+                    raise ValueError(
+                        f"{name}: {getattr(self, name)!r} is only available with method='discrete', "
+                        "got method='continuous'"
+                    )
         if not isinstance(self.backtracks, int) or isinstance(self.backtracks, bool) or self.backtracks < 0:
             raise ValueError(f"backtracks: expected an integer >= 0, got {self.backtracks!r}")
         if not isinstance(self.max_iter, int) or isinstance(self.max_iter, bool) or self.max_iter < 0:
@@ -102,6 +102,8 @@ class SolverOptions:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")
+        if self.mu_max < self.mu_min:
+            raise ValueError(f"mu_max: expected >= mu_min = {self.mu_min!r}, got {self.mu_max!r}")
 
 
 def _require_choice(name: str, value: object, choices: tuple[str, ...]) -> None:

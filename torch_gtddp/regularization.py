@@ -43,4 +43,3 @@ def regularize_hessian(
     bottom = torch.cat([H_cc[:, m_u:, :m_u], -neg_H_vv], dim=-1)
     flags = torch.stack([min_neg_v < xi_v, min_neg_v <= 0]).to(H_cc.dtype)
     return torch.cat([top, bottom], dim=-2), clamped_u, flags[0], flags[1]
-
