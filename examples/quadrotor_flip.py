@@ -1,9 +1,8 @@
 """The paper's quadrotor flip (Sec. V.A.2, Figs. 4-5): GT-DDP discrete, GT-DDP continuous, DDP.
 
 Solves the 2 pi pitch loop of `torch_gtddp.models.quadrotor_flip` (eqs. 44-46, hover start,
-zero initial controls) three ways: discrete GT-DDP, continuous GT-DDP (skipped, with a
-note, when the method is not registered in ``torch_gtddp.solve.METHODS``) and standard
-DDP (the same problem without the maximiser). Writes into ``--out``:
+zero initial controls) three ways: discrete GT-DDP, continuous GT-DDP and standard DDP (the
+same problem without the maximiser). Writes into ``--out``:
 
 * ``cost.png``      cost per iteration of the three (Fig. 4a);
 * ``snapshots.png`` the body as a "+" of its two arms, at 8 times along the path (Fig. 4b);
@@ -14,15 +13,22 @@ and prints a table: final cost, position and attitude errors, iterations, wall t
 
     python examples/quadrotor_flip.py [--out out/quadrotor_flip] [--quick] [--overwrite]
                                       [--dt 0.01] [--tf 2.0] [--max-iter 50] [--gamma 0.5]
-                                      [--continuous-max-iter K] [--paper-steps]
+                                      [--continuous-max-iter 5] [--continuous-start discrete]
+                                      [--ode-solver rosenbrock23] [--rtol 1e-4] [--paper-steps]
 
 The discrete runs use ``step_rule="backtracking"`` and ``regularization="adaptive"``: with
 the paper's fixed gamma and Remark 2 alone (``--paper-steps``) both diverge at iteration 2.
+The continuous run integrates with the stiff ``rosenbrock23`` (its value ODEs hold dopri5 to
+2e-4 s steps) and by default starts from the discrete GT-DDP flip, tracked in continuous
+time by its gains (``solve(..., warm_start=...)``); ``--continuous-start hover`` starts it
+from hover instead. It also reports the feed-forward terms of its last backward pass over
+the final 5 % of the horizon and before: the README explains why they matter.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -34,7 +40,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from torch_gtddp import SolverOptions, solve  # noqa: E402
+from torch_gtddp import SolverOptions, continuous, discrete, solve  # noqa: E402
+from torch_gtddp.options import ODE_SOLVERS  # noqa: E402
 from torch_gtddp.models.quadrotor import QuadrotorParams, rotation_matrix  # noqa: E402
 from torch_gtddp.models.quadrotor_flip import STATE_NAMES, quadrotor_flip_problem  # noqa: E402
 
@@ -83,6 +90,43 @@ def summarise(label: str, result, problem) -> dict:
         "no_saddle_knots": int(result.no_saddle_knots[0]),
         "cost_history": result.cost_history[0].tolist(),
     }
+
+
+def feedforward_profile(result, tail: float = 0.05) -> dict:
+    """Largest |l_u| of the returned gains over the last ``tail`` of the horizon and before it."""
+    t = result.times
+    late = t >= t[-1] * (1 - tail)
+    size = result.l_u[0].norm(dim=-1)
+    return {"max_l_u_final_5pct": float(size[late].max()), "max_l_u_before": float(size[~late].max()),
+            "nfe_backward_per_iteration": result.stats.get("nfe_backward")}
+
+
+def hover_local_models(problem, continuous_options: SolverOptions) -> dict:
+    """Both methods' first backward pass from hover, and how far dt = ``problem.dt`` is from
+    the continuous limit.
+
+    Discrete time: Theta_uu / dt = R_u + dt G'V_xx G; continuous: Q_uu = R_u. Reports the
+    eigenvalues of dt G'V_xx G along the continuous value path before t_f (against R_u,
+    R_v) and the size of each policy's |l_u| over the first 95 % of the horizon and the last 5 %.
+    """
+    out = {}
+    discrete_options = dataclasses.replace(continuous_options, method="discrete")
+    for name, module, options in (("discrete", discrete, discrete_options),
+                                  ("continuous", continuous, continuous_options)):
+        nominal, _ = module.initial(problem, options)
+        policy = module.backward(problem, nominal, None, options)
+        size = policy.l[0, :, : problem.m_u].norm(dim=-1)
+        cut = int(0.95 * size.shape[0])
+        out[name] = {"expected_change": float(policy.expected_change[0]), "median_l_u": float(size.median()),
+                     "max_l_u_first_95pct": float(size[:cut].max()), "max_l_u_last_5pct": float(size[cut:].max())}
+        if name == "continuous":
+            # Before t_f: there V_xx = Q_f, which weighs no motor speed, so G'V_xx G = 0.
+            V_xx = continuous.value_path(problem, nominal, None, options).V_xx[0, :-1]  # (N, n, n)
+            G = problem.dynamics.input_matrix(V_xx.dtype, V_xx.device)
+            M = problem.dt * G.T @ V_xx @ G
+            eigenvalues = torch.linalg.eigvalsh(0.5 * (M + M.mT))
+            out["dt_GT_Vxx_G_eigenvalues"] = [float(eigenvalues.min()), float(eigenvalues.max())]
+    return out
 
 
 def format_table(rows: list[dict]) -> str:
@@ -170,22 +214,29 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("out/quadrotor_flip"))
     parser.add_argument("--overwrite", action="store_true", help="replace existing outputs")
-    parser.add_argument("--quick", action="store_true", help="reduced run: dt = 0.05 s, 30 iterations")
+    parser.add_argument("--quick", action="store_true",
+                        help="reduced run: dt = 0.05 s, 30 iterations, no continuous run")
     parser.add_argument("--dt", type=float, default=None, help="knot spacing [s] (default 0.01; quick 0.05)")
     parser.add_argument("--tf", type=float, default=2.0, help="final time [s]")
     parser.add_argument("--max-iter", type=int, default=None, help="iterations (default 50, the paper's; quick 30)")
     parser.add_argument("--gamma", type=float, default=0.5, help="step multiplier (the paper: 0.5)")
-    parser.add_argument("--continuous-max-iter", type=int, default=0,
-                        help="iterations of the continuous method; 0 (default) skips it: on this 2-core "
-                             "machine one iteration at dt = 0.05 took 408 s (its value ODEs are stiff with "
-                             "Q_f = 1e7) and diverged")
-    parser.add_argument("--rtol", type=float, default=1e-5, help="dopri5 rtol of the continuous method")
+    parser.add_argument("--continuous-max-iter", type=int, default=None,
+                        help="iterations of the continuous method (default 5; quick 0, which skips it)")
+    parser.add_argument("--continuous-start", choices=("discrete", "hover"), default="discrete",
+                        help="the continuous run's first nominal: the discrete GT-DDP flip tracked by its "
+                             "gains, or the hover guess")
+    parser.add_argument("--ode-solver", choices=ODE_SOLVERS, default="rosenbrock23",
+                        help="the continuous method's integrator")
+    parser.add_argument("--rtol", type=float, default=1e-4,
+                        help="relative tolerance of the continuous method (atol = rtol / 100)")
     parser.add_argument("--paper-steps", action="store_true",
                         help="discrete runs with the paper's fixed gamma and Remark 2 only (they diverge at "
                              "iteration 2) instead of backtracking with adaptive state-space regularisation")
     args = parser.parse_args(argv)
     dt = args.dt if args.dt is not None else (0.05 if args.quick else 0.01)
     max_iter = args.max_iter if args.max_iter is not None else (30 if args.quick else 50)
+    if args.continuous_max_iter is None:
+        args.continuous_max_iter = 0 if args.quick else 5
 
     paths = [args.out / name for name in OUTPUTS]
     clash = [p for p in paths if p.exists()]
@@ -197,36 +248,61 @@ def main(argv: list[str] | None = None) -> int:
     methods = available_methods()
     if "continuous" not in methods:
         print(f"note: continuous GT-DDP is not registered (have {methods}); skipped")
-    results, rows = [], []
+    results, rows, solved = [], [], {}
     for label, method, adversary in runs(methods):
         if method == "continuous" and args.continuous_max_iter == 0:
-            print(f"note: {label} skipped; pass --continuous-max-iter K to run it")
+            print(f"note: {label} skipped (--continuous-max-iter 0)")
             continue
         problem = quadrotor_flip_problem(dt=dt, t_f=args.tf, adversary=adversary)
         iterations = args.continuous_max_iter if method == "continuous" else max_iter
         robust = method == "discrete" and not args.paper_steps
         options = SolverOptions(method=method, max_iter=iterations, gamma=args.gamma, rtol=args.rtol,
-                                atol=args.rtol * 1e-2, step_rule="backtracking" if robust else "fixed",
+                                atol=args.rtol * 1e-2, ode_solver=args.ode_solver,
+                                step_rule="backtracking" if robust else "fixed",
                                 regularization="adaptive" if robust else "remark2")
-        print(f"solving: {label} (dt={dt:g}, t_f={args.tf:g}, N={problem.num_steps}, {iterations} iterations) ...",
-              flush=True)
-        result = solve(problem, options=options)
+        tracked = method == "continuous" and args.continuous_start == "discrete"
+        warm = solved.get("GT-DDP discrete") if tracked else None
+        start = "from the discrete flip" if warm is not None else "from hover"
+        print(f"solving: {label} (dt={dt:g}, t_f={args.tf:g}, N={problem.num_steps}, {iterations} iterations, "
+              f"{start}) ...", flush=True)
+        result = solve(problem, options=options, warm_start=warm)
+        solved[label] = result
         results.append((label, result))
-        rows.append(summarise(label, result, problem))
+        rows.append({**summarise(label, result, problem), "start": start,
+                     **(feedforward_profile(result) if method == "continuous" else {})})
+    hover = None
+    if args.continuous_max_iter:
+        hover = hover_local_models(quadrotor_flip_problem(dt=dt, t_f=args.tf),
+                                   SolverOptions(method="continuous", rtol=args.rtol, atol=args.rtol * 1e-2,
+                                                 ode_solver=args.ode_solver))
     goal = problem.terminal_cost.x_goal.cpu().numpy()
 
     plot_cost(rows, paths[0])
     plot_snapshots(results, paths[1], QuadrotorParams().arm_length)
     plot_states(results, goal, paths[2])
     settings = {"dt": dt, "t_f": args.tf, "max_iter": max_iter, "gamma": args.gamma,
+                "continuous": {"max_iter": args.continuous_max_iter, "start": args.continuous_start,
+                               "ode_solver": args.ode_solver, "rtol": args.rtol, "atol": args.rtol * 1e-2},
                 "discrete_steps": "fixed gamma, Remark 2" if args.paper_steps else "backtracking, adaptive",
                 "dtype": "float64", "device": "cpu", "torch_threads": torch.get_num_threads()}
-    paths[3].write_text(json.dumps({"settings": settings, "runs": rows}, indent=2))
+    paths[3].write_text(json.dumps({"settings": settings, "runs": rows, "hover_local_models": hover}, indent=2))
 
     print(format_table(rows))
     for r in rows:
         if r["status"] != "converged":
             print(f"{r['method']}: {r['message']}")
+        if "max_l_u_final_5pct" in r:
+            print(f"{r['method']} ({r['start']}): largest |l_u| {r['max_l_u_final_5pct']:.3g} over the final 5 % "
+                  f"of the horizon, {r['max_l_u_before']:.3g} before; backward-pass evaluations per iteration "
+                  f"{r['nfe_backward_per_iteration']}")
+    if hover is not None:
+        low, high = hover["dt_GT_Vxx_G_eigenvalues"]
+        print(f"first backward pass from hover: dt G'V_xx G has eigenvalues {low:.3g} to {high:.3g} along the "
+              f"value path before t_f, against R_u = 1e-4 and R_v = 5e-4 (dt = {dt:g})")
+        for name in ("discrete", "continuous"):
+            h = hover[name]
+            print(f"  {name:<10}: expected change {h['expected_change']:.4g}, |l_u| median {h['median_l_u']:.3g}, "
+                  f"largest {h['max_l_u_first_95pct']:.3g} (first 95 %) and {h['max_l_u_last_5pct']:.3g} (last 5 %)")
     for p in paths:
         print(f"wrote {p}")
     return 0

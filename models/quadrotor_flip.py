@@ -166,8 +166,10 @@ CLI_SPEC = ProblemSpec(
     factory=quadrotor_flip_problem,
     state_names=STATE_NAMES,
     # With the paper's fixed gamma and Remark 2 alone the discrete flip diverges at
-    # iteration 2 (README); backtracking with adaptive regularisation completes it.
+    # iteration 2 (README); backtracking with adaptive regularisation completes it. The
+    # continuous value ODEs are stiff (modes near 1e4 1/s): dopri5 takes 2e-4 s steps.
     defaults=dict(dt=0.01, tf=2.0, Rv=5e-4, gamma=0.5, max_iter=50, spread=0.5,
-                  step_rule="backtracking", regularization="adaptive"),
+                  step_rule="backtracking", regularization="adaptive",
+                  ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6),
     describe_member=_describe_member,
 )

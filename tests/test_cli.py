@@ -47,3 +47,35 @@ def test_module_entry_point_runs():
     )
     assert done.returncode == 0, done.stderr
     assert "dtype=float32" in done.stdout and "converged" in done.stdout
+
+
+class _Captured(Exception):
+    pass
+
+
+def _options_of(argv, monkeypatch):
+    """The SolverOptions the command line hands to `solve` for ``argv``."""
+    seen = {}
+
+    def capture(problem, *, options, progress=None):
+        seen["options"] = options
+        raise _Captured
+
+    monkeypatch.setattr("torch_gtddp.cli.solve", capture)
+    try:
+        main(argv)
+    except _Captured:
+        return seen["options"]
+    raise AssertionError("solve was not called")
+
+
+def test_continuous_integrator_flags_and_problem_defaults_reach_the_solver(monkeypatch, capsys):
+    quadrotor = _options_of(["solve", "quadrotor", "--method", "continuous", "--quiet"], monkeypatch)
+    # The quadrotor's stiff value ODEs get its own integrator; discrete-only defaults do not apply.
+    assert (quadrotor.ode_solver, quadrotor.rtol, quadrotor.atol) == ("rosenbrock23", 1e-4, 1e-6)
+    assert (quadrotor.step_rule, quadrotor.regularization) == ("fixed", "remark2")
+    pendulum = _options_of(["solve", "pendulum", "--method", "continuous", "--ode-solver", "rosenbrock23",
+                            "--rtol", "1e-6"], monkeypatch)
+    assert (pendulum.ode_solver, pendulum.rtol, pendulum.atol) == ("rosenbrock23", 1e-6, 1e-10)
+    assert main(["solve", "pendulum", "--method", "continuous", "--rtol", "-1", "--quiet"]) == 2
+    assert "rtol: expected a finite number > 0" in capsys.readouterr().err

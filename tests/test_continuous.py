@@ -103,18 +103,29 @@ def _relative(a, b) -> float:
     return float(np.abs(a - b).max() / np.abs(b).max())
 
 
-def test_value_odes_integrate_the_game_riccati_equation(game):
+# Each integrator's tolerances, and the relative error those leave on this game's value
+# (the second-order Rosenbrock's error estimate is less sharp than dopri5's).
+ODE_SOLVERS = {"dopri5": dict(rtol=1e-8, atol=1e-10), "rosenbrock23": dict(rtol=1e-7, atol=1e-9)}
+VALUE_ERROR = {"dopri5": 1e-6, "rosenbrock23": 1e-5}
+
+
+@pytest.mark.parametrize("ode_solver", ODE_SOLVERS)
+def test_value_odes_integrate_the_game_riccati_equation(game, ode_solver):
     problem = game.problem(dt=0.01)
-    options = SolverOptions(method="continuous")
-    nominal, _ = continuous.initial(problem, options)  # zero controls
+    options = SolverOptions(method="continuous", ode_solver=ode_solver, **ODE_SOLVERS[ode_solver])
+    nominal, nominal_cost = continuous.initial(problem, options)  # zero controls
     values = continuous.value_path(problem, nominal, None, options)
     times = problem.times.numpy()
     P = np.stack([game.P(t) for t in times])
     x_bar = nominal.x.numpy()
-    assert _relative(values.V_xx.numpy(), 2 * P[None]) < 1e-6
-    assert _relative(values.V_x.numpy(), 2 * np.einsum("kij,bkj->bki", P, x_bar)) < 1e-6
+    error = VALUE_ERROR[ode_solver]
+    assert _relative(values.V_xx.numpy(), 2 * P[None]) < error
+    assert _relative(values.V_x.numpy(), 2 * np.einsum("kij,bkj->bki", P, x_bar)) < error
     V0 = np.einsum("bi,ij,bj->b", game.x0, game.P(0.0), game.x0)
-    assert _relative(values.V[:, 0].numpy(), V0) < 1e-6
+    assert _relative(values.V[:, 0].numpy(), V0) < error
+    # In an LQ game the local model is exact: a full step changes J from the nominal's
+    # cost to the saddle value, and E must predict that change.
+    assert _relative(values.expected.numpy(), V0 - nominal_cost.numpy()) < error
     assert not values.failed.any()
 
 
@@ -140,6 +151,20 @@ def test_one_iteration_from_zero_controls_reaches_the_saddle_point(game, forward
     assert 3.0 < errors[0.02] / errors[0.01] < 5.0, errors
     assert cost_errors[0.01] < 1e-6, cost_errors
     assert cost_errors[0.02] / cost_errors[0.01] > 10, cost_errors
+
+
+def test_stiff_integrator_takes_the_same_iteration_to_the_saddle_point(game):
+    options = SolverOptions(method="continuous", gamma=1.0, max_iter=1, ode_solver="rosenbrock23",
+                            **ODE_SOLVERS["rosenbrock23"])
+    problem = game.problem(dt=0.01)
+    result = solve(problem, options=options)
+    K_u0, K_v0 = game.gains(0.0)
+    assert _relative(result.K_u[:, 0].numpy(), K_u0[None]) < VALUE_ERROR["rosenbrock23"]
+    assert _relative(result.K_v[:, 0].numpy(), K_v0[None]) < VALUE_ERROR["rosenbrock23"]
+    V0 = np.einsum("bi,ij,bj->b", game.x0, game.P(0.0), game.x0)
+    assert _relative(result.cost.numpy(), V0) < 1e-6
+    u_ref, v_ref = game.saddle_controls(problem.times.numpy())
+    assert max(_relative(result.u.numpy(), u_ref), _relative(result.v.numpy(), v_ref)) < 1.5e-3
 
 
 def test_a_member_without_a_saddle_point_fails_alone():
@@ -285,3 +310,15 @@ def test_curvature_that_turns_indefinite_along_the_trajectory_is_rejected(block)
     )
     with pytest.raises(ValueError, match=rf"running_cost: expected {block} .* at t = 1[ .]"):
         solve(problem, options=SolverOptions(method="continuous"))
+
+
+def test_warm_start_from_the_discrete_solution_reaches_the_continuous_one(continuous_pendulum, discrete_pendulums):
+    warm = solve(pendulum_problem(dt=0.01), options=CONTINUOUS, warm_start=discrete_pendulums[0.01])
+    assert warm.status == (Status.CONVERGED,), warm.messages
+    assert warm.u.shape == (1, 101, 1)
+    torch.testing.assert_close(warm.cost, continuous_pendulum.cost, rtol=1e-8, atol=0)
+    # The discrete optimum is within O(dt) of the continuous one: a far better first nominal.
+    optimum = continuous_pendulum.cost
+    first_gap = (warm.cost_history[:, 0] - optimum) / (continuous_pendulum.cost_history[:, 0] - optimum)
+    assert float(first_gap) < 0.05
+    assert int(warm.iterations[0]) < int(continuous_pendulum.iterations[0])

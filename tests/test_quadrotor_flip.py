@@ -71,7 +71,8 @@ def test_batch_of_starts_and_the_ddp_problem():
 def test_cli_spec():
     assert len(CLI_SPEC.state_names) == 16 and CLI_SPEC.state_names == STATE_NAMES
     assert CLI_SPEC.defaults == dict(dt=0.01, tf=2.0, Rv=5e-4, gamma=0.5, max_iter=50, spread=0.5,
-                                     step_rule="backtracking", regularization="adaptive")
+                                     step_rule="backtracking", regularization="adaptive",
+                                     ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6)
 
 
 def test_cli_solve_quadrotor_writes_json(tmp_path, capsys):

@@ -17,6 +17,7 @@ from torch_gtddp.options import (
     FORWARD_PASSES,
     INTEGRATORS,
     METHODS,
+    ODE_SOLVERS,
     REGULARIZATIONS,
     STEP_RULES,
     SolverOptions,
@@ -26,6 +27,8 @@ from torch_gtddp.result import SolveResult, Status
 from torch_gtddp.solve import solve
 
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
+# Settings only the continuous method reads; a problem's defaults may choose them.
+CONTINUOUS_SETTINGS = ("ode_solver", "rtol", "atol")
 
 
 @dataclass(frozen=True)
@@ -37,7 +40,8 @@ class ProblemSpec:
             dt, t_f, R_v, adversary, batch, spread, dtype, device.
         state_names: plot titles of the states.
         defaults: the problem's own defaults for dt, t_f, R_v, gamma, max_iter, spread, and
-            optionally step_rule and regularization (used with the discrete method only).
+            optionally step_rule and regularization (used with the discrete method only)
+            and ode_solver, rtol, atol (used by the continuous method).
         describe_member: a short label of a member's start for the summary table.
     """
 
@@ -99,6 +103,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--step-rule", choices=STEP_RULES, default=None,
                    help="fixed gamma (the paper), or backtracking on the local model's prediction; "
                         "default: the problem's")
+    s.add_argument("--ode-solver", choices=ODE_SOLVERS, default=None,
+                   help="continuous method's integrator (rosenbrock23 for stiff problems)")
+    s.add_argument("--rtol", type=float, default=None, help="continuous method's relative tolerance")
+    s.add_argument("--atol", type=float, default=None, help="continuous method's absolute tolerance")
     s.add_argument("--max-iter", type=int, default=None)
     s.add_argument("--batch", type=int, default=1, help="B members with spread-out starts")
     s.add_argument("--spread", type=float, default=None, help="width of the spread of starts")
@@ -117,7 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     spec = PROBLEMS[args.problem]
-    defaults = {**DISCRETE_ONLY, **spec.defaults}
+    plain = SolverOptions()
+    defaults = {**DISCRETE_ONLY, **{name: getattr(plain, name) for name in CONTINUOUS_SETTINGS}, **spec.defaults}
     if args.method == "continuous":  # a problem's discrete-only defaults do not apply
         defaults.update(DISCRETE_ONLY)
     for key, value in defaults.items():
@@ -142,6 +151,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             integrator=args.integrator,
             compile=args.compile,
             regularization=args.regularization,
+            **{name: getattr(args, name) for name in CONTINUOUS_SETTINGS},
         )
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)

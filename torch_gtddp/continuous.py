@@ -7,10 +7,11 @@ repeated), and between grid times the state is the cubic Hermite interpolant wit
 F(x_k, u_k, v_k, t_k) (`interpolation.NominalPath`). The gains of a backward pass are
 sampled at the N+1 grid times and interpolated linearly by the forward pass.
 
-Integration. Every pass integrates the whole batch with torchdiffeq's dopri5 (rtol, atol
-from the options): all members' states are one (B, D) tensor, so the batch shares one
-adaptive step, controlled by the worst member's error (`_worst_member_rms`); no Python loop
-runs over members. The interpolated nominal,
+Integration. Every pass integrates the whole batch with torchdiffeq's dopri5, or with the
+stiff `rosenbrock` integrator under ``ode_solver="rosenbrock23"`` (rtol, atol from the
+options): all members' states are one (B, D) tensor, so the batch shares one adaptive step,
+controlled by the worst member's error (`_worst_member_rms`); no Python loop runs over
+members. The interpolated nominal,
 controls and gains are continuous but kinked at the grid times, so each pass integrates
 knot to knot, one ``odeint`` call per grid interval ending on a ``step_t`` (`_integrate`):
 no step straddles a kink. (``jump_t`` is for discontinuous right-hand sides; ours are
@@ -21,8 +22,9 @@ nor steers the others, and is reported as failed.
 
 Passes.
 - backward: the value ODEs (17a-c) from the terminal conditions (18), integrated for the
-  flattened state y = [V, V_x, V_xx] (B, 1+n+n*n) from t_f to 0; at each evaluation the
-  local game (10a-i) is built at the interpolated nominal from F_x, F_u, F_v and L's
+  flattened state y = [V, E, V_x, V_xx] (B, 2+n+n*n) from t_f to 0 (E: the integral of
+  (17a) less L, the expected change); at each evaluation the local game (10a-i) is built
+  at the interpolated nominal from F_x, F_u, F_v and L's
   derivatives and solved by eqs. (12)-(16). Those derivatives depend on t only: a
   `stages.StageCache` evaluates them, for the whole batch, at many stage times per
   vmapped call.
@@ -46,11 +48,13 @@ import torch
 from torch import Tensor
 from torchdiffeq import odeint
 
+from torch_gtddp import rosenbrock
 from torch_gtddp.derivatives import (
     cost_expansion,
     dynamics_jacobians,
     evaluate_at_knots,
     evaluate_over_members,
+    member_jacobian,
     over_members,
     terminal_expansion,
 )
@@ -78,11 +82,22 @@ def initial(problem: Problem, options: SolverOptions) -> tuple[Trajectory, Tenso
     return traj, cost
 
 
+def initial_from(problem: Problem, warm: Trajectory, K: Tensor, options: SolverOptions) -> tuple[Trajectory, Tensor]:
+    """The first nominal from a warm start: ``warm`` (controls (B, N+1, m)) tracked by
+    c = c_w + K (x - x_w) from x0 = ``warm.x[:, 0]``, K (B, N+1, m, n), integrated like the
+    nonlinear forward pass; and its cost. Raises like `initial`."""
+    traj, cost, _ = policy_rollout(problem, warm, Policy.feedback(K), problem.params, options)
+    _require_saddle_curvature(problem, traj, traj.is_sane(options.max_state) & torch.isfinite(cost))
+    return traj, cost
+
+
 class ValuePath(NamedTuple):
     """The value expansion along a nominal at the grid times, from (17a-c) and (18).
 
     Attributes:
         V (B, N+1), V_x (B, N+1, n), V_xx (B, N+1, n, n): V_bar and its derivatives.
+        expected: (B,) the integral over [0, t_f] of (17a)'s terms beyond L, integrated with
+            the value (a boundary layer at t_f, as in stiff games, escapes a grid quadrature).
         failed: (B,) members whose integration turned non-finite or beyond the limit.
         stats: ``nfe_backward`` and ``derivative_calls_backward``, the vmapped derivative
             calls that served those evaluations (see `stages`).
@@ -91,6 +106,7 @@ class ValuePath(NamedTuple):
     V: Tensor
     V_x: Tensor
     V_xx: Tensor
+    expected: Tensor
     failed: Tensor
     stats: dict
 
@@ -105,7 +121,8 @@ def value_path(
 ) -> ValuePath:
     """Integrate (17a-c) from t_f to 0 along ``nominal``, from the terminal conditions (18).
 
-    The state is [V, V_x, V_xx] flattened, (B, 1+n+n*n): the batch shares one adaptive step.
+    The state is [V, E, V_x, V_xx] flattened, (B, 2+n+n*n), with E the integral of (17a)
+    less L: the batch shares one adaptive step.
     ``regularize`` applies Remark 2 to L_cc at every evaluation.
     """
     n, m_u, times = problem.n, problem.m_u, problem.times
@@ -118,12 +135,12 @@ def value_path(
 
     def value_rates(t: Tensor, y: Tensor) -> Tensor:  # -(17a-c)
         F_x, F_c, L, L_z, L_zz = coefficients(t)
-        V_x, V_xx = y[:, 1 : 1 + n], y[:, 1 + n :].reshape(B, n, n)
+        V_x, V_xx = y[:, 2 : 2 + n], y[:, 2 + n :].reshape(B, n, n)
         _, _, dV, V_x_rate, V_xx_rate = game(F_x, F_c, L_z, L_zz, V_x, V_xx)
-        return -torch.cat([(L + dV)[:, None], V_x_rate, V_xx_rate.flatten(1)], dim=-1)
+        return -torch.cat([(L + dV)[:, None], dV[:, None], V_x_rate, V_xx_rate.flatten(1)], dim=-1)
 
     V, V_x, V_xx = terminal_expansion(problem.terminal_cost, nominal.x[:, -1], params)  # (18a-c)
-    y0 = torch.cat([V[:, None], V_x, V_xx.flatten(1)], dim=-1)
+    y0 = torch.cat([V[:, None], torch.zeros_like(V)[:, None], V_x, V_xx.flatten(1)], dim=-1)
     # The value escapes to infinity at a conjugate point; what counts as escaping is relative
     # to the member's terminal value, since a stiff cost (the quadrotor's Q_f = 1e7) starts
     # with |V| far above any state bound.
@@ -131,7 +148,8 @@ def value_path(
     field = _Field(value_rates, y0, limit, cache=coefficients)
     y = _integrate(field, times, options, reverse=True).transpose(0, 1)  # (B, N+1, D), t_0..t_N
     stats = {"nfe_backward": field.nfe, "derivative_calls_backward": coefficients.calls}
-    return ValuePath(y[..., 0], y[..., 1 : 1 + n], y[..., 1 + n :].reshape(B, -1, n, n), field.failed(y), stats)
+    V_x, V_xx = y[..., 2 : 2 + n], y[..., 2 + n :].reshape(B, -1, n, n)
+    return ValuePath(y[..., 0], V_x, V_xx, y[:, 0, 1], field.failed(y), stats)
 
 
 def backward(
@@ -140,8 +158,8 @@ def backward(
     """`value_path` along ``nominal``, then the policy (12)-(16) at the grid times.
 
     Returns:
-        a `Policy` with l (B, N+1, m), K (B, N+1, m, n); ``expected_change`` is the
-        trapezoidal integral over the grid of (17a)'s terms beyond L; clamped_u/clamped_v
+        a `Policy` with l (B, N+1, m), K (B, N+1, m, n); ``expected_change`` is
+        `ValuePath.expected`; clamped_u/clamped_v
         and no_saddle count grid times where L_uu / L_vv lack the definiteness (38)-(39)
         ask for (Remark 2 then regularises L_cc; along a checked nominal they are zero).
     """
@@ -158,7 +176,7 @@ def backward(
     values = value_path(problem, nominal, params, options, regularize=regularize)
 
     game = _LocalGame(n, m_u, regularize, options.xi_u, options.xi_v)
-    l, K, dV, _, _ = game(
+    l, K, _, _, _ = game(
         F_x.flatten(0, 1),
         torch.cat([F_u, F_v], -1).flatten(0, 1),
         L_z.flatten(0, 1),
@@ -166,11 +184,10 @@ def backward(
         values.V_x.flatten(0, 1),
         values.V_xx.flatten(0, 1),
     )
-    l, K, dV = l.reshape(B, -1, l.shape[-1]), K.reshape(B, -1, *K.shape[1:]), dV.reshape(B, -1)
-    expected = problem.dt * (dV.sum(1) - 0.5 * (dV[:, 0] + dV[:, -1]))
+    l, K = l.reshape(B, -1, l.shape[-1]), K.reshape(B, -1, *K.shape[1:])
     finite = ~values.failed & torch.isfinite(l).flatten(1).all(1) & torch.isfinite(K).flatten(1).all(1)
     counts = [flag.reshape(B, -1).sum(1).round().long() for flag in (clamped_u, clamped_v, no_saddle)]
-    return Policy(l, K, expected, *counts, finite, stats=dict(values.stats))
+    return Policy(l, K, values.expected, *counts, finite, stats=dict(values.stats))
 
 
 def forward(
@@ -363,10 +380,26 @@ class _Field:
 
     def callback_step(self, t0: Tensor, y0: Tensor, dt: Tensor) -> None:
         """torchdiffeq calls this as each step attempt starts, from an accepted state ``y0``."""
-        self.stopped |= self._outside(y0)
+        self.start_step(y0)
         self.proposed_step = float(dt)
         if self.cache is not None:
             self.cache.step(t0, y0, dt)
+
+    def start_step(self, y: Tensor) -> None:
+        """A step starts from the accepted state ``y`` (B, D): stop the members outside the limits."""
+        self.stopped |= self._outside(y)
+
+    def prefetch(self, t: Tensor) -> None:
+        """`rosenbrock.integrate`'s notice of the times (S,) its next attempt evaluates at."""
+        if self.cache is not None:
+            self.cache.prefetch(t)
+
+    def jacobian(self, t: Tensor, y: Tensor) -> Tensor:
+        """d rate / dy (B, D, D) per member at (t, y); zero for stopped members, which are
+        stopped here too if theirs is non-finite."""
+        jacobian = member_jacobian(lambda y_: self.rates(t, y_), y)
+        self.stopped |= ~torch.isfinite(jacobian).flatten(1).all(dim=1)
+        return torch.where(self.stopped[:, None, None], torch.zeros_like(jacobian), jacobian)
 
     def _outside(self, y: Tensor) -> Tensor:
         """(B, ...) for y (B, ..., D); ``limit`` is a number or per member, (B, 1)."""
@@ -381,7 +414,9 @@ class _Field:
 
 
 def _integrate(field: _Field, times: Tensor, options: SolverOptions, *, reverse: bool = False) -> Tensor:
-    """dopri5 from ``field.y0`` through the grid ``times`` (N+1,), one grid interval at a time.
+    """Integrate from ``field.y0`` through the grid ``times`` (N+1,), one grid interval at a time.
+
+    ``rosenbrock23`` goes to `rosenbrock.integrate`, which keeps to the same rules. dopri5:
 
     Each interval is its own ``odeint`` call whose end is a ``step_t``, so every step ends
     on or before the next grid time and none straddles a kink. (One call over the whole
@@ -393,6 +428,8 @@ def _integrate(field: _Field, times: Tensor, options: SolverOptions, *, reverse:
 
     Returns (N+1, B, D) at t_0..t_N; with ``reverse`` the integration runs from t_N to t_0.
     """
+    if options.ode_solver == "rosenbrock23":
+        return rosenbrock.integrate(field, times, options.rtol, options.atol, _worst_member_rms, reverse=reverse)
     t = times.flip(0) if reverse else times
     ys, first_step = [field.y0], None
     for a, b in zip(t[:-1], t[1:]):

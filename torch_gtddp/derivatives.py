@@ -11,7 +11,7 @@ from typing import Callable
 
 import torch
 from torch import Tensor
-from torch.func import grad_and_value, jacrev, vmap
+from torch.func import grad_and_value, jacrev, vjp, vmap
 
 
 def _with_params(args: tuple, params: Tensor | None) -> tuple:
@@ -134,3 +134,17 @@ def terminal_expansion(
 
     hess, (grad, value) = vmap(jacrev(gradient, has_aux=True))(*_with_params((x,), params))
     return _as(x.dtype, value, grad, hess)
+
+
+def member_jacobian(fn: Callable[[Tensor], Tensor], y: Tensor) -> Tensor:
+    """d fn(y)_b / d y_b (B, E, D) of a batched ``fn`` (B, D) -> (B, E) whose members are independent.
+
+    Output row b depends on input row b only, so one reverse pass from e_i in every member
+    at once gives row i of all B blocks: E passes, vmapped, whatever B. (Reverse mode: some
+    of torch's forward-mode rules run as Python decompositions, several times slower.)
+    """
+    out, pullback = vjp(fn, y)
+    E = out.shape[-1]
+    basis = torch.eye(E, dtype=out.dtype, device=out.device)[:, None, :].expand(E, *out.shape)
+    rows = vmap(lambda cotangent: pullback(cotangent)[0])(basis)  # (E, B, D)
+    return rows.transpose(0, 1)

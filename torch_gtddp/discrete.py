@@ -53,6 +53,14 @@ def initial(problem: Problem, options: SolverOptions) -> tuple[Trajectory, Tenso
     return traj, trajectory_cost(problem, traj, problem.params, options)
 
 
+def initial_from(problem: Problem, warm: Trajectory, K: Tensor, options: SolverOptions) -> tuple[Trajectory, Tensor]:
+    """The first nominal from a warm start: ``warm`` (controls (B, N, m)) tracked by
+    c = c_w + K (x - x_w) from x0 = ``warm.x[:, 0]``, K (B, N, m, n); and its cost."""
+    step = over_members(step_map(problem, options), problem.params, problem.batched)
+    traj = policy_rollout(step, warm, Policy.feedback(K), 1.0, problem.times, fused=options.compile)
+    return traj, trajectory_cost(problem, traj, problem.params, options)
+
+
 def backward(
     problem: Problem,
     nominal: Trajectory,

@@ -10,6 +10,7 @@ STEP_RULES = ("fixed", "backtracking")
 FORWARD_PASSES = ("nonlinear", "linearized")
 INTEGRATORS = ("euler", "rk4")
 REGULARIZATIONS = ("remark2", "adaptive")
+ODE_SOLVERS = ("dopri5", "rosenbrock23")
 # Settings the continuous method does not take, with the value it runs with. Backtracking:
 # its actual cost differs from the value ODEs' prediction by the O(dt^2) error of
 # re-sampling the controls on the grid, so the agreement test stalls near the end. Adaptive
@@ -50,7 +51,10 @@ class SolverOptions:
             mu_u passes ``mu_max`` is stalled. See `torch_gtddp.damping`.
         mu_min, mu_max: the smallest non-zero and the largest mu of "adaptive".
         max_state: a rollout with any |x| above this, or non-finite, marks the member diverged.
-        rtol, atol: dopri5 tolerances of the continuous method's integrations.
+        ode_solver: the continuous method's integrator: "dopri5" (torchdiffeq, explicit) or
+            "rosenbrock23" (`torch_gtddp.rosenbrock`, linearly implicit, for stiff problems
+            such as the quadrotor flip, whose value ODEs hold dopri5 to 2e-4 s steps).
+        rtol, atol: tolerances of the continuous method's integrations.
         compile: run the discrete method's derivative evaluations, knot recursion and
             rollout knots through torch.compile (`torch_gtddp.compiled`); same values to
             rounding, faster for large batches after a one-off compile of tens of seconds.
@@ -71,6 +75,7 @@ class SolverOptions:
     max_state: float = 1e8
     rtol: float = 1e-8
     atol: float = 1e-10
+    ode_solver: str = "dopri5"
     compile: bool = False
     regularization: str = "remark2"
     mu_min: float = 1e-2
@@ -82,6 +87,7 @@ class SolverOptions:
         _require_choice("integrator", self.integrator, INTEGRATORS)
         _require_choice("step_rule", self.step_rule, STEP_RULES)
         _require_choice("regularization", self.regularization, REGULARIZATIONS)
+        _require_choice("ode_solver", self.ode_solver, ODE_SOLVERS)
         if not isinstance(self.compile, bool):
             raise ValueError(f"compile: expected True or False, got {self.compile!r}")
         if self.method == "continuous":

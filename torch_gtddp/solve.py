@@ -18,6 +18,7 @@ from torch_gtddp.step import take_step
 from torch_gtddp.trajectory import Policy, Trajectory
 
 # Each method module provides initial(problem, options) -> (Trajectory, cost),
+# initial_from(problem, warm Trajectory, K, options) -> (Trajectory, cost),
 # backward(problem, nominal, params, options) -> Policy and
 # forward(problem, nominal, policy, params, options) -> (Trajectory, cost).
 METHODS: dict[str, ModuleType] = {"discrete": discrete, "continuous": continuous}
@@ -27,13 +28,25 @@ _RUNNING, _CONVERGED, _MAX_ITER, _DIVERGED, _STALLED = 0, 1, 2, 3, 4
 Progress = Callable[[int, Tensor, int], None]  # (iteration, cost (B,), members still running)
 
 
-def solve(problem: Problem, *, options: SolverOptions = SolverOptions(), progress: Progress | None = None) -> SolveResult:
+def solve(
+    problem: Problem,
+    *,
+    options: SolverOptions = SolverOptions(),
+    progress: Progress | None = None,
+    warm_start: SolveResult | None = None,
+) -> SolveResult:
     """Solve every member of ``problem`` by GT-DDP (DDP when ``problem.m_v == 0``).
 
     Each iteration runs a backward pass and a forward pass on the members still running
     only; a member stops when it converges (both ``tol_cost`` and ``tol_control`` met) or
     diverges (a non-finite pass or a state beyond ``max_state``: it keeps its last sane
     iterate), so it ends exactly as it would have alone.
+
+    ``warm_start``: a result on the same grid (either method) to start from instead of
+    rolling out ``u_init``: its trajectory, tracked from this problem's x0 by its feedback
+    gains, u = u_w + K_u (x - x_w), v likewise, under this problem's dynamics and method.
+    Tracking, not replaying the controls open loop, keeps an unstable manoeuvre on course
+    (the discrete flip's controls replayed in continuous time miss the goal by 5.9 m).
     """
     if options.method not in METHODS:
         raise ValueError(f"options.method: {options.method!r} is not available; have {tuple(METHODS)}")
@@ -43,7 +56,10 @@ def solve(problem: Problem, *, options: SolverOptions = SolverOptions(), progres
     eps = torch.finfo(problem.dtype).eps
     tol_cost, tol_control = max(options.tol_cost, 100 * eps), max(options.tol_control, 100 * eps)
 
-    nominal, cost = method.initial(problem, options)
+    if warm_start is None:
+        nominal, cost = method.initial(problem, options)
+    else:
+        nominal, cost = method.initial_from(problem, *_warm_start(problem, warm_start, options.method), options)
     sane = nominal.is_sane(options.max_state) & torch.isfinite(cost)
     code = torch.where(sane, _RUNNING, _DIVERGED).to(device)
     stopped_at = torch.zeros(B, dtype=torch.long, device=device)
@@ -124,6 +140,33 @@ def solve(problem: Problem, *, options: SolverOptions = SolverOptions(), progres
         stats={"iteration_time_s": iteration_times, **_collect(method_stats),
                **({"mu_u": mu_u.tolist(), "mu_v": mu_v.tolist()} if adaptive else {})},
     )
+
+
+def _warm_start(problem: Problem, result: SolveResult, method: str) -> tuple[Trajectory, Tensor]:
+    """``result``'s trajectory, starting at this problem's x0, and its stacked feedback gains,
+    with as many control samples as ``method`` keeps (discrete N, continuous N+1: the last
+    is held or dropped)."""
+    B, N, n = problem.batch_size, problem.num_steps, problem.n
+    expected = {"x": (B, N + 1, n), "u": (B, None, problem.m_u), "v": (B, None, problem.m_v)}
+    for name, shape in expected.items():
+        got = tuple(getattr(result, name).shape)
+        if len(got) != 3 or got[0] != shape[0] or got[2] != shape[2] or got[1] not in (N, N + 1) or (
+            name == "x" and got[1] != N + 1
+        ):
+            raise ValueError(
+                f"warm_start: expected {name} of shape (B={B}, {'N+1' if name == 'x' else 'N or N+1'}, "
+                f"{shape[2]}) with N={N}, got {got}: a result of a problem on the same grid"
+            )
+    samples = N + 1 if method == "continuous" else N
+
+    def resampled(a: Tensor) -> Tensor:
+        a = a.to(dtype=problem.dtype, device=problem.device)
+        return torch.cat([a, a[:, -1:]], dim=1) if a.shape[1] < samples else a[:, :samples]
+
+    u, v = resampled(result.u), resampled(result.v)
+    K = resampled(torch.cat([result.K_u, result.K_v], dim=-2))
+    x = result.x.to(dtype=problem.dtype, device=problem.device)
+    return Trajectory(torch.cat([problem.x0[:, None], x[:, 1:]], dim=1), u, v), K
 
 
 def _largest_step(old: Trajectory, new: Trajectory) -> Tensor:

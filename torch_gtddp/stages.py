@@ -103,6 +103,14 @@ class StageCache:
         else:
             self.blocks = self.blocks[:1] + [self._memo(stages)]
 
+    def prefetch(self, t: Tensor) -> None:
+        """Evaluate at the times ``t`` (S,) in one call, unless all are held already.
+
+        For integrators other than dopri5, which say where their next attempt evaluates.
+        """
+        if any(self._find(key) is None for key in t.tolist()):
+            self.blocks = self.blocks[:1] + [self._memo(t)]
+
     def __call__(self, t: Tensor) -> tuple[Tensor, ...]:
         key = float(t)
         found = self._find(key)

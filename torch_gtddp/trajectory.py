@@ -50,9 +50,9 @@ class Policy:
     Attributes:
         l: (B, K, m_u+m_v) feed-forward gains at the K policy knots.
         K: (B, K, m_u+m_v, n) feedback gains.
-        expected_change: (B,) the sum of eq. (34)'s terms, E = sum l'Theta_c / 2, the change
-            of the value the local model predicts for a full step; a step gamma is predicted
-            to change J by gamma*(2 - gamma)*E.
+        expected_change: (B,) the sum of eq. (34)'s terms, E = sum l'Theta_c / 2 (continuous:
+            the integral of (17a)'s terms beyond L), the change of the value the local model
+            predicts for a full step; a step gamma is predicted to change J by gamma*(2 - gamma)*E.
         clamped_u, clamped_v: (B,) knots where Remark 2 clamped Theta_uu / Theta_vv.
         no_saddle: (B,) knots where Theta_vv was not negative definite.
         finite: (B,) False where the pass produced NaN or inf.
@@ -69,6 +69,14 @@ class Policy:
     finite: Tensor
     stats: dict
     linearization: tuple[Tensor, Tensor] | None = None
+
+    @staticmethod
+    def feedback(K: Tensor) -> "Policy":
+        """The pure feedback policy dc = K dx (no feed-forward), K (B, K, m, n): a warm start's tracking law."""
+        B = K.shape[0]
+        zeros = torch.zeros(B, dtype=torch.long, device=K.device)
+        return Policy(K.new_zeros(K.shape[:-1]), K, K.new_zeros(B), zeros, zeros, zeros,
+                      torch.ones(B, dtype=torch.bool, device=K.device), {})
 
     def select(self, index: Tensor) -> "Policy":
         """The policy of members ``index`` only."""
