@@ -31,6 +31,7 @@ import argparse
 import dataclasses
 import json
 import sys
+import time
 from pathlib import Path
 
 import matplotlib
@@ -114,11 +115,15 @@ def hover_local_models(problem, continuous_options: SolverOptions) -> dict:
     for name, module, options in (("discrete", discrete, discrete_options),
                                   ("continuous", continuous, continuous_options)):
         nominal, _ = module.initial(problem, options)
+        started = time.perf_counter()
         policy = module.backward(problem, nominal, None, options)
+        seconds = time.perf_counter() - started
         size = policy.l[0, :, : problem.m_u].norm(dim=-1)
         cut = int(0.95 * size.shape[0])
         out[name] = {"expected_change": float(policy.expected_change[0]), "median_l_u": float(size.median()),
-                     "max_l_u_first_95pct": float(size[:cut].max()), "max_l_u_last_5pct": float(size[cut:].max())}
+                     "max_l_u_first_95pct": float(size[:cut].max()), "max_l_u_last_5pct": float(size[cut:].max()),
+                     "max_K_u": float(policy.K[0, :, : problem.m_u].flatten(1).norm(dim=-1).max()),
+                     "backward_s": seconds, "nfe_backward": policy.stats.get("nfe_backward")}
         if name == "continuous":
             # Before t_f: there V_xx = Q_f, which weighs no motor speed, so G'V_xx G = 0.
             V_xx = continuous.value_path(problem, nominal, None, options).V_xx[0, :-1]  # (N, n, n)
@@ -301,8 +306,10 @@ def main(argv: list[str] | None = None) -> int:
               f"value path before t_f, against R_u = 1e-4 and R_v = 5e-4 (dt = {dt:g})")
         for name in ("discrete", "continuous"):
             h = hover[name]
+            evaluations = "" if h["nfe_backward"] is None else f", {h['nfe_backward']} evaluations"
             print(f"  {name:<10}: expected change {h['expected_change']:.4g}, |l_u| median {h['median_l_u']:.3g}, "
-                  f"largest {h['max_l_u_first_95pct']:.3g} (first 95 %) and {h['max_l_u_last_5pct']:.3g} (last 5 %)")
+                  f"largest {h['max_l_u_first_95pct']:.3g} (first 95 %) and {h['max_l_u_last_5pct']:.3g} (last 5 %), "
+                  f"largest |K_u| {h['max_K_u']:.3g}; backward pass {h['backward_s']:.1f} s{evaluations}")
     for p in paths:
         print(f"wrote {p}")
     return 0
