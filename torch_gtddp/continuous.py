@@ -378,6 +378,16 @@ class _Field:
         self.stopped |= ~torch.isfinite(rate).all(dim=1)
         return torch.where(self.stopped[:, None], torch.zeros_like(rate), rate)
 
+    def rate_and_jacobian(self, t: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+        """The rate (B, D), as a call gives it, and d rate / dy (B, D, D) per member at (t, y),
+        from one pass; a member whose Jacobian is non-finite is stopped too."""
+        self.nfe += 1
+        rate, jacobian = member_jacobian(lambda y_: self.rates(t, y_), y)
+        self.stopped |= ~torch.isfinite(rate).all(dim=1) | ~torch.isfinite(jacobian).flatten(1).all(dim=1)
+        stopped = self.stopped[:, None]
+        return (torch.where(stopped, torch.zeros_like(rate), rate),
+                torch.where(stopped[..., None], torch.zeros_like(jacobian), jacobian))
+
     def callback_step(self, t0: Tensor, y0: Tensor, dt: Tensor) -> None:
         """torchdiffeq calls this as each step attempt starts, from an accepted state ``y0``."""
         self.start_step(y0)
@@ -393,13 +403,6 @@ class _Field:
         """`rosenbrock.integrate`'s notice of the times (S,) its next attempt evaluates at."""
         if self.cache is not None:
             self.cache.prefetch(t)
-
-    def jacobian(self, t: Tensor, y: Tensor) -> Tensor:
-        """d rate / dy (B, D, D) per member at (t, y); zero for stopped members, which are
-        stopped here too if theirs is non-finite."""
-        jacobian = member_jacobian(lambda y_: self.rates(t, y_), y)
-        self.stopped |= ~torch.isfinite(jacobian).flatten(1).all(dim=1)
-        return torch.where(self.stopped[:, None, None], torch.zeros_like(jacobian), jacobian)
 
     def _outside(self, y: Tensor) -> Tensor:
         """(B, ...) for y (B, ..., D); ``limit`` is a number or per member, (B, 1)."""

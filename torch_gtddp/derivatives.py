@@ -136,8 +136,9 @@ def terminal_expansion(
     return _as(x.dtype, value, grad, hess)
 
 
-def member_jacobian(fn: Callable[[Tensor], Tensor], y: Tensor) -> Tensor:
-    """d fn(y)_b / d y_b (B, E, D) of a batched ``fn`` (B, D) -> (B, E) whose members are independent.
+def member_jacobian(fn: Callable[[Tensor], Tensor], y: Tensor) -> tuple[Tensor, Tensor]:
+    """fn(y) (B, E) and d fn(y)_b / d y_b (B, E, D) of a batched ``fn`` (B, D) -> (B, E) whose
+    members are independent.
 
     Output row b depends on input row b only, so one reverse pass from e_i in every member
     at once gives row i of all B blocks: E passes, vmapped, whatever B. (Reverse mode: some
@@ -147,4 +148,4 @@ def member_jacobian(fn: Callable[[Tensor], Tensor], y: Tensor) -> Tensor:
     E = out.shape[-1]
     basis = torch.eye(E, dtype=out.dtype, device=out.device)[:, None, :].expand(E, *out.shape)
     rows = vmap(lambda cotangent: pullback(cotangent)[0])(basis)  # (E, B, D)
-    return rows.transpose(0, 1)
+    return out, rows.transpose(0, 1)

@@ -37,7 +37,7 @@ class StiffField(Protocol):
 
     def __call__(self, t: Tensor, y: Tensor) -> Tensor: ...  # (B, D)
 
-    def jacobian(self, t: Tensor, y: Tensor) -> Tensor: ...  # (B, D, D)
+    def rate_and_jacobian(self, t: Tensor, y: Tensor) -> tuple[Tensor, Tensor]: ...  # (B, D), (B, D, D)
 
     def start_step(self, y: Tensor) -> None: ...  # a step begins at the accepted state y
 
@@ -84,7 +84,7 @@ def integrate(
                                  device=device)
                 field.prefetch(t)
                 if jacobian is None:
-                    jacobian, f0 = field.jacobian(t[0], y), field(t[0], y)
+                    f0, jacobian = field.rate_and_jacobian(t[0], y)
                 y1, error = _attempt(field, t, y, f0, jacobian, float(t[3] - t[0]), float(t[1] - t[0]))
                 scale = atol + rtol * torch.maximum(y.abs(), y1.abs())
                 scaled = error / scale

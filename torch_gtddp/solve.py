@@ -146,16 +146,14 @@ def _warm_start(problem: Problem, result: SolveResult, method: str) -> tuple[Tra
     """``result``'s trajectory, starting at this problem's x0, and its stacked feedback gains,
     with as many control samples as ``method`` keeps (discrete N, continuous N+1: the last
     is held or dropped)."""
-    B, N, n = problem.batch_size, problem.num_steps, problem.n
-    expected = {"x": (B, N + 1, n), "u": (B, None, problem.m_u), "v": (B, None, problem.m_v)}
-    for name, shape in expected.items():
+    B, N = problem.batch_size, problem.num_steps
+    shapes = (("x", problem.n, (N + 1,)), ("u", problem.m_u, (N, N + 1)), ("v", problem.m_v, (N, N + 1)))
+    for name, width, rows in shapes:
         got = tuple(getattr(result, name).shape)
-        if len(got) != 3 or got[0] != shape[0] or got[2] != shape[2] or got[1] not in (N, N + 1) or (
-            name == "x" and got[1] != N + 1
-        ):
+        if got not in [(B, r, width) for r in rows]:
             raise ValueError(
                 f"warm_start: expected {name} of shape (B={B}, {'N+1' if name == 'x' else 'N or N+1'}, "
-                f"{shape[2]}) with N={N}, got {got}: a result of a problem on the same grid"
+                f"{width}) with N={N}, got {got}: a result of a problem on the same grid"
             )
     samples = N + 1 if method == "continuous" else N
 
