@@ -60,6 +60,8 @@ from torch import Tensor, nn
 import torch_gtddp
 from torch_gtddp import SolverOptions, solve
 from torch_gtddp.models.pendulum import PendulumDynamics, pendulum_problem
+from torch_gtddp.models.registry import PROBLEMS
+from torch_gtddp.solver.methods import METHODS
 
 J_STAR = 3.91763  # explicit-Euler optimum of the single-player pendulum at dt = 0.01
 DT = 0.01
@@ -605,7 +607,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quadrotor-max-iter", type=int, default=10, help="quadrotor timing solves' max_iter")
     parser.add_argument("--mpc-eps", type=float, default=1e-7, help="mpc.pytorch's eps on ||du||_2")
     parser.add_argument("--repeats", type=int, help="most timed solves per case (default 5; quick 3)")
-    parser.add_argument("--min-time", type=float, help="stop repeating once this many seconds are timed (default 2; quick 1)")
+    parser.add_argument("--min-time", type=float,
+                        help="stop repeating once this many seconds are timed (default 2; quick 1)")
     parser.add_argument("--max-case-s", type=float,
                         help="skip a case whose one solve is extrapolated beyond this (default 300; quick 30)")
     parser.add_argument("--threads", type=int,
@@ -673,8 +676,7 @@ def main(argv: list[str] | None = None) -> int:
                    "gamma": args.gamma, "max_iter": args.max_iter, "compile": args.compile})
 
     if "gtddp_continuous" not in skip:
-        methods = getattr(sys.modules.get("torch_gtddp.solve"), "METHODS", {})
-        if "continuous" in methods:
+        if "continuous" in METHODS:
             options = SolverOptions(method="continuous", max_iter=args.continuous_max_iter, gamma=args.gamma)
             sizes = tuple(b for b in args.sizes if b <= 16) if q else args.sizes
             runner = _ours(lambda B: pendulum_problem(dt=DT, batch=B, adversary=True, **factory), options)
@@ -684,14 +686,13 @@ def main(argv: list[str] | None = None) -> int:
                        "rtol": options.rtol, "atol": options.atol,
                        "note": f"timing case: max_iter {args.continuous_max_iter}, not necessarily converged"})
         else:
-            note("torch_gtddp.solve.METHODS has no 'continuous': continuous GT-DDP not benchmarked")
+            note("torch_gtddp.solver.methods.METHODS has no 'continuous': continuous GT-DDP not benchmarked")
 
     if "quadrotor_gtddp" not in skip:
         try:
             flip = importlib.import_module("torch_gtddp.models.quadrotor_flip")
-            spec = getattr(flip, "CLI_SPEC", None)
-            gamma = spec.defaults.get("gamma", args.gamma) if spec is not None else args.gamma
-            defaults = spec.defaults if spec is not None else {}
+            defaults = PROBLEMS["quadrotor"].defaults
+            gamma = defaults.get("gamma", args.gamma)
             options = SolverOptions(max_iter=args.quadrotor_max_iter, gamma=gamma, compile=args.compile,
                                     step_rule=defaults.get("step_rule", "fixed"),
                                     regularization=defaults.get("regularization", "remark2"))

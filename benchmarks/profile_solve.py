@@ -32,9 +32,9 @@ import torch
 from torch.profiler import ProfilerActivity, profile, record_function
 
 from torch_gtddp import SolverOptions, solve
-from torch_gtddp import discrete
+from torch_gtddp.core.trajectory import Trajectory
+from torch_gtddp.discrete import method as discrete
 from torch_gtddp.models.pendulum import pendulum_problem
-from torch_gtddp.trajectory import Trajectory
 
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
@@ -146,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\ntop {args.rows} ops by self CPU time (all ops: {total_self / 1e6:.3f} s self CPU):")
     print(f"{'op':48s} {'calls':>8s} {'self CPU':>12s} {'share':>7s} {'per call':>11s}")
     for e in ops[: args.rows]:
-        print(f"{e.key[:48]:48s} {e.count:8d} {e.self_cpu_time_total / 1e6:10.3f} s {100 * e.self_cpu_time_total / total_self:6.1f}% "
+        share = 100 * e.self_cpu_time_total / total_self
+        print(f"{e.key[:48]:48s} {e.count:8d} {e.self_cpu_time_total / 1e6:10.3f} s {share:6.1f}% "
               f"{e.self_cpu_time_total / max(e.count, 1):8.1f} us")
     ranges = sorted((e for e in events if e.key.startswith("gtddp.")), key=lambda e: e.cpu_time_total, reverse=True)
     print("\nlibrary ranges (inclusive CPU time under the profiler; nested ranges overlap):")

@@ -41,18 +41,16 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from torch_gtddp import SolverOptions, continuous, discrete, solve  # noqa: E402
-from torch_gtddp.options import ODE_SOLVERS  # noqa: E402
+from torch_gtddp import SolverOptions, solve  # noqa: E402
+from torch_gtddp.continuous import method as continuous  # noqa: E402
+from torch_gtddp.core.options import ODE_SOLVERS  # noqa: E402
+from torch_gtddp.discrete import method as discrete  # noqa: E402
 from torch_gtddp.models.quadrotor import QuadrotorParams, rotation_matrix  # noqa: E402
 from torch_gtddp.models.quadrotor_flip import STATE_NAMES, quadrotor_flip_problem  # noqa: E402
+from torch_gtddp.solver.methods import METHODS  # noqa: E402
 
 OUTPUTS = ("cost.png", "snapshots.png", "states.png", "results.json")
 SNAPSHOTS = 8
-
-
-def available_methods() -> tuple[str, ...]:
-    # `torch_gtddp.solve` is the function; the registry lives in the module of that name.
-    return tuple(sys.modules["torch_gtddp.solve"].METHODS)
 
 
 def runs(methods: tuple[str, ...]) -> list[tuple[str, str, bool]]:
@@ -250,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
 
-    methods = available_methods()
+    methods = tuple(METHODS)
     if "continuous" not in methods:
         print(f"note: continuous GT-DDP is not registered (have {methods}); skipped")
     results, rows, solved = [], [], {}

@@ -33,9 +33,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from torch_gtddp import Problem, SolveResult, SolverOptions, Status, continuous, solve  # noqa: E402
+from torch_gtddp import Problem, SolveResult, SolverOptions, Status, solve  # noqa: E402
+from torch_gtddp.continuous import method as continuous  # noqa: E402
+from torch_gtddp.core.trajectory import Trajectory  # noqa: E402
 from torch_gtddp.models.pendulum import PendulumDynamics  # noqa: E402
-from torch_gtddp.trajectory import Trajectory  # noqa: E402
 
 PAPER_VALUES = (0.011, 0.31, 0.53)
 RUNS = (("continuous", 0.01), ("discrete", 0.05), ("discrete", 0.01))  # (method, dt)

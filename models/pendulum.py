@@ -7,8 +7,9 @@ import math
 import torch
 from torch import Tensor, nn
 
+from torch_gtddp.core.problem import Problem
 from torch_gtddp.models.costs import QuadraticRunningCost, QuadraticTerminalCost
-from torch_gtddp.problem import Problem
+from torch_gtddp.models.starts import evenly_spread
 
 
 class PendulumDynamics(nn.Module):
@@ -26,7 +27,8 @@ class PendulumDynamics(nn.Module):
     def forward(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor) -> Tensor:
         theta, omega = x[..., 0], x[..., 1]
         torque = u.sum(-1) + v.sum(-1)
-        accel = (torque - self.damping * omega + self.mass * self.gravity * self.length * torch.sin(theta)) / self.inertia
+        gravity = self.mass * self.gravity * self.length * torch.sin(theta)
+        accel = (torque - self.damping * omega + gravity) / self.inertia
         return torch.stack([omega, accel], dim=-1)
 
 
@@ -52,11 +54,8 @@ def pendulum_problem(
         batch: B members with initial angles evenly spread over pi +- spread/2 (B = 1: pi).
         theta0: explicit initial angles (B,), overriding ``batch`` and ``spread``.
     """
-    if theta0 is None:
-        if not isinstance(batch, int) or batch < 1:
-            raise ValueError(f"batch: expected an integer >= 1, got {batch!r}")
-        offsets = torch.linspace(-spread / 2, spread / 2, batch) if batch > 1 else torch.zeros(1)
-        theta0 = math.pi + offsets
+    if theta0 is None:  # built in the problem's dtype: a float32 pi would move the optimum
+        theta0 = math.pi + evenly_spread(batch, spread, dtype=dtype, device=device)
     theta0 = torch.as_tensor(theta0, dtype=dtype, device=device).reshape(-1)
     x0 = torch.stack([theta0, torch.zeros_like(theta0)], dim=-1)
     m_v = 1 if adversary else 0

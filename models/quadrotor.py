@@ -8,11 +8,12 @@ Magazine 17(3), 2010, for the AscTec Hummingbird:
                 Omega = (w1, w2, w3, w4) (4)]                          (16,), SI units
     r_ddot    = -g e3 + R(Phi) e3 sum_i F_i / m,           F_i = k_F w_i^2
     omega_dot = I^-1 (M - omega x I omega),                M_i = k_M w_i^2
-    M         = [L (F2 - F4), L (F3 - F1), M1 - M2 + M3 - M4]          ("+" layout)
+    M         = sum_i [y_i F_i, -x_i F_i, d_i M_i]    (rotor i at (x_i, y_i), spin sign d_i)
+              = [L (F2 - F4), L (F3 - F1), M1 - M2 + M3 - M4]          (GRASP "+" layout)
     Phi_dot   = W(phi, theta)^-1 omega
     w_i_dot   = k_m (w_des_i - w_i)
 
-Conventions (z up, x_B forward, z_B along the rotor axes, as in the paper's Fig. 3):
+Conventions (z up, x_B forward, y_B left, z_B along the rotor axes, as in the paper's Fig. 3):
 
 * Euler angles are Z-X-Y: ``R = Rz(psi) Rx(phi) Ry(theta)`` maps body to world. Roll is
   the middle rotation, so the only singularity is roll = +-90 deg; the paper's 2 pi pitch
@@ -20,6 +21,11 @@ Conventions (z up, x_B forward, z_B along the rotor axes, as in the paper's Fig.
 * Body rates from Euler rates: ``omega = W Phi_dot`` with
   ``W = [[c_theta, 0, -c_phi s_theta], [0, 1, s_phi], [s_theta, 0, c_phi c_theta]]``,
   ``det W = cos(phi)``.
+* Rotor i sits at (x_i, y_i) in the body frame and its reaction moment about z_B is
+  ``d_i k_M w_i^2`` with ``d_i = +-1`` (``QuadrotorParams.rotor_directions``), so the mixer
+  rows are ``[k_F; k_F y_i; -k_F x_i; d_i k_M]`` (``r_i x F_i`` for a thrust along z_B).
+  GRASP's "+" layout has rotors 1..4 at +x, +y, -x, -y with d = (1, -1, 1, -1); rotorpy's
+  hummingbird (models/vehicles.py) is an "x" layout with the same convention.
 * Motor speeds are rad/s inside the model; ``k_F`` and ``k_M`` are stored per (rad/s)^2.
   ``rpm_to_rad_s`` / ``rad_s_to_rpm`` convert. Hover is ``w_h = sqrt(m g / (4 k_F))``
   = 469.13 rad/s = 4479.9 rpm.
@@ -52,7 +58,14 @@ rad/s^2). A pure yaw moment is exact and adds thrust only. The model itself is e
 ignores that rotors cannot reverse: ``u_1 < -m g`` or large moments drive some
 ``w_des`` through zero, where the ``k_F w^2`` law no longer means anything.
 
-Sources checked (values and conventions agree with the brief; none disagree):
+Step rule. Explicit Euler on the motor rows multiplies the speed error by ``1 - k_m dt``
+per step, so it decays only for ``k_m dt < 2`` (and without ringing for ``k_m dt <= 1``);
+classical RK4 is stable up to ``k_m dt = 2.785``. GRASP (k_m = 20/s) is fine with Euler at
+dt = 0.01, rotorpy's hummingbird (k_m = 200/s) is not: ``QuadrotorParams.stable_integrator``
+names the rule to use for a dt.
+
+Sources checked for the GRASP numbers (values and conventions agree with one another; none
+disagree):
 
 * Z-X-Y convention and z-up frames: MEAM 620 "Modeling and Control of a Quad Rotor"
   handout (UPenn, 2018; mirrored in the repository mithi/robotics-coursework,
@@ -62,10 +75,10 @@ Sources checked (values and conventions agree with the brief; none disagree):
 * The Hummingbird numbers m = 0.5 kg, L = 0.175 m, I = diag(2.32e-3, 2.32e-3, 4.00e-3)
   kg m^2, k_F = 6.11e-8 N/rpm^2, k_M = 1.5e-9 N m/rpm^2, k_m = 20 1/s, and the moment
   matrix ``[[0, L, 0, -L], [-L, 0, L, 0], [gamma, -gamma, gamma, -gamma]]`` (gamma =
-  k_M / k_F) acting on the rotor forces: public MATLAB and Python simulators in the code
-  index labelled "Hummingbird Parameters" and "Hummingbird values (Unmanned Aerial
-  Vehicles pg:311)". (That MATLAB file's own rotation matrix is not Z-X-Y; only its
-  constants and W are used here.)
+  k_M / k_F) acting on the rotor forces: public MATLAB and Python simulators labelled
+  "Hummingbird Parameters" and "Hummingbird values (Unmanned Aerial Vehicles pg:311)".
+  (That MATLAB file's own rotation matrix is not Z-X-Y; only its constants and W are used
+  here.)
 * R, W, the "+" moments ``[L(F2-F4), L(F3-F1), M1-M2+M3-M4]`` and ``w_dot = k_m (w_des
   - w)`` with k_F = 6.11e-8, k_M = 1.5e-9: a public Julia 16-state drone environment
   that cites the GRASP paper; the same W in a C++ simulator citing it. The R written
@@ -81,6 +94,8 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor
+
+from torch_gtddp.core.checks import require_positive
 
 STATE_DIM = 16
 CONTROL_DIM = 4
@@ -110,9 +125,32 @@ def _per_rpm2_to_per_rad_s2(coefficient: float) -> float:
     return coefficient / _RAD_S_PER_RPM**2
 
 
+# Largest k_m dt for each explicit step rule on the motor rows w_dot = -k_m (w - w_cmd).
+# Euler's factor 1 - k_m dt is in [0, 1) up to 1 (no ringing); RK4's factor
+# 1 - z + z^2/2 - z^3/6 + z^4/24 stays in (0, 1) up to about 2.5 (it reaches 1 at z = 2.785).
+EULER_MAX_MOTOR_STEP = 1.0
+RK4_MAX_MOTOR_STEP = 2.5
+
+LAYOUTS = ("+", "x")
+
+
+def layout_rotor_positions(layout: str, arm_length: float) -> tuple[tuple[float, float], ...]:
+    """Rotor positions (x_i, y_i) [m] in the body frame for a layout, rotors numbered counter-clockwise
+    seen from above for "+" (1 at +x, 2 at +y, 3 at -x, 4 at -y) and as rotorpy numbers its "x"
+    layout (1 front-left, 2 front-right, 3 rear-right, 4 rear-left).
+    """
+    if layout == "+":
+        return ((arm_length, 0.0), (0.0, arm_length), (-arm_length, 0.0), (0.0, -arm_length))
+    if layout == "x":
+        a = arm_length / math.sqrt(2.0)
+        return ((a, a), (a, -a), (-a, -a), (-a, a))
+    raise ValueError(f"QuadrotorParams.layout must be one of {LAYOUTS}, got {layout!r}")
+
+
 @dataclass(frozen=True)
 class QuadrotorParams:
-    """Physical constants of the AscTec Hummingbird (GRASP testbed), SI units.
+    """Physical constants of a quadrotor, SI units; the defaults are the AscTec Hummingbird
+    of the GRASP testbed (named presets: models/vehicles.py).
 
     Attributes:
         mass: vehicle mass m [kg].
@@ -123,8 +161,27 @@ class QuadrotorParams:
             (6.11e-8 N/rpm^2 in the source).
         moment_coefficient: k_M in M_i = k_M w_i^2 [N m / (rad/s)^2]
             (1.5e-9 N m/rpm^2 in the source).
-        motor_gain: k_m of the first-order motor model w_dot = k_m (w_des - w) [1/s].
+        motor_gain: k_m of the first-order motor model w_dot = k_m (w_des - w) [1/s]
+            (one over the motor time constant).
         gravity: gravitational acceleration g [m/s^2].
+        layout: "+" (rotors on the body axes) or "x" (rotors on the diagonals).
+        rotor_positions: 4 pairs (x_i, y_i) [m] of rotor hubs in the body frame (x forward,
+            y left); None places them from ``layout`` and ``arm_length``
+            (`layout_rotor_positions`). Each must lie at ``arm_length`` from the centre.
+        rotor_directions: 4 signs d_i = +-1 of each rotor's yaw reaction moment d_i k_M w_i^2.
+        rotor_speed_min, rotor_speed_max: rotor speed limits [rad/s] of the real vehicle.
+            The analytic model does not clip (that would break its derivatives); simulators
+            and evaluations use them. GRASP: 0 and inf (the project has no source for them).
+        parasitic_drag: (c_Dx, c_Dy, c_Dz) [N / (m/s)^2], frame drag -|v_a| diag(c_D) v_a on
+            the body-frame airspeed v_a.
+        rotor_drag_coefficient: k_d [kg / rad], in-plane rotor drag -w_i k_d v_a,i.
+        induced_inflow_coefficient: k_z [kg / rad], axial rotor drag -w_i k_z v_a,i.
+        translational_lift_coefficient: k_h [kg / m], extra thrust k_h |v_a,i,xy|^2.
+        flapping_coefficient: k_flap [kg m / rad], blade-flapping moment.
+
+    The aerodynamic coefficients are plain data describing rotorpy's model (rotorpy/vehicles/
+    multirotor.py, ``compute_body_wrench``); the analytic model here ignores them (zero for
+    GRASP): correcting for aerodynamics is the learned model's job.
     """
 
     mass: float = 0.5
@@ -136,6 +193,16 @@ class QuadrotorParams:
     moment_coefficient: float = _per_rpm2_to_per_rad_s2(1.5e-9)
     motor_gain: float = 20.0
     gravity: float = 9.81
+    layout: str = "+"
+    rotor_positions: tuple[tuple[float, float], ...] | None = None
+    rotor_directions: tuple[int, ...] = (1, -1, 1, -1)
+    rotor_speed_min: float = 0.0
+    rotor_speed_max: float = math.inf
+    parasitic_drag: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rotor_drag_coefficient: float = 0.0
+    induced_inflow_coefficient: float = 0.0
+    translational_lift_coefficient: float = 0.0
+    flapping_coefficient: float = 0.0
 
     def __post_init__(self) -> None:
         for name in (
@@ -149,14 +216,115 @@ class QuadrotorParams:
             "motor_gain",
             "gravity",
         ):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"QuadrotorParams.{name} must be a positive finite float, got {value!r}")
+            require_positive(f"QuadrotorParams.{name}", getattr(self, name))
+        for name in (
+            "rotor_drag_coefficient",
+            "induced_inflow_coefficient",
+            "translational_lift_coefficient",
+            "flapping_coefficient",
+            "rotor_speed_min",
+        ):
+            require_positive(f"QuadrotorParams.{name}", getattr(self, name), allow_zero=True)
+        drag = tuple(self.parasitic_drag)
+        if len(drag) != 3:
+            raise ValueError(f"QuadrotorParams.parasitic_drag: expected 3 numbers, got {self.parasitic_drag!r}")
+        drag = tuple(require_positive(f"QuadrotorParams.parasitic_drag[{i}]", c, allow_zero=True)
+                     for i, c in enumerate(drag))
+        object.__setattr__(self, "parasitic_drag", drag)
+
+        low, high = self.rotor_speed_min, self.rotor_speed_max
+        if not (_is_real(high) and not math.isnan(high) and high > max(low, self.hover_motor_speed)):
+            raise ValueError(
+                f"QuadrotorParams.rotor_speed_max must exceed rotor_speed_min and the hover speed "
+                f"{self.hover_motor_speed:.1f} rad/s, got {high!r}"
+            )
+
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"QuadrotorParams.layout must be one of {LAYOUTS}, got {self.layout!r}")
+        positions = self.rotor_positions
+        if positions is None:
+            positions = layout_rotor_positions(self.layout, self.arm_length)
+        positions = tuple(tuple(pair) for pair in positions)
+        if len(positions) != 4 or not all(
+            len(pair) == 2 and all(_is_real(c) and math.isfinite(c) for c in pair) for pair in positions
+        ):
+            raise ValueError(
+                f"QuadrotorParams.rotor_positions must be 4 finite (x, y) pairs, got {self.rotor_positions!r}"
+            )
+        positions = tuple((float(x), float(y)) for x, y in positions)
+        expected = layout_rotor_positions(self.layout, 1.0)
+        for i, ((x, y), (ex, ey)) in enumerate(zip(positions, expected)):
+            distance = math.hypot(x, y)
+            if abs(distance - self.arm_length) > 1e-6 * self.arm_length:
+                raise ValueError(
+                    f"QuadrotorParams.rotor_positions[{i}] = {(x, y)} lies {distance!r} m from the centre, "
+                    f"not arm_length = {self.arm_length!r} m"
+                )
+            if abs(x / distance - ex) > 1e-6 or abs(y / distance - ey) > 1e-6:
+                raise ValueError(
+                    f"QuadrotorParams.rotor_positions[{i}] = {(x, y)} is not where the {self.layout!r} layout "
+                    f"puts rotor {i + 1} (direction {(ex, ey)})"
+                )
+        object.__setattr__(self, "rotor_positions", positions)
+
+        directions = tuple(self.rotor_directions)
+        if len(directions) != 4 or not all(d in (1, -1) and not isinstance(d, bool) for d in directions):
+            raise ValueError(
+                f"QuadrotorParams.rotor_directions must be 4 values of +1 or -1, got {self.rotor_directions!r}"
+            )
+        if sum(directions) != 0:
+            # Otherwise hover needs unequal rotor speeds and the mixer has no yaw authority to spare.
+            raise ValueError(
+                f"QuadrotorParams.rotor_directions must hold two +1 and two -1, got {self.rotor_directions!r}"
+            )
+        object.__setattr__(self, "rotor_directions", tuple(int(d) for d in directions))
 
     @property
     def hover_motor_speed(self) -> float:
         """Rotor speed w_h [rad/s] at which the four rotors carry the weight."""
         return math.sqrt(self.mass * self.gravity / (4.0 * self.thrust_coefficient))
+
+    def mixer_rows(self) -> tuple[tuple[float, ...], ...]:
+        """A (4, 4) as nested tuples: squared speeds to (thrust, roll, pitch, yaw moment).
+
+        Rows ``[k_F; k_F y_i; -k_F x_i; d_i k_M]``: the moment of a thrust k_F w_i^2 along z_B
+        at (x_i, y_i) is ``(y_i, -x_i, 0) k_F w_i^2``; the yaw row is the rotors' drag torque.
+        """
+        kf, km = self.thrust_coefficient, self.moment_coefficient
+        # "+ 0.0" turns -0.0 into 0.0, so the "+" layout's zero entries are plain zeros.
+        return (
+            tuple(kf for _ in self.rotor_positions),
+            tuple(kf * y + 0.0 for _, y in self.rotor_positions),
+            tuple(-kf * x + 0.0 for x, _ in self.rotor_positions),
+            tuple(d * km for d in self.rotor_directions),
+        )
+
+    def stable_integrator(self, dt: float) -> str:
+        """The explicit step rule to use for this vehicle at knot spacing dt: "euler" or "rk4".
+
+        Euler while ``motor_gain * dt <= EULER_MAX_MOTOR_STEP`` (its motor-row factor
+        1 - k_m dt in [0, 1)), else RK4 up to ``RK4_MAX_MOTOR_STEP``. GRASP at dt = 0.01:
+        "euler" (k_m dt = 0.2); the rotorpy hummingbird at dt = 0.01: "rk4" (k_m dt = 2, where
+        Euler's factor is -1 and the motor error never decays).
+
+        Raises:
+            ValueError: dt not positive, or too large for either rule (take a smaller dt).
+        """
+        require_positive("dt", dt)
+        step = self.motor_gain * dt
+        if step <= EULER_MAX_MOTOR_STEP:
+            return "euler"
+        if step <= RK4_MAX_MOTOR_STEP:
+            return "rk4"
+        raise ValueError(
+            f"dt: {dt!r} s is too large for the motor time constant 1/k_m = {1.0 / self.motor_gain!r} s "
+            f"(k_m dt = {step:.3g} > {RK4_MAX_MOTOR_STEP} for rk4); "
+            f"take dt <= {RK4_MAX_MOTOR_STEP / self.motor_gain:.3g} s"
+        )
+
+
+def _is_real(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 def rotation_matrix(euler: Tensor) -> Tensor:
@@ -215,7 +383,8 @@ class QuadrotorDynamics(torch.nn.Module):
     takes the dtype and device of ``x`` and works under ``torch.func`` transforms.
 
     Args:
-        params: physical constants; the GRASP Hummingbird by default.
+        params: physical constants; the GRASP Hummingbird by default (presets by name:
+            ``torch_gtddp.models.vehicles.vehicle_params``).
     """
 
     state_dim = STATE_DIM
@@ -226,8 +395,8 @@ class QuadrotorDynamics(torch.nn.Module):
         if not isinstance(params, QuadrotorParams):
             raise TypeError(f"params must be a QuadrotorParams, got {type(params).__name__}")
         self.params = params
-        self._mixer = self._mixer_rows(params)
-        self._mixer_inverse = self._mixer_inverse_rows(params)
+        self._mixer = params.mixer_rows()
+        self._mixer_inverse = _inverse_rows(self._mixer)
         gain = params.motor_gain / (2.0 * params.hover_motor_speed)
         self._motor_input_gain = tuple(tuple(gain * a for a in row) for row in self._mixer_inverse)
         # G is a constant; keep one copy per (dtype, device) instead of rebuilding it
@@ -235,30 +404,6 @@ class QuadrotorDynamics(torch.nn.Module):
         self._input_matrix_cache: dict[tuple[torch.dtype, torch.device], Tensor] = {}
 
     # ----------------------------------------------------------------- constants
-    @staticmethod
-    def _mixer_rows(p: QuadrotorParams) -> tuple[tuple[float, ...], ...]:
-        kf, km, arm = p.thrust_coefficient, p.moment_coefficient, p.arm_length
-        return (
-            (kf, kf, kf, kf),
-            (0.0, arm * kf, 0.0, -arm * kf),
-            (-arm * kf, 0.0, arm * kf, 0.0),
-            (km, -km, km, -km),
-        )
-
-    @staticmethod
-    def _mixer_inverse_rows(p: QuadrotorParams) -> tuple[tuple[float, ...], ...]:
-        # Closed-form inverse of _mixer_rows: thrust splits evenly, each moment pair
-        # differs by M / (L k_F), the yaw moment alternates by M / (4 k_M).
-        thrust = 1.0 / (4.0 * p.thrust_coefficient)
-        lever = 1.0 / (2.0 * p.arm_length * p.thrust_coefficient)
-        yaw = 1.0 / (4.0 * p.moment_coefficient)
-        return (
-            (thrust, 0.0, -lever, yaw),
-            (thrust, lever, 0.0, -yaw),
-            (thrust, 0.0, lever, yaw),
-            (thrust, -lever, 0.0, -yaw),
-        )
-
     @property
     def hover_motor_speed(self) -> float:
         """Hover rotor speed w_h [rad/s] (4479.9 rpm for the default parameters)."""
@@ -293,6 +438,38 @@ class QuadrotorDynamics(torch.nn.Module):
                 motor_rows = torch.tensor(self._motor_input_gain, dtype=dtype, device=device)
                 self._input_matrix_cache[key] = torch.cat((rigid_body_rows, motor_rows))
         return self._input_matrix_cache[key]
+
+    def input_from_motor_command(self, motor_command: Tensor) -> Tensor:
+        """The input u whose motor-speed command is ``motor_command``: ``u = 2 w_h A (w_cmd - w_h)``.
+
+        Inverts the model's own linearised input map ``w_des = w_h + A^-1 u / (2 w_h)``, so
+        that ``f(x) + G u`` has motor rows ``k_m (w_cmd - w)`` exactly. This is how a logged
+        rotor-speed command becomes the model's input.
+
+        Args:
+            motor_command: (..., 4) commanded rotor speeds w_cmd [rad/s].
+
+        Returns:
+            (..., 4) u, deviation of (thrust [N], roll, pitch, yaw moment [N m]) from hover.
+        """
+        _check_last_dim("motor_command", motor_command, CONTROL_DIM)
+        w_h = self.hover_motor_speed
+        offset = (2.0 * w_h) * (motor_command - w_h)
+        return torch.stack([_dot(row, offset) for row in self._mixer], dim=-1)
+
+    def motor_command_for_input(self, u: Tensor) -> Tensor:
+        """The rotor-speed command the model gives an input: ``w_des = w_h + A^-1 u / (2 w_h)``.
+
+        Args:
+            u: (..., 4) input, deviation of (thrust, moments) from hover.
+
+        Returns:
+            (..., 4) commanded rotor speeds [rad/s]; `input_from_motor_command` inverts it.
+        """
+        _check_last_dim("u", u, CONTROL_DIM)
+        w_h = self.hover_motor_speed
+        speeds = torch.stack([_dot(row, u) for row in self._mixer_inverse], dim=-1)
+        return w_h + speeds / (2.0 * w_h)
 
     # ------------------------------------------------------------------ dynamics
     def wrench_from_motor_speeds(self, motor_speeds: Tensor) -> Tensor:
@@ -368,6 +545,20 @@ class QuadrotorDynamics(torch.nn.Module):
         _check_last_dim("v", v, CONTROL_DIM)
         g = self.input_matrix(x.dtype, x.device)
         return self.drift(x) + (u + v) @ g.transpose(0, 1)
+
+
+def _inverse_rows(rows: tuple[tuple[float, ...], ...]) -> tuple[tuple[float, ...], ...]:
+    """Inverse of a small matrix given as nested tuples, computed once in float64.
+
+    The rows are scaled to unit size first (thrust rows are ~1e-5, yaw rows ~1e-7), so the
+    inverse is as accurate as the layout's geometry allows.
+    """
+    matrix = torch.tensor(rows, dtype=torch.float64)
+    scale = matrix.abs().amax(dim=1, keepdim=True)
+    inverse = torch.linalg.inv(matrix / scale) / scale.transpose(0, 1)
+    # Entries that are zero up to rounding (the "+" layout has exact zeros) become exact zeros.
+    inverse = torch.where(inverse.abs() < 1e-12 * inverse.abs().max(), 0.0, inverse)
+    return tuple(tuple(float(c) for c in row) for row in inverse.tolist())
 
 
 def _dot(row: tuple[float, ...], values: Tensor) -> Tensor:

@@ -18,10 +18,12 @@ import math
 import torch
 from torch import Tensor
 
-from torch_gtddp.cli import ProblemSpec
+from torch_gtddp.core.checks import require_positive
+from torch_gtddp.core.problem import Problem
 from torch_gtddp.models.costs import QuadraticRunningCost, QuadraticTerminalCost
 from torch_gtddp.models.quadrotor import CONTROL_DIM, STATE_DIM, QuadrotorDynamics
-from torch_gtddp.problem import Problem
+from torch_gtddp.models.starts import evenly_spread
+from torch_gtddp.models.vehicles import vehicle_params
 
 PITCH = 4  # 0-based index of theta; the paper's x_5
 
@@ -68,19 +70,17 @@ def flip_goal(model: QuadrotorDynamics, dtype: torch.dtype = torch.float64, devi
     return goal
 
 
-def spread_positions(batch: int, spread: float) -> Tensor:
+def spread_positions(
+    batch: int, spread: float, dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu"
+) -> Tensor:
     """B start positions (B, 3): evenly spaced on the x axis over [-spread/2, spread/2] m.
 
     x lies in the plane of the loop, so every member flies a different flip; B = 1 starts
     at the origin.
     """
-    if not isinstance(batch, int) or isinstance(batch, bool) or batch < 1:
-        raise ValueError(f"batch: expected an integer >= 1, got {batch!r}")
-    if not (isinstance(spread, (int, float)) and math.isfinite(spread) and spread >= 0):
-        raise ValueError(f"spread: expected a finite number >= 0, got {spread!r}")
-    positions = torch.zeros(batch, 3, dtype=torch.float64)
-    if batch > 1:
-        positions[:, 0] = torch.linspace(-spread / 2, spread / 2, batch, dtype=torch.float64)
+    offsets = evenly_spread(batch, spread, dtype=dtype, device=device)
+    positions = torch.zeros(batch, 3, dtype=dtype, device=device)
+    positions[:, 0] = offsets
     return positions
 
 
@@ -96,6 +96,7 @@ def quadrotor_flip_problem(
     start_positions: Tensor | None = None,
     dtype: torch.dtype = torch.float64,
     device: str | torch.device = "cpu",
+    vehicle: str = "grasp",
 ) -> Problem:
     """The flip game of Sec. V.A.2: from hover, loop 2 pi in pitch and return to hover.
 
@@ -113,22 +114,25 @@ def quadrotor_flip_problem(
         spread: width of that line of starts [m].
         start_positions: explicit start positions (B, 3) [m], overriding batch and spread.
         dtype, device: of every tensor of the problem.
+        vehicle: the quadrotor, a name of ``torch_gtddp.models.vehicles.VEHICLES`` ("grasp",
+            the paper's, by default). Pick the step rule with
+            ``vehicle_params(vehicle).stable_integrator(dt)``: "rotorpy-hummingbird" needs
+            rk4 at dt = 0.01.
 
     Returns:
         a Problem with n = 16, m_u = 4, m_v = 4 (0 without the adversary).
     """
-    for name, value in (("R_u", R_u), ("R_v", R_v)):
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-            raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")
+    require_positive("R_u", R_u)
+    require_positive("R_v", R_v)
     if start_positions is None:
-        start_positions = spread_positions(batch, spread)
+        start_positions = spread_positions(batch, spread, dtype, device)
     start_positions = torch.as_tensor(start_positions, dtype=dtype, device=device)
     if start_positions.ndim == 1:
         start_positions = start_positions.unsqueeze(0)
     if start_positions.ndim != 2 or start_positions.shape[1] != 3:
         raise ValueError(f"start_positions: expected shape (B, 3), got {tuple(start_positions.shape)}")
 
-    model = QuadrotorDynamics()
+    model = QuadrotorDynamics(vehicle_params(vehicle))
     x0 = model.hover_state(dtype=dtype, device=device).expand(start_positions.shape[0], STATE_DIM).clone()
     x0[:, :3] = start_positions
     factory = dict(dtype=dtype, device=device)
@@ -155,21 +159,3 @@ def quadrotor_flip_problem(
         x0=x0,
         batched=True,
     )
-
-
-def _describe_member(problem: Problem, b: int) -> str:
-    x, y, z = (float(c) for c in problem.x0[b, :3])
-    return f"r0=({x:.3f},{y:.3f},{z:.3f})"
-
-
-CLI_SPEC = ProblemSpec(
-    factory=quadrotor_flip_problem,
-    state_names=STATE_NAMES,
-    # With the paper's fixed gamma and Remark 2 alone the discrete flip diverges at
-    # iteration 2 (README); backtracking with adaptive regularisation completes it. The
-    # continuous value ODEs are stiff (modes near 1e4 1/s): dopri5 takes 2e-4 s steps.
-    defaults=dict(dt=0.01, tf=2.0, Rv=5e-4, gamma=0.5, max_iter=50, spread=0.5,
-                  step_rule="backtracking", regularization="adaptive",
-                  ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6),
-    describe_member=_describe_member,
-)

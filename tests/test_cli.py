@@ -61,7 +61,7 @@ def _options_of(argv, monkeypatch):
         seen["options"] = options
         raise _Captured
 
-    monkeypatch.setattr("torch_gtddp.cli.solve", capture)
+    monkeypatch.setattr("torch_gtddp.cli.solve.solve", capture)
     try:
         main(argv)
     except _Captured:

@@ -5,10 +5,10 @@ import math
 
 import pytest
 import torch
-
 from test_batching import _exploding_pendulum
+
 from torch_gtddp import SolverOptions, Status, solve
-from torch_gtddp import smallmat
+from torch_gtddp.core import smallmat
 from torch_gtddp.models.pendulum import pendulum_problem
 
 FIELDS = ("x", "u", "v", "l_u", "K_u", "l_v", "K_v", "cost", "cost_history")

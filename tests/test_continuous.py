@@ -8,11 +8,13 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+import torchdiffeq
 from scipy.integrate import solve_ivp
 
-from torch_gtddp import Problem, SolverOptions, Status, continuous, solve
+from torch_gtddp import Problem, SolverOptions, Status, solve
+from torch_gtddp.continuous import method as continuous
+from torch_gtddp.continuous.stages import StageCache
 from torch_gtddp.models.pendulum import pendulum_problem
-from torch_gtddp.stages import StageCache
 
 DT = torch.float64
 
@@ -285,7 +287,14 @@ def test_stage_cache_foresees_every_dopri5_stage(dtype, reverse):
     # the other > 300 evaluations come out of a few calls (one per block, one per step
     # attempt that does not span its whole interval).
     assert field.nfe > 6 * 50
-    assert asked.count(1) <= 2 and len(asked) < field.nfe / 20, (asked, field.nfe)
+    # stages.py replays torchdiffeq's private step arithmetic: if a torchdiffeq release
+    # changes it, the replay stops foreseeing the stages, and this says so.
+    foreseen = asked.count(1) <= 2 and len(asked) < field.nfe / 20
+    assert foreseen, (
+        f"torchdiffeq {torchdiffeq.__version__}'s dopri5 evaluates at times that "
+        f"torch_gtddp/continuous/stages.py does not predict: {len(asked)} calls for {field.nfe} "
+        f"evaluations, {asked.count(1)} unforeseen; update stage_times to its arithmetic"
+    )
 
 
 # ---------------------------------------------------------------------------------------

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from torch_gtddp import SolverOptions, Status, solve
-from torch_gtddp.backward import knot_step
+from torch_gtddp.discrete.backward import knot_step
 from torch_gtddp.models.pendulum import pendulum_problem
 
 F64 = torch.float64

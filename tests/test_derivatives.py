@@ -1,9 +1,9 @@
 """torch.func derivatives against central finite differences (float64)."""
 
 import torch
-
 from helpers import central_jacobian
-from torch_gtddp.derivatives import cost_expansion, dynamics_jacobians, terminal_expansion
+
+from torch_gtddp.core.derivatives import cost_expansion, dynamics_jacobians, terminal_expansion
 from torch_gtddp.models.pendulum import PendulumDynamics, pendulum_problem
 
 DT = torch.float64
@@ -42,9 +42,9 @@ def _check_dynamics(fn, x, u, v, t):
     for b in range(x.shape[0]):
         for k in range(x.shape[1]):
             args = (x[b, k], u[b, k], v[b, k], t[k])
-            ref_x = central_jacobian(lambda z: fn(z, *args[1:]), args[0])
-            ref_u = central_jacobian(lambda z: fn(args[0], z, *args[2:]), args[1])
-            ref_v = central_jacobian(lambda z: fn(args[0], args[1], z, args[3]), args[2])
+            ref_x = central_jacobian(lambda z: fn(z, *args[1:]), args[0])  # noqa: B023
+            ref_u = central_jacobian(lambda z: fn(args[0], z, *args[2:]), args[1])  # noqa: B023
+            ref_v = central_jacobian(lambda z: fn(args[0], args[1], z, args[3]), args[2])  # noqa: B023
             torch.testing.assert_close(fx[b, k], ref_x, rtol=1e-7, atol=1e-8)
             torch.testing.assert_close(fu[b, k], ref_u, rtol=1e-7, atol=1e-8)
             torch.testing.assert_close(fv[b, k], ref_v, rtol=1e-7, atol=1e-8)
@@ -58,7 +58,7 @@ def _check_cost(fn, x, u, v, t):
             z = torch.cat([x[b, k], u[b, k], v[b, k]])
 
             def stacked(z_):
-                return fn(z_[:n], z_[n:n + m_u], z_[n + m_u:], t[k])
+                return fn(z_[:n], z_[n:n + m_u], z_[n + m_u:], t[k])  # noqa: B023
 
             def gradient(z_):
                 return central_jacobian(stacked, z_, eps=1e-5)

@@ -4,7 +4,7 @@ import math
 
 import torch
 
-from torch_gtddp.discretization import euler_step, rk4_step
+from torch_gtddp.discrete.discretization import euler_step, rk4_step
 
 DT = torch.float64
 
@@ -14,7 +14,8 @@ def _linear(a):
 
 
 def test_euler_is_the_first_order_taylor_step():
-    x, u, v, t = torch.tensor([2.0], dtype=DT), torch.zeros(1, dtype=DT), torch.zeros(1, dtype=DT), torch.zeros((), dtype=DT)
+    x, u, v = torch.tensor([2.0], dtype=DT), torch.zeros(1, dtype=DT), torch.zeros(1, dtype=DT)
+    t = torch.zeros((), dtype=DT)
     out = euler_step(_linear(-3.0), 0.1)(x, u, v, t)
     torch.testing.assert_close(out, x * (1 - 0.3))
 

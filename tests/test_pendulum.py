@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from torch_gtddp import SolverOptions, Status, solve
-from torch_gtddp.discrete import initial
+from torch_gtddp.discrete.method import initial
 from torch_gtddp.models.pendulum import pendulum_problem
 
 

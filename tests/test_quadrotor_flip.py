@@ -11,7 +11,8 @@ import torch
 from torch_gtddp import SolverOptions, solve
 from torch_gtddp.cli import main
 from torch_gtddp.models.quadrotor import QuadrotorDynamics
-from torch_gtddp.models.quadrotor_flip import CLI_SPEC, STATE_NAMES, quadrotor_flip_problem
+from torch_gtddp.models.quadrotor_flip import STATE_NAMES, quadrotor_flip_problem
+from torch_gtddp.models.registry import PROBLEMS
 
 F64 = torch.float64
 TWO_PI = 2.0 * math.pi
@@ -68,11 +69,12 @@ def test_batch_of_starts_and_the_ddp_problem():
         quadrotor_flip_problem(R_v=-1.0)
 
 
-def test_cli_spec():
-    assert len(CLI_SPEC.state_names) == 16 and CLI_SPEC.state_names == STATE_NAMES
-    assert CLI_SPEC.defaults == dict(dt=0.01, tf=2.0, Rv=5e-4, gamma=0.5, max_iter=50, spread=0.5,
-                                     step_rule="backtracking", regularization="adaptive",
-                                     ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6)
+def test_registry_entry():
+    spec = PROBLEMS["quadrotor"]
+    assert len(spec.state_names) == 16 and spec.state_names == STATE_NAMES
+    assert spec.defaults == dict(dt=0.01, t_f=2.0, R_v=5e-4, spread=0.5, gamma=0.5, max_iter=50,
+                                 step_rule="backtracking", regularization="adaptive",
+                                 ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6)
 
 
 def test_cli_solve_quadrotor_writes_json(tmp_path, capsys):

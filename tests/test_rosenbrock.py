@@ -1,4 +1,4 @@
-"""The stiff integrator (`torch_gtddp.rosenbrock`) against closed forms, and its failure handling."""
+"""The stiff integrator (`torch_gtddp.continuous.rosenbrock`) against closed forms, and its failure handling."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import pytest
 import torch
 from torchdiffeq import odeint
 
-from torch_gtddp import rosenbrock
-from torch_gtddp.continuous import _Field, _worst_member_rms
+from torch_gtddp.continuous import rosenbrock
+from torch_gtddp.continuous.method import _Field, _worst_member_rms
 
 F64 = torch.float64
 RATES = torch.tensor([1.0, 1e3, 1e5], dtype=F64)  # one mild and two stiff members

@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from torch_gtddp import Problem, SolverOptions
+from torch_gtddp import SolverOptions
 from torch_gtddp.models.pendulum import pendulum_problem
 
 BASE = pendulum_problem()
@@ -30,9 +30,11 @@ def _replace(**changes):
         (dict(u_init=torch.zeros(1, 99, 1, dtype=torch.float64)), "u_init"),
         (dict(n=3), "x0"),
         (dict(dynamics=lambda x, u, v, t: x[:1]), "dynamics"),
-        (dict(dynamics=lambda x, u, v, t: undefined_name), "dynamics"),
+        (dict(dynamics=lambda x, u, v, t: undefined_name), "dynamics"),  # noqa: F821 (a function that fails)
         (dict(m_u=0), "m_u"),
         (dict(params=torch.zeros(5, 1)), "params"),
+        (dict(params=torch.tensor([[float("nan")]], dtype=torch.float64)), "params"),
+        (dict(params=torch.tensor([[1]])), "params"),
     ],
 )
 def test_bad_problem_input_names_the_argument(changes, argument):
@@ -42,17 +44,17 @@ def test_bad_problem_input_names_the_argument(changes, argument):
 
 def test_running_cost_with_indefinite_L_uu_is_rejected():
     with pytest.raises(ValueError, match=r"^running_cost: expected L_uu positive definite"):
-        _replace(running_cost=lambda x, u, v, t: (x**2).sum() - (u**2).sum() - (v**2).sum())
+        _replace(running_cost=lambda x, u, v, t: (x**2).sum() - (u**2).sum() - (v**2).sum(), batched=False)
 
 
 def test_running_cost_with_non_negative_L_vv_is_rejected():
     with pytest.raises(ValueError, match=r"^running_cost: expected L_vv negative definite"):
-        _replace(running_cost=lambda x, u, v, t: (x**2).sum() + (u**2).sum() + (v**2).sum())
+        _replace(running_cost=lambda x, u, v, t: (x**2).sum() + (u**2).sum() + (v**2).sum(), batched=False)
 
 
 def test_running_cost_with_wrong_output_shape_is_rejected():
     with pytest.raises(ValueError, match=r"^running_cost: expected a per-sample output of shape \(\)"):
-        _replace(running_cost=lambda x, u, v, t: x**2)
+        _replace(running_cost=lambda x, u, v, t: x**2, batched=False)
 
 
 @pytest.mark.parametrize(
@@ -79,3 +81,48 @@ def test_misspelled_option_is_an_error():
 def test_single_state_x0_is_taken_as_a_batch_of_one():
     problem = _replace(x0=torch.tensor([math.pi, 0.0], dtype=torch.float64))
     assert problem.batch_size == 1 and problem.x0.shape == (1, 2)
+
+
+def _per_member_problem(params, batched=False, running_cost=None):
+    from torch_gtddp import Problem
+
+    def dynamics(x, u, v, t, p):
+        return torch.stack([x[..., 1], p[..., 0] * torch.sin(x[..., 0]) + u[..., 0] + v[..., 0]], dim=-1)
+
+    def cost(x, u, v, t, p):
+        return (x**2).sum(-1) + 0.01 * (u**2).sum(-1) - (v**2).sum(-1)
+
+    return Problem(dynamics, running_cost or cost, lambda x, p: (x**2).sum(-1), n=2, m_u=1, m_v=1, t_f=0.1,
+                   dt=0.05, x0=torch.zeros(2, 2, dtype=torch.float64), params=params, batched=batched)
+
+
+def test_params_take_the_problems_dtype():
+    problem = _per_member_problem(torch.tensor([[1.0], [2.0]], dtype=torch.float32))
+    assert problem.params.dtype == torch.float64
+
+
+def test_a_batched_running_cost_is_checked_like_the_dynamics():
+    # Summing over every axis is right for one sample and wrong for a batch: the rollouts of
+    # a batched problem would get one number for all members.
+    def per_sample_only(x, u, v, t, p):
+        return (x**2).sum() + 0.01 * (u**2).sum() - (v**2).sum()
+
+    _per_member_problem(torch.ones(2, 1, dtype=torch.float64), running_cost=per_sample_only)  # fine per sample
+    with pytest.raises(ValueError, match=r"^batched: the running_cost called on the whole batch"):
+        _per_member_problem(torch.ones(2, 1, dtype=torch.float64), batched=True, running_cost=per_sample_only)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_ready_made_starts_are_built_in_the_problems_dtype(dtype):
+    from torch_gtddp.models.quadrotor_flip import quadrotor_flip_problem
+
+    problem = pendulum_problem(dtype=dtype)
+    assert problem.x0.dtype == dtype
+    assert float(problem.x0[0, 0]) == float(torch.tensor(math.pi, dtype=dtype))
+    spread = pendulum_problem(batch=3, spread=0.5, dtype=dtype)
+    expected = torch.tensor([math.pi - 0.25, math.pi, math.pi + 0.25], dtype=torch.float64).to(dtype)
+    torch.testing.assert_close(spread.x0[:, 0], expected, rtol=0, atol=float(torch.finfo(dtype).eps) * 4)
+    flip = quadrotor_flip_problem(dt=0.05, t_f=0.1, batch=3, spread=0.3, dtype=dtype)
+    assert flip.x0.dtype == dtype
+    torch.testing.assert_close(flip.x0[:, 0], torch.tensor([-0.15, 0.0, 0.15], dtype=torch.float64).to(dtype),
+                               rtol=0, atol=float(torch.finfo(dtype).eps))

@@ -1,9 +1,9 @@
 """torch_gtddp: batched min-max (game-theoretic) differential dynamic programming in PyTorch."""
 
-from torch_gtddp.options import SolverOptions
-from torch_gtddp.problem import Problem
-from torch_gtddp.result import SolveFailed, SolveResult, Status
-from torch_gtddp.solve import solve
+from torch_gtddp.core.options import SolverOptions
+from torch_gtddp.core.problem import Problem
+from torch_gtddp.core.result import SolveFailed, SolveResult, Status
+from torch_gtddp.solver.solve import solve
 
 __all__ = ["Problem", "SolverOptions", "SolveFailed", "SolveResult", "Status", "solve"]
 __version__ = "0.1.0"

@@ -5,12 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Sequence
 
-import matplotlib
+# Figures are built with the object API, not pyplot: importing this module leaves the
+# user's matplotlib backend (a notebook's, say) as it is.
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-
-from torch_gtddp.result import SolveResult  # noqa: E402
+from torch_gtddp.core.result import SolveResult
 
 MAX_LINES = 16  # beyond this many members a plot shows an evenly spaced subset
 
@@ -33,7 +32,8 @@ def plot_result(result: SolveResult, out_dir: Path, state_names: Sequence[str], 
     n = x.shape[-1]
     cols = 2 if n <= 4 else 4
     rows = -(-n // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 2.6 * rows), squeeze=False)
+    fig = Figure(figsize=(4 * cols, 2.6 * rows))
+    axes = fig.subplots(rows, cols, squeeze=False)
     for i, ax in enumerate(axes.flat):
         if i >= n:
             ax.axis("off")
@@ -46,7 +46,8 @@ def plot_result(result: SolveResult, out_dir: Path, state_names: Sequence[str], 
     paths.append(_save(fig, out_dir / f"{prefix}states.png"))
 
     players = [("u (minimiser)", u)] + ([("v (maximiser)", v)] if v.shape[-1] else [])
-    fig, axes = plt.subplots(1, len(players), figsize=(5 * len(players), 3.2), squeeze=False)
+    fig = Figure(figsize=(5 * len(players), 3.2))
+    axes = fig.subplots(1, len(players), squeeze=False)
     for ax, (name, c) in zip(axes.flat, players):
         tc = t[: c.shape[1]]
         for b in members:
@@ -58,7 +59,8 @@ def plot_result(result: SolveResult, out_dir: Path, state_names: Sequence[str], 
     paths.append(_save(fig, out_dir / f"{prefix}controls.png"))
 
     history = result.cost_history.detach().cpu().numpy()
-    fig, ax = plt.subplots(figsize=(5, 3.2))
+    fig = Figure(figsize=(5, 3.2))
+    ax = fig.subplots()
     for b in members:
         ax.plot(range(history.shape[1]), history[b], marker="o", ms=3, lw=1)
     ax.set_xlabel("iteration")
@@ -69,7 +71,6 @@ def plot_result(result: SolveResult, out_dir: Path, state_names: Sequence[str], 
     return paths
 
 
-def _save(fig: plt.Figure, path: Path) -> Path:
+def _save(fig: Figure, path: Path) -> Path:
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return path

@@ -7,15 +7,14 @@ down after steps (the rules are in `SolverOptions`' docstring).
 
 from __future__ import annotations
 
-from types import ModuleType
-
 import torch
 from torch import Tensor
 
-from torch_gtddp.options import SolverOptions
-from torch_gtddp.problem import Problem
-from torch_gtddp.step import take_step
-from torch_gtddp.trajectory import Policy, Trajectory
+from torch_gtddp.core.method import Method
+from torch_gtddp.core.options import SolverOptions
+from torch_gtddp.core.problem import Problem
+from torch_gtddp.core.trajectory import Policy, Trajectory
+from torch_gtddp.solver.step import take_step
 
 
 def raised_damping(mu: Tensor, mu_min: float) -> Tensor:
@@ -39,7 +38,7 @@ def relax_after_step(
 
 
 def damped_step(
-    method: ModuleType,
+    method: Method,
     problem: Problem,
     old: Trajectory,
     cost: Tensor,
@@ -81,7 +80,7 @@ def damped_step(
 
 
 def backward_with_saddle(
-    method: ModuleType,
+    method: Method,
     problem: Problem,
     old: Trajectory,
     params: Tensor | None,

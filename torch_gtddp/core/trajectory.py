@@ -2,10 +2,49 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+import dataclasses
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
+
+
+def _select(value, index: Tensor):
+    """Members ``index`` of a per-member field: a tensor, a tuple of tensors, or shared (kept)."""
+    if isinstance(value, Tensor):
+        return value[index]
+    if isinstance(value, tuple):
+        return tuple(a[index] for a in value)
+    return value
+
+
+def _put(whole, index: Tensor, piece):
+    """A copy of the per-member field ``whole`` with members ``index`` set to ``piece``."""
+    if isinstance(whole, Tensor):
+        whole = whole.clone()
+        whole[index] = piece
+        return whole
+    if isinstance(whole, tuple):
+        return tuple(_put(a, index, b) for a, b in zip(whole, piece))
+    return whole
+
+
+def select_members(container, index: Tensor):
+    """The dataclass ``container`` for members ``index`` only: every tensor field (and tuple
+    of tensors) is indexed along its first dim; other fields are shared and kept."""
+    return dataclasses.replace(
+        container, **{f.name: _select(getattr(container, f.name), index) for f in dataclasses.fields(container)}
+    )
+
+
+def scatter_members(container, index: Tensor, part):
+    """A copy of the dataclass ``container`` with members ``index`` replaced by ``part``'s
+    (``container``'s shared fields are kept)."""
+    return dataclasses.replace(
+        container,
+        **{f.name: _put(getattr(container, f.name), index, getattr(part, f.name))
+           for f in dataclasses.fields(container)},
+    )
 
 
 @dataclass(frozen=True)
@@ -24,16 +63,12 @@ class Trajectory:
     v: Tensor
 
     def select(self, index: Tensor) -> "Trajectory":
-        return Trajectory(self.x[index], self.u[index], self.v[index])
+        """The trajectories of members ``index`` only."""
+        return select_members(self, index)
 
     def scatter(self, index: Tensor, part: "Trajectory") -> "Trajectory":
         """A copy with members ``index`` replaced by ``part``."""
-        out = {}
-        for f in fields(self):
-            whole = getattr(self, f.name).clone()
-            whole[index] = getattr(part, f.name)
-            out[f.name] = whole
-        return Trajectory(**out)
+        return scatter_members(self, index, part)
 
     def is_sane(self, max_state: float) -> Tensor:
         """(B,) True where every entry is finite and every |x| <= max_state."""
@@ -79,24 +114,9 @@ class Policy:
                       torch.ones(B, dtype=torch.bool, device=K.device), {})
 
     def select(self, index: Tensor) -> "Policy":
-        """The policy of members ``index`` only."""
-        return Policy(
-            self.l[index], self.K[index], self.expected_change[index], self.clamped_u[index],
-            self.clamped_v[index], self.no_saddle[index], self.finite[index], self.stats,
-            None if self.linearization is None else tuple(a[index] for a in self.linearization),
-        )
+        """The policy of members ``index`` only (``stats`` are shared)."""
+        return select_members(self, index)
 
     def scatter(self, index: Tensor, part: "Policy") -> "Policy":
         """A copy with members ``index`` replaced by ``part`` (this policy's stats are kept)."""
-
-        def put(whole: Tensor, piece: Tensor) -> Tensor:
-            whole = whole.clone()
-            whole[index] = piece
-            return whole
-
-        tensors = ("l", "K", "expected_change", "clamped_u", "clamped_v", "no_saddle", "finite")
-        out = {name: put(getattr(self, name), getattr(part, name)) for name in tensors}
-        linearization = None
-        if self.linearization is not None:
-            linearization = tuple(put(a, b) for a, b in zip(self.linearization, part.linearization))
-        return Policy(**out, stats=self.stats, linearization=linearization)
+        return scatter_members(self, index, part)

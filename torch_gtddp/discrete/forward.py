@@ -7,8 +7,8 @@ from typing import Callable
 import torch
 from torch import Tensor
 
-from torch_gtddp.compiled import compiled
-from torch_gtddp.trajectory import Policy, Trajectory
+from torch_gtddp.core.trajectory import Policy, Trajectory
+from torch_gtddp.discrete.compiled import compiled
 
 
 def rollout(step: Callable, x0: Tensor, u: Tensor, v: Tensor, times: Tensor) -> Tensor:

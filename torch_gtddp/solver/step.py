@@ -9,24 +9,24 @@ those parts.
 As gamma shrinks the model error falls like gamma^2 while the terms fall like gamma, so a
 smooth problem accepts some step; a member that accepts none keeps its nominal and is
 reported stalled: the local model no longer predicts its game (with
-``regularization="adaptive"`` it first retries under a larger mu_u, `torch_gtddp.damping`).
+``regularization="adaptive"`` it first retries under a larger mu_u, `torch_gtddp.solver.damping`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from types import ModuleType
 
 import torch
 from torch import Tensor
 
-from torch_gtddp.options import SolverOptions
-from torch_gtddp.problem import Problem
-from torch_gtddp.trajectory import Policy, Trajectory
+from torch_gtddp.core.method import Method
+from torch_gtddp.core.options import SolverOptions
+from torch_gtddp.core.problem import Problem
+from torch_gtddp.core.trajectory import Policy, Trajectory
 
 
 def take_step(
-    method: ModuleType,
+    method: Method,
     problem: Problem,
     nominal: Trajectory,
     cost: Tensor,

@@ -4,7 +4,7 @@ The knot recursion works on a batch of tiny matrices (n, m of a few). Eager PyTo
 each ``bmm`` or LAPACK solve as its own overhead-bound kernel; written as elementwise
 products and sums, inductor turns a whole knot into a few loops over the batch. In eager
 mode these forms are slower than ``torch.matmul`` / ``torch.linalg.solve``: use them only
-under torch.compile (`torch_gtddp.compiled`).
+under torch.compile (`torch_gtddp.discrete.compiled`).
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from torch_gtddp import smallmat
+from torch_gtddp.core import smallmat
 
 
 def saddle_point_policy(H_cc: Tensor, g_c: Tensor, H_cx: Tensor, fused: bool = False) -> tuple[Tensor, Tensor]:

@@ -3,99 +3,46 @@
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import sys
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
 
 import torch
 
-from torch_gtddp.models.pendulum import pendulum_problem
-from torch_gtddp.options import (
-    DISCRETE_ONLY,
+from torch_gtddp.core.options import (
     FORWARD_PASSES,
     INTEGRATORS,
-    METHODS,
     ODE_SOLVERS,
     REGULARIZATIONS,
     STEP_RULES,
     SolverOptions,
 )
-from torch_gtddp.problem import Problem
-from torch_gtddp.result import SolveResult, Status
-from torch_gtddp.solve import solve
+from torch_gtddp.core.problem import Problem
+from torch_gtddp.core.result import SolveResult, Status
+from torch_gtddp.models.registry import PROBLEMS, ProblemSpec
+from torch_gtddp.solver.methods import METHODS
+from torch_gtddp.solver.solve import solve
 
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
-# Settings only the continuous method reads; a problem's defaults may choose them.
-CONTINUOUS_SETTINGS = ("ode_solver", "rtol", "atol")
+# The factory keywords the command sets; each problem's defaults fill those not given.
+PROBLEM_SETTINGS = ("dt", "t_f", "R_v", "spread")
+# The SolverOptions fields the command sets; None means the problem's default, else the option's.
+SOLVER_SETTINGS = ("method", "max_iter", "gamma", "step_rule", "forward_pass", "integrator", "compile",
+                   "regularization", "ode_solver", "rtol", "atol")
 
 
-@dataclass(frozen=True)
-class ProblemSpec:
-    """A ready-made problem the command line can build.
-
-    Attributes:
-        factory: makes the Problem from the keywords every ready-made problem takes:
-            dt, t_f, R_v, adversary, batch, spread, dtype, device.
-        state_names: plot titles of the states.
-        defaults: the problem's own defaults for dt, t_f, R_v, gamma, max_iter, spread, and
-            optionally step_rule and regularization (used with the discrete method only)
-            and ode_solver, rtol, atol (used by the continuous method).
-        describe_member: a short label of a member's start for the summary table.
-    """
-
-    factory: Callable[..., Problem]
-    state_names: Sequence[str]
-    defaults: dict
-    describe_member: Callable[[Problem, int], str]
-
-
-def build_problem(spec: ProblemSpec, args: argparse.Namespace) -> Problem:
-    return spec.factory(
-        dt=args.dt,
-        t_f=args.tf,
-        R_v=args.Rv,
-        adversary=not args.no_adversary,
-        batch=args.batch,
-        spread=args.spread,
-        dtype=DTYPES[args.dtype],
-        device=args.device,
-    )
-
-
-PROBLEMS: dict[str, ProblemSpec] = {
-    "pendulum": ProblemSpec(
-        factory=pendulum_problem,
-        state_names=("theta [rad]", "theta_dot [rad/s]"),
-        defaults=dict(dt=0.01, tf=1.0, Rv=1.0, gamma=0.8, max_iter=100, spread=0.5),
-        describe_member=lambda p, b: f"theta0={float(p.x0[b, 0]):.4f}",
-    ),
-}
-
-
-def _register_optional_problems() -> None:
-    """Problems whose modules may add themselves (kept import-light for the pendulum)."""
-    try:
-        from torch_gtddp.models.quadrotor_flip import CLI_SPEC
-    except ImportError:
-        return
-    PROBLEMS.setdefault("quadrotor", CLI_SPEC)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    _register_optional_problems()
-    parser = argparse.ArgumentParser(prog="python -m torch_gtddp", description=__doc__)
-    commands = parser.add_subparsers(dest="command", required=True)
-    s = commands.add_parser("solve", help="solve a ready-made problem")
+def register(commands: argparse._SubParsersAction) -> None:
+    """Add the ``solve`` command to the command line's subcommands."""
+    s = commands.add_parser("solve", help="solve a ready-made problem", description=__doc__)
     s.add_argument("problem", choices=sorted(PROBLEMS), help="which problem")
-    s.add_argument("--method", choices=METHODS, default="discrete")
-    s.add_argument("--forward-pass", choices=FORWARD_PASSES, default="nonlinear",
+    s.add_argument("--method", choices=tuple(METHODS), default="discrete")
+    s.add_argument("--forward-pass", choices=FORWARD_PASSES, default=None,
                    help="nonlinear rollout, or Algorithm 1's linearised update")
-    s.add_argument("--integrator", choices=INTEGRATORS, default="euler", help="discrete step map")
+    s.add_argument("--integrator", choices=INTEGRATORS, default=None, help="discrete step map")
     s.add_argument("--dt", type=float, default=None, help="knot spacing [s]")
-    s.add_argument("--tf", type=float, default=None, help="final time [s]")
-    s.add_argument("--Rv", type=float, default=None, help="maximiser control weight R_v")
+    s.add_argument("--tf", dest="t_f", type=float, default=None, help="final time [s]")
+    s.add_argument("--Rv", dest="R_v", type=float, default=None, help="maximiser control weight R_v")
     s.add_argument("--gamma", type=float, default=None, help="step multiplier in (0, 1]")
     s.add_argument("--regularization", choices=REGULARIZATIONS, default=None,
                    help="remark2 (the paper's) or adaptive state-space regularisation (discrete); "
@@ -110,28 +57,62 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-iter", type=int, default=None)
     s.add_argument("--batch", type=int, default=1, help="B members with spread-out starts")
     s.add_argument("--spread", type=float, default=None, help="width of the spread of starts")
+    s.add_argument("--vehicle", default=None, help="the quadrotor's vehicle preset (quadrotor problems)")
     s.add_argument("--no-adversary", action="store_true", help="drop the maximiser: standard DDP")
-    s.add_argument("--compile", action="store_true",
+    s.add_argument("--compile", action="store_true", default=None,
                    help="torch.compile the discrete method's hot loops (one-off compile, faster large batches)")
     s.add_argument("--device", default="cpu")
     s.add_argument("--dtype", choices=sorted(DTYPES), default="float64")
     s.add_argument("--out", type=Path, default=None, help="folder for the PNG plots")
     s.add_argument("--json", type=Path, default=None, help="write a JSON summary here")
-    s.add_argument("--overwrite", action="store_true", help="replace existing plots / JSON")
+    s.add_argument("--save", type=Path, default=None,
+                   help="save the whole result (trajectories, gains, status) here, for SolveResult.load")
+    s.add_argument("--overwrite", action="store_true", help="replace existing plots / JSON / saved result")
     s.add_argument("--quiet", action="store_true", help="no per-iteration progress")
-    return parser
+    s.set_defaults(run=run)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    spec = PROBLEMS[args.problem]
+def problem_settings(spec: ProblemSpec, args: argparse.Namespace) -> dict:
+    """The factory keywords ``args`` ask for: the command's settings, else the problem's defaults."""
+    settings = {name: spec.defaults[name] if getattr(args, name) is None else getattr(args, name)
+                for name in PROBLEM_SETTINGS}
+    if args.vehicle is not None:
+        if "vehicle" not in inspect.signature(spec.factory).parameters:
+            raise ValueError(f"vehicle: the {args.problem} problem has no vehicle")
+        settings["vehicle"] = args.vehicle
+    return settings
+
+
+def build_problem(spec: ProblemSpec, args: argparse.Namespace) -> Problem:
+    return spec.factory(
+        **problem_settings(spec, args),
+        adversary=not args.no_adversary,
+        batch=args.batch,
+        dtype=DTYPES[args.dtype],
+        device=args.device,
+    )
+
+
+def build_options(spec: ProblemSpec, args: argparse.Namespace) -> SolverOptions:
+    """The solver options ``args`` ask for: the command's, else the problem's, else the
+    option's own default; the method's fixed settings win over a problem's defaults."""
+    method = METHODS[args.method]
     plain = SolverOptions()
-    defaults = {**DISCRETE_ONLY, **{name: getattr(plain, name) for name in CONTINUOUS_SETTINGS}, **spec.defaults}
-    if args.method == "continuous":  # a problem's discrete-only defaults do not apply
-        defaults.update(DISCRETE_ONLY)
-    for key, value in defaults.items():
-        if getattr(args, key, None) is None:
-            setattr(args, key, value)
+    defaults = {**spec.derived_defaults(problem_settings(spec, args)), **spec.defaults}
+    chosen = {}
+    for name in SOLVER_SETTINGS:
+        given = getattr(args, name.replace("-", "_"), None)
+        if given is not None:
+            chosen[name] = given
+        elif name in method.fixed_settings:
+            chosen[name] = method.fixed_settings[name]
+        else:
+            chosen[name] = defaults.get(name, getattr(plain, name))
+    return SolverOptions(**chosen)
+
+
+def run(args: argparse.Namespace) -> int:
+    spec = PROBLEMS[args.problem]
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         print(f"error: --device {args.device}: CUDA is not available here", file=sys.stderr)
         return 2
@@ -142,17 +123,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         problem = build_problem(spec, args)
-        options = SolverOptions(
-            method=args.method,
-            max_iter=args.max_iter,
-            gamma=args.gamma,
-            step_rule=args.step_rule,
-            forward_pass=args.forward_pass,
-            integrator=args.integrator,
-            compile=args.compile,
-            regularization=args.regularization,
-            **{name: getattr(args, name) for name in CONTINUOUS_SETTINGS},
-        )
+        options = build_options(spec, args)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
@@ -165,12 +136,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result_to_json(result), indent=2))
         print(f"wrote {args.json}")
+    if args.save is not None:
+        print(f"wrote {result.save(args.save, overwrite=True)}")
     return 0
 
 
 def _planned_outputs(args: argparse.Namespace) -> list[Path]:
     plots = [] if args.out is None else [args.out / f for f in ("states.png", "controls.png", "cost.png")]
-    return plots + ([] if args.json is None else [args.json])
+    return plots + [p for p in (args.json, args.save) if p is not None]
 
 
 def _write_plots(result: SolveResult, out: Path, spec: ProblemSpec) -> list[Path]:

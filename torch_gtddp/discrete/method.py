@@ -8,9 +8,7 @@ from typing import Callable
 import torch
 from torch import Tensor
 
-from torch_gtddp.backward import backward_pass
-from torch_gtddp.compiled import compiled
-from torch_gtddp.derivatives import (
+from torch_gtddp.core.derivatives import (
     cost_expansion,
     dynamics_jacobians,
     evaluate_at_knots,
@@ -18,11 +16,13 @@ from torch_gtddp.derivatives import (
     over_members,
     terminal_expansion,
 )
-from torch_gtddp.discretization import STEP_MAPS
-from torch_gtddp.forward import linearized_update, policy_rollout, rollout
-from torch_gtddp.options import SolverOptions
-from torch_gtddp.problem import Problem
-from torch_gtddp.trajectory import Policy, Trajectory
+from torch_gtddp.core.options import SolverOptions
+from torch_gtddp.core.problem import Problem
+from torch_gtddp.core.trajectory import Policy, Trajectory
+from torch_gtddp.discrete.backward import backward_pass
+from torch_gtddp.discrete.compiled import compiled
+from torch_gtddp.discrete.discretization import STEP_MAPS
+from torch_gtddp.discrete.forward import linearized_update, policy_rollout, rollout
 
 
 def step_map(problem: Problem, options: SolverOptions) -> Callable:
@@ -99,3 +99,19 @@ def forward(
         u, v = linearized_update(nominal, policy, options.gamma)
         traj = Trajectory(rollout(step, nominal.x[:, 0], u, v, problem.times), u, v)
     return traj, trajectory_cost(problem, traj, params, options)
+
+
+class DiscreteMethod:
+    """Discrete-time GT-DDP (Sec. III, eqs. 25-37) as a `Method`: every option applies."""
+
+    name = "discrete"
+    fixed_settings: dict = {}
+
+    @staticmethod
+    def control_samples(num_steps: int) -> int:
+        return num_steps
+
+    initial = staticmethod(initial)
+    initial_from = staticmethod(initial_from)
+    backward = staticmethod(backward)
+    forward = staticmethod(forward)

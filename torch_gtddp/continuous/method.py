@@ -48,8 +48,11 @@ import torch
 from torch import Tensor
 from torchdiffeq import odeint
 
-from torch_gtddp import rosenbrock
-from torch_gtddp.derivatives import (
+from torch_gtddp.continuous import rosenbrock
+from torch_gtddp.continuous.interpolation import NominalPath, linear, locate, time_major
+from torch_gtddp.continuous.stages import StageCache
+from torch_gtddp.core.checks import require_definite
+from torch_gtddp.core.derivatives import (
     cost_expansion,
     dynamics_jacobians,
     evaluate_at_knots,
@@ -58,13 +61,11 @@ from torch_gtddp.derivatives import (
     over_members,
     terminal_expansion,
 )
-from torch_gtddp.interpolation import NominalPath, linear, locate, time_major
-from torch_gtddp.options import SolverOptions
-from torch_gtddp.problem import Problem
-from torch_gtddp.regularization import regularize_hessian
-from torch_gtddp.saddle import saddle_point_policy, value_expansion
-from torch_gtddp.stages import StageCache
-from torch_gtddp.trajectory import Policy, Trajectory
+from torch_gtddp.core.options import SolverOptions
+from torch_gtddp.core.problem import Problem
+from torch_gtddp.core.regularization import regularize_hessian
+from torch_gtddp.core.saddle import saddle_point_policy, value_expansion
+from torch_gtddp.core.trajectory import Policy, Trajectory
 
 
 def initial(problem: Problem, options: SolverOptions) -> tuple[Trajectory, Tensor]:
@@ -504,18 +505,42 @@ def _require_saddle_curvature(problem: Problem, traj: Trajectory, members: Tenso
     """Raise unless L_uu > 0 and L_vv < 0 at every grid time of ``traj`` for the ``members`` (B,)."""
     n, m_u = problem.n, problem.m_u
     _, _, hess = cost_expansion(problem.running_cost, traj.x, traj.u, traj.v, problem.times, problem.params)
-    blocks = [("L_uu", "positive", hess[..., n : n + m_u, n : n + m_u])]
+    context = " along the whole initial nominal (continuous GT-DDP takes Q_uu = L_uu, Q_vv = L_vv, eqs. 10e-f)"
+    require_definite("running_cost", "L_uu", "positive", hess[..., n : n + m_u, n : n + m_u],
+                     problem.times, members, context)
     if problem.m_v:
-        blocks.append(("L_vv", "negative", -hess[..., n + m_u :, n + m_u :]))
-    for name, kind, block in blocks:
-        eigenvalues = torch.linalg.eigvalsh(0.5 * (block + block.mT))  # (B, N+1, m)
-        bad = ~(eigenvalues > 0).all(dim=-1) & members[:, None]
-        if bad.any():
-            b, k = (int(i) for i in bad.nonzero()[0])
-            sign = 1 if kind == "positive" else -1
-            raise ValueError(
-                f"running_cost: expected {name} {kind} definite along the whole initial nominal "
-                f"(continuous GT-DDP takes Q_uu = L_uu, Q_vv = L_vv, eqs. 10e-f, 38-39), got "
-                f"eigenvalues {(sign * eigenvalues[b, k]).tolist()} for batch member {b} at "
-                f"t = {float(problem.times[k]):.6g} (grid time {k} of {problem.num_steps})"
-            )
+        require_definite("running_cost", "L_vv", "negative", hess[..., n + m_u :, n + m_u :],
+                         problem.times, members, context)
+
+
+class ContinuousMethod:
+    """Continuous-time GT-DDP (Sec. II, Algorithm 1) as a `Method`.
+
+    It runs with the fixed gamma, Remark 2 alone and no compile. Backtracking's test compares
+    the actual cost with the value ODEs' prediction, which differ by the O(dt^2) error of
+    re-sampling the controls on the grid, so it stalls near the end; adaptive
+    regularisation and compile work on the discrete knot recursion.
+    """
+
+    name = "continuous"
+    fixed_settings = {"step_rule": "fixed", "regularization": "remark2", "compile": False}
+
+    @staticmethod
+    def control_samples(num_steps: int) -> int:
+        return num_steps + 1  # piecewise-linear controls: a sample at every grid time
+
+    initial = staticmethod(initial)
+    initial_from = staticmethod(initial_from)
+    forward = staticmethod(forward)
+
+    @staticmethod
+    def backward(
+        problem: Problem,
+        nominal: Trajectory,
+        params: Tensor | None,
+        options: SolverOptions,
+        damping: tuple[Tensor, Tensor] | None = None,
+    ) -> Policy:
+        if damping is not None:
+            raise ValueError("damping: the continuous method has no state-space regularisation")
+        return backward(problem, nominal, params, options)

@@ -2,21 +2,15 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
-METHODS = ("discrete", "continuous")
+from torch_gtddp.core.checks import require_choice, require_int, require_positive
+
 STEP_RULES = ("fixed", "backtracking")
 FORWARD_PASSES = ("nonlinear", "linearized")
 INTEGRATORS = ("euler", "rk4")
 REGULARIZATIONS = ("remark2", "adaptive")
 ODE_SOLVERS = ("dopri5", "rosenbrock23")
-# Settings the continuous method does not take, with the value it runs with. Backtracking:
-# its actual cost differs from the value ODEs' prediction by the O(dt^2) error of
-# re-sampling the controls on the grid, so the agreement test stalls near the end. Adaptive
-# regularisation and compile work on the discrete knot recursion.
-DISCRETE_ONLY = {"step_rule": "fixed", "regularization": "remark2", "compile": False}
-
 
 @dataclass(frozen=True)
 class SolverOptions:
@@ -28,7 +22,7 @@ class SolverOptions:
         gamma: step multiplier on the feed-forward terms, in (0, 1]; the paper uses 0.8.
         step_rule: "fixed" takes gamma every iteration (the paper); "backtracking" halves
             it, up to ``backtracks`` times, until the actual cost change agrees with the
-            local model's prediction (see `torch_gtddp.step`).
+            local model's prediction (see `torch_gtddp.solver.step`).
         backtracks: most halvings of gamma per iteration under "backtracking".
         model_agreement: accepted |actual - predicted change| relative to the size of the
             predicted terms, under "backtracking".
@@ -48,15 +42,15 @@ class SolverOptions:
             mu_u is raised when no step is accepted (needs ``step_rule="backtracking"`` to
             detect), and the step retried. mu_v is halved after an accepted step, mu_u after
             a full one (gamma as given); either drops to 0 below ``mu_min``. A member whose
-            mu_u passes ``mu_max`` is stalled. See `torch_gtddp.damping`.
+            mu_u passes ``mu_max`` is stalled. See `torch_gtddp.solver.damping`.
         mu_min, mu_max: the smallest non-zero and the largest mu of "adaptive".
         max_state: a rollout with any |x| above this, or non-finite, marks the member diverged.
         ode_solver: the continuous method's integrator: "dopri5" (torchdiffeq, explicit) or
-            "rosenbrock23" (`torch_gtddp.rosenbrock`, linearly implicit, for stiff problems
+            "rosenbrock23" (`torch_gtddp.continuous.rosenbrock`, linearly implicit, for stiff problems
             such as the quadrotor flip, whose value ODEs hold dopri5 to 2e-4 s steps).
         rtol, atol: tolerances of the continuous method's integrations.
         compile: run the discrete method's derivative evaluations, knot recursion and
-            rollout knots through torch.compile (`torch_gtddp.compiled`); same values to
+            rollout knots through torch.compile (`torch_gtddp.discrete.compiled`); same values to
             rounding, faster for large batches after a one-off compile of tens of seconds.
     """
 
@@ -82,36 +76,25 @@ class SolverOptions:
     mu_max: float = 1e10
 
     def __post_init__(self) -> None:
-        _require_choice("method", self.method, METHODS)
-        _require_choice("forward_pass", self.forward_pass, FORWARD_PASSES)
-        _require_choice("integrator", self.integrator, INTEGRATORS)
-        _require_choice("step_rule", self.step_rule, STEP_RULES)
-        _require_choice("regularization", self.regularization, REGULARIZATIONS)
-        _require_choice("ode_solver", self.ode_solver, ODE_SOLVERS)
+        require_choice("forward_pass", self.forward_pass, FORWARD_PASSES)
+        require_choice("integrator", self.integrator, INTEGRATORS)
+        require_choice("step_rule", self.step_rule, STEP_RULES)
+        require_choice("regularization", self.regularization, REGULARIZATIONS)
+        require_choice("ode_solver", self.ode_solver, ODE_SOLVERS)
         if not isinstance(self.compile, bool):
             raise ValueError(f"compile: expected True or False, got {self.compile!r}")
-        if self.method == "continuous":
-            for name, plain in DISCRETE_ONLY.items():
-                if getattr(self, name) != plain:
-                    raise ValueError(
-                        f"{name}: {getattr(self, name)!r} is only available with method='discrete', "
-                        "got method='continuous'"
-                    )
-        if not isinstance(self.backtracks, int) or isinstance(self.backtracks, bool) or self.backtracks < 0:
-            raise ValueError(f"backtracks: expected an integer >= 0, got {self.backtracks!r}")
-        if not isinstance(self.max_iter, int) or isinstance(self.max_iter, bool) or self.max_iter < 0:
-            raise ValueError(f"max_iter: expected an integer >= 0, got {self.max_iter!r}")
+        require_int("backtracks", self.backtracks, 0)
+        require_int("max_iter", self.max_iter, 0)
         if not (isinstance(self.gamma, (int, float)) and 0 < self.gamma <= 1):
             raise ValueError(f"gamma: expected a number in (0, 1], got {self.gamma!r}")
         for name in ("tol_cost", "tol_control", "xi_u", "xi_v", "max_state", "rtol", "atol", "model_agreement",
                      "mu_min", "mu_max"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")
+            require_positive(name, getattr(self, name))
         if self.mu_max < self.mu_min:
             raise ValueError(f"mu_max: expected >= mu_min = {self.mu_min!r}, got {self.mu_max!r}")
+        # Each formulation declares what it supports; they live above this module, which
+        # they import, hence the import here.
+        from torch_gtddp.core.method import require_supported
+        from torch_gtddp.solver.methods import method_named
 
-
-def _require_choice(name: str, value: object, choices: tuple[str, ...]) -> None:
-    if value not in choices:
-        raise ValueError(f"{name}: expected one of {choices}, got {value!r}")
+        require_supported(method_named(self.method), self)

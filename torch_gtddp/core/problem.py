@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Callable
 
 import torch
 from torch import Tensor
 
-from torch_gtddp.derivatives import cost_expansion, evaluate_over_members
+from torch_gtddp.core.checks import require_definite, require_finite, require_int, require_positive
+
+# Only to validate the functions at construction: call them once, and L's curvature at t = 0.
+from torch_gtddp.core.derivatives import cost_expansion, evaluate_over_members
 
 # Per-sample signatures; when `Problem.params` is given, each function takes the member's
 # parameter vector p (P,) as one more, last, argument.
@@ -66,14 +68,9 @@ class Problem:
 
     def __post_init__(self) -> None:
         for name in ("n", "m_u", "m_v"):
-            value = getattr(self, name)
-            low = 1 if name != "m_v" else 0
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise ValueError(f"{name}: expected an integer >= {low}, got {value!r}")
-        if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"dt: expected a finite number > 0, got {self.dt!r}")
-        if not (isinstance(self.t_f, (int, float)) and math.isfinite(self.t_f) and self.t_f > 0):
-            raise ValueError(f"t_f: expected a finite number > 0, got {self.t_f!r}")
+            require_int(name, getattr(self, name), 0 if name == "m_v" else 1)
+        require_positive("dt", self.dt)
+        require_positive("t_f", self.t_f)
         steps = self.t_f / self.dt
         if abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
             raise ValueError(
@@ -113,9 +110,7 @@ class Problem:
             raise ValueError(f"x0: expected shape (B, {self.n}) with B >= 1, got {tuple(self.x0.shape)}")
         if not x0.is_floating_point():
             raise ValueError(f"x0: expected a floating-point tensor, got dtype {x0.dtype}")
-        if not torch.isfinite(x0).all():
-            bad = (~torch.isfinite(x0)).any(dim=1).nonzero().flatten().tolist()
-            raise ValueError(f"x0: expected finite values, members {bad} contain NaN or inf")
+        require_finite("x0", x0)
         object.__setattr__(self, "x0", x0)
 
     def _check_controls(self) -> None:
@@ -138,7 +133,10 @@ class Problem:
         if not isinstance(p, Tensor) or p.ndim != 2 or p.shape[0] != self.batch_size:
             got = tuple(p.shape) if isinstance(p, Tensor) else type(p).__name__
             raise ValueError(f"params: expected shape (B, P) with B = {self.batch_size}, got {got}")
-        object.__setattr__(self, "params", p.to(device=self.device))
+        if not p.is_floating_point():
+            raise ValueError(f"params: expected a floating-point tensor, got dtype {p.dtype}")
+        require_finite("params", p)
+        object.__setattr__(self, "params", p.to(dtype=self.dtype, device=self.device))
 
     def _check_functions(self) -> None:
         """Call each user function once per member at t = 0 to check shapes and L's curvature."""
@@ -157,32 +155,18 @@ class Problem:
                 raise ValueError(
                     f"{name}: expected a per-sample output of shape {shape}, got {tuple(out.shape[1:])}"
                 )
-            if self.batched and name == "dynamics":
+            if self.batched and name != "terminal_cost":  # the rollouts call these two batched
                 direct = fn(*args[:3], t[0], *(() if self.params is None else (self.params,)))
                 if tuple(direct.shape) != tuple(out.shape) or not torch.allclose(direct, out, equal_nan=True):
                     raise ValueError(
-                        "batched: the dynamics called on the whole batch disagree with their "
+                        f"batched: the {name} called on the whole batch disagree with their "
                         "per-sample values; pass batched=False"
                     )
         _, _, hess = cost_expansion(
             self.running_cost, x[:, None], u[:, None], v[:, None], t[:1], params=self.params
         )
         n, m_u = self.n, self.m_u
-        l_uu = hess[:, 0, n : n + m_u, n : n + m_u]
-        _require_definite("running_cost", "L_uu", "positive", l_uu)
+        require_definite("running_cost", "L_uu", "positive", hess[:, :, n : n + m_u, n : n + m_u], t[:1])
         if self.m_v:
-            l_vv = hess[:, 0, n + m_u :, n + m_u :]
-            _require_definite("running_cost", "L_vv", "negative", -l_vv)
+            require_definite("running_cost", "L_vv", "negative", hess[:, :, n + m_u :, n + m_u :], t[:1])
 
-
-def _require_definite(arg: str, block: str, kind: str, matrix: Tensor) -> None:
-    """Raise unless every (B, m, m) ``matrix`` is positive definite (after the sign flip for L_vv)."""
-    eigenvalues = torch.linalg.eigvalsh(0.5 * (matrix + matrix.mT))
-    bad = ~(eigenvalues > 0).all(dim=-1)
-    if bad.any():
-        member = int(bad.nonzero()[0])
-        sign = 1 if kind == "positive" else -1
-        raise ValueError(
-            f"{arg}: expected {block} {kind} definite (paper eqs. 38-39), got eigenvalues "
-            f"{(sign * eigenvalues[member]).tolist()} for batch member {member} at t = 0"
-        )

@@ -5,11 +5,11 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from torch_gtddp import smallmat
-from torch_gtddp.compiled import compiled
-from torch_gtddp.regularization import regularize_hessian
-from torch_gtddp.saddle import saddle_point_policy, value_expansion
-from torch_gtddp.trajectory import Policy
+from torch_gtddp.core import smallmat
+from torch_gtddp.core.regularization import regularize_hessian
+from torch_gtddp.core.saddle import saddle_point_policy, value_expansion
+from torch_gtddp.core.trajectory import Policy
+from torch_gtddp.discrete.compiled import compiled
 
 
 def knot_step(

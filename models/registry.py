@@ -1,0 +1,80 @@
+"""The ready-made problems by name: what the command line can build, with each one's defaults."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+from torch_gtddp.core.problem import Problem
+from torch_gtddp.models.pendulum import pendulum_problem
+from torch_gtddp.models.quadrotor_flip import STATE_NAMES as QUADROTOR_STATE_NAMES
+from torch_gtddp.models.quadrotor_flip import quadrotor_flip_problem
+from torch_gtddp.models.vehicles import vehicle_params
+
+
+@dataclass(frozen=True)
+class ProblemSpec:
+    """A ready-made problem.
+
+    Attributes:
+        factory: makes the Problem from keywords; every factory takes dt, t_f, R_v,
+            adversary, batch, spread, dtype and device.
+        state_names: plot titles of the states.
+        defaults: the problem's own values, keyed by the factory's keywords (dt, t_f, R_v,
+            spread) and by `SolverOptions` fields (gamma, max_iter, step_rule, ...). A
+            method's fixed settings (`Method.fixed_settings`) override them.
+        describe_member: a short label of member b's start, for summary tables.
+        derived_defaults: solver defaults that depend on the factory's keywords (such as the
+            integrator a vehicle's motors need at a dt); they come before ``defaults``.
+    """
+
+    factory: Callable[..., Problem]
+    state_names: Sequence[str]
+    defaults: dict
+    describe_member: Callable[[Problem, int], str]
+    derived_defaults: Callable[[dict], dict] = field(default=lambda settings: {})
+
+
+def _pendulum_member(problem: Problem, b: int) -> str:
+    return f"theta0={float(problem.x0[b, 0]):.4f}"
+
+
+def _quadrotor_member(problem: Problem, b: int) -> str:
+    x, y, z = (float(c) for c in problem.x0[b, :3])
+    return f"r0=({x:.3f},{y:.3f},{z:.3f})"
+
+
+def _quadrotor_integrator(settings: dict) -> dict:
+    """Explicit Euler for GRASP's 50 ms motors; RK4 where Euler is unstable on the motor
+    rows (rotorpy's 5 ms motors at dt = 0.01: k_m dt = 2)."""
+    vehicle = vehicle_params(settings.get("vehicle", "grasp"))
+    return {"integrator": vehicle.stable_integrator(settings["dt"])}
+
+
+PROBLEMS: dict[str, ProblemSpec] = {
+    "pendulum": ProblemSpec(
+        factory=pendulum_problem,
+        state_names=("theta [rad]", "theta_dot [rad/s]"),
+        defaults=dict(dt=0.01, t_f=1.0, R_v=1.0, spread=0.5, gamma=0.8, max_iter=100),
+        describe_member=_pendulum_member,
+    ),
+    "quadrotor": ProblemSpec(
+        factory=quadrotor_flip_problem,
+        state_names=QUADROTOR_STATE_NAMES,
+        # With the paper's fixed gamma and Remark 2 alone the discrete flip diverges at
+        # iteration 2 (README); backtracking with adaptive regularisation completes it. The
+        # continuous value ODEs are stiff (modes near 1e4 1/s): dopri5 takes 2e-4 s steps.
+        defaults=dict(dt=0.01, t_f=2.0, R_v=5e-4, spread=0.5, gamma=0.5, max_iter=50,
+                      step_rule="backtracking", regularization="adaptive",
+                      ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6),
+        describe_member=_quadrotor_member,
+        derived_defaults=_quadrotor_integrator,
+    ),
+}
+
+
+def problem_spec(name: str) -> ProblemSpec:
+    """The ready-made problem called ``name``; a ValueError lists the names otherwise."""
+    if name not in PROBLEMS:
+        raise ValueError(f"problem: expected one of {tuple(PROBLEMS)}, got {name!r}")
+    return PROBLEMS[name]

@@ -1,0 +1,1 @@
+"""Discrete-time GT-DDP (Sec. III): the Theta recursion, its rollouts and step maps."""

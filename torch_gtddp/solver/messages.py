@@ -1,0 +1,74 @@
+"""Each member's status and the sentence that explains it, from the solver's final state."""
+
+from __future__ import annotations
+
+from torch import Tensor
+
+from torch_gtddp.core.options import SolverOptions
+from torch_gtddp.core.result import Status
+from torch_gtddp.solver.state import CODES, SolverState
+
+
+def describe_members(
+    state: SolverState, no_saddle_knots: Tensor, options: SolverOptions
+) -> tuple[tuple[Status, ...], tuple[str, ...]]:
+    """The B statuses and messages of a finished solve.
+
+    ``no_saddle_knots`` (B,): knots of the returned trajectory where the unregularised
+    Theta_vv is not negative definite; a member that converged or ran out of iterations
+    there is reported `Status.NO_SADDLE_POINT`.
+    """
+    statuses, messages = [], []
+    for b, code in enumerate(state.code.tolist()):
+        status, message = _describe(CODES[code], b, state, int(no_saddle_knots[b]), options)
+        statuses.append(status)
+        messages.append(message)
+    return tuple(statuses), tuple(messages)
+
+
+def _describe(
+    status: Status, b: int, state: SolverState, no_saddle: int, options: SolverOptions
+) -> tuple[Status, str]:
+    if status is Status.STALLED:
+        return status, _stalled(options, int(state.iterations[b]))
+    if status is Status.DIVERGED:
+        return status, _diverged(options, int(state.stopped_at[b]))
+    ending = _ending(status, b, state, options)
+    if no_saddle:
+        return Status.NO_SADDLE_POINT, _no_saddle(no_saddle, float(state.mu_v[b]), options, ending)
+    return status, ending
+
+
+def _stalled(options: SolverOptions, iteration: int) -> str:
+    damped = f" even with mu_u above mu_max={options.mu_max:g}" if options.regularization == "adaptive" else ""
+    return (
+        f"stalled at iteration {iteration}: no gamma down to {options.gamma * 0.5**options.backtracks:.1e} "
+        f"gave a cost change that the local model predicts{damped}; returned the last accepted iterate"
+    )
+
+
+def _diverged(options: SolverOptions, iteration: int) -> str:
+    if iteration == 0:
+        return "diverged: the initial rollout (or the backward pass along it) is non-finite or beyond max_state"
+    return (
+        f"diverged: the pass at iteration {iteration} gave a non-finite value or |x| > {options.max_state:g}; "
+        "returned the last sane iterate"
+    )
+
+
+def _ending(status: Status, b: int, state: SolverState, options: SolverOptions) -> str:
+    figures = f"relative cost change {float(state.change[b]):.1e}, control step {float(state.step[b]):.1e}"
+    if status is Status.CONVERGED:
+        return f"converged in {int(state.iterations[b])} iterations ({figures})"
+    return f"reached max_iter={options.max_iter} ({figures})"
+
+
+def _no_saddle(knots: int, mu_v: float, options: SolverOptions, ending: str) -> str:
+    how = (
+        f"the returned gains are those of the regularised game, mu_v = {mu_v:.2g}"
+        if options.regularization == "adaptive" else "Remark 2 regularised it"
+    )
+    return (
+        f"no saddle point: Theta_vv is not negative definite at {knots} knots of the returned "
+        f"trajectory ({how}); {ending}"
+    )

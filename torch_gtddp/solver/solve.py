@@ -1,0 +1,147 @@
+"""`solve`: the GT-DDP iteration over a batch, each member with its own convergence and status."""
+
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+from torch_gtddp.core.method import Method
+from torch_gtddp.core.options import SolverOptions
+from torch_gtddp.core.problem import Problem
+from torch_gtddp.core.result import SolveResult
+from torch_gtddp.core.trajectory import Trajectory
+from torch_gtddp.solver.damping import damped_step, relax_after_step
+from torch_gtddp.solver.messages import describe_members
+from torch_gtddp.solver.methods import method_named
+from torch_gtddp.solver.state import SolverState
+from torch_gtddp.solver.step import take_step
+
+Progress = Callable[[int, Tensor, int], None]  # (iteration, cost (B,), members still running)
+
+
+def solve(
+    problem: Problem,
+    *,
+    options: SolverOptions = SolverOptions(),
+    progress: Progress | None = None,
+    warm_start: SolveResult | None = None,
+) -> SolveResult:
+    """Solve every member of ``problem`` by GT-DDP (DDP when ``problem.m_v == 0``).
+
+    Each iteration runs a backward pass and a forward pass on the members still running
+    only; a member stops when it converges (both ``tol_cost`` and ``tol_control`` met) or
+    diverges (a non-finite pass or a state beyond ``max_state``: it keeps its last sane
+    iterate). With the discrete method each member so ends exactly as it would alone; the
+    continuous method's members share the adaptive ODE step, so they end as they would
+    alone to within the integration tolerance.
+
+    ``warm_start``: a result on the same grid (either method) to start from instead of
+    rolling out ``u_init``: its trajectory, tracked from this problem's x0 by its feedback
+    gains, u = u_w + K_u (x - x_w), v likewise, under this problem's dynamics and method.
+    Tracking, not replaying the controls open loop, keeps an unstable manoeuvre on course
+    (the discrete flip's controls replayed in continuous time miss the goal by 5.9 m).
+    """
+    method = method_named(options.method)
+    started = time.perf_counter()
+    eps = torch.finfo(problem.dtype).eps
+    tol_cost, tol_control = max(options.tol_cost, 100 * eps), max(options.tol_control, 100 * eps)
+    adaptive = options.regularization == "adaptive"
+
+    if warm_start is None:
+        nominal, cost = method.initial(problem, options)
+    else:
+        nominal, cost = method.initial_from(problem, *_warm_start(problem, warm_start, method), options)
+    state = SolverState.start(nominal, cost, options.max_state)
+    history, iteration_times, method_stats = [cost.clone()], [], []
+
+    for it in range(1, options.max_iter + 1):
+        idx = state.running()
+        if idx.numel() == 0:
+            break
+        tic = time.perf_counter()
+        params = None if problem.params is None else problem.params[idx]
+        old, old_cost = state.nominal.select(idx), state.cost[idx]
+        if adaptive:
+            policy, new, new_cost, gamma = damped_step(
+                method, problem, old, old_cost, params, options, idx, state.mu_u, state.mu_v
+            )
+        else:
+            policy = method.backward(problem, old, params, options)
+            new, new_cost, gamma = take_step(method, problem, old, old_cost, policy, params, options)
+        accepted = state.update(idx, it, policy, new, new_cost, gamma, options.max_state, tol_cost, tol_control)
+        if adaptive:
+            relax_after_step(state.mu_u, state.mu_v, idx, accepted, gamma, options)
+
+        history.append(state.cost.clone())
+        iteration_times.append(time.perf_counter() - tic)
+        method_stats.append({**policy.stats, "gamma_mean": float(gamma.mean())})
+        if progress is not None:
+            progress(it, state.cost, int(state.running().numel()))
+
+    # The gains are those of the game the last steps were taken in (regularised if adaptive);
+    # the saddle-point check is on the game itself, without the regularisation.
+    bare = method.backward(problem, state.nominal, problem.params, options)
+    damping = (state.mu_u, state.mu_v) if adaptive else None
+    final = method.backward(problem, state.nominal, problem.params, options, damping) if adaptive else bare
+    state.finish(final.finite)
+    status, messages = describe_members(state, bare.no_saddle, options)
+    m_u = problem.m_u
+    return SolveResult(
+        x=state.nominal.x,
+        u=state.nominal.u,
+        v=state.nominal.v,
+        l_u=final.l[..., :m_u],
+        K_u=final.K[..., :m_u, :],
+        l_v=final.l[..., m_u:],
+        K_v=final.K[..., m_u:, :],
+        times=problem.times,
+        cost=state.cost,
+        cost_history=torch.stack(history, dim=1),
+        iterations=state.iterations,
+        status=status,
+        messages=messages,
+        clamped_u=state.clamped_u,
+        clamped_v=state.clamped_v,
+        no_saddle_knots=bare.no_saddle,
+        wall_time_s=time.perf_counter() - started,
+        method=options.method,
+        stats={"iteration_time_s": iteration_times, **_collect(method_stats),
+               **({"mu_u": state.mu_u.tolist(), "mu_v": state.mu_v.tolist()} if adaptive else {})},
+        options=options,
+        problem_sizes=dict(n=problem.n, m_u=problem.m_u, m_v=problem.m_v, num_steps=problem.num_steps,
+                           dt=problem.dt, t_f=problem.t_f),
+    )
+
+
+def _warm_start(problem: Problem, result: SolveResult, method: Method) -> tuple[Trajectory, Tensor]:
+    """``result``'s trajectory, starting at this problem's x0, and its stacked feedback gains,
+    with as many control samples as ``method`` keeps (discrete N, continuous N+1: the last
+    is held or dropped)."""
+    B, N = problem.batch_size, problem.num_steps
+    shapes = (("x", problem.n, (N + 1,)), ("u", problem.m_u, (N, N + 1)), ("v", problem.m_v, (N, N + 1)))
+    for name, width, rows in shapes:
+        got = tuple(getattr(result, name).shape)
+        if got not in [(B, r, width) for r in rows]:
+            raise ValueError(
+                f"warm_start: expected {name} of shape (B={B}, {'N+1' if name == 'x' else 'N or N+1'}, "
+                f"{width}) with N={N}, got {got}: a result of a problem on the same grid"
+            )
+    samples = method.control_samples(N)
+
+    def resampled(a: Tensor) -> Tensor:
+        a = a.to(dtype=problem.dtype, device=problem.device)
+        return torch.cat([a, a[:, -1:]], dim=1) if a.shape[1] < samples else a[:, :samples]
+
+    u, v = resampled(result.u), resampled(result.v)
+    K = resampled(torch.cat([result.K_u, result.K_v], dim=-2))
+    x = result.x.to(dtype=problem.dtype, device=problem.device)
+    return Trajectory(torch.cat([problem.x0[:, None], x[:, 1:]], dim=1), u, v), K
+
+
+def _collect(stats: list[dict]) -> dict:
+    """Per-iteration method stats, one list per key."""
+    keys = {k for s in stats for k in s}
+    return {k: [s.get(k) for s in stats] for k in sorted(keys)}

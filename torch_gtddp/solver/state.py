@@ -1,0 +1,121 @@
+"""The solver's per-member state: where each member of the batch stands after each iteration."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from torch_gtddp.core.result import Status
+from torch_gtddp.core.trajectory import Policy, Trajectory
+
+# How a member stands, as an index into CODES; RUNNING is not a final status.
+RUNNING = 0
+CODES: tuple[Status | None, ...] = (None, Status.CONVERGED, Status.MAX_ITERATIONS, Status.DIVERGED, Status.STALLED)
+CONVERGED, MAX_ITERATIONS, DIVERGED, STALLED = (CODES.index(s) for s in CODES[1:])
+
+
+@dataclass
+class SolverState:
+    """Per-member figures of a solve in progress, all (B,) tensors on the problem's device.
+
+    Attributes:
+        nominal: the current nominal trajectory of every member.
+        cost: its cost J.
+        code: RUNNING, or the index in `CODES` of the status the member ended with.
+        iterations: iterations taken.
+        stopped_at: the iteration at which a member diverged (0: the initial rollout).
+        change: the last relative cost change |J_new - J_old| / |J_old|.
+        step: the last control step max|du| + max|dv|.
+        clamped_u, clamped_v: knot-iterations where Remark 2 clamped Theta_uu / Theta_vv.
+        mu_u, mu_v: the adaptive state-space regularisation (zero unless it is on).
+    """
+
+    nominal: Trajectory
+    cost: Tensor
+    code: Tensor
+    iterations: Tensor
+    stopped_at: Tensor
+    change: Tensor
+    step: Tensor
+    clamped_u: Tensor
+    clamped_v: Tensor
+    mu_u: Tensor
+    mu_v: Tensor
+
+    @staticmethod
+    def start(nominal: Trajectory, cost: Tensor, max_state: float) -> "SolverState":
+        """Every member running, except those whose first nominal is not sane (diverged)."""
+        sane = nominal.is_sane(max_state) & torch.isfinite(cost)
+        zeros = torch.zeros_like(cost, dtype=torch.long)
+        inf = torch.full_like(cost, float("inf"))
+        return SolverState(
+            nominal=nominal,
+            cost=cost,
+            code=torch.where(sane, RUNNING, DIVERGED),
+            iterations=zeros,
+            stopped_at=zeros.clone(),
+            change=inf,
+            step=inf.clone(),
+            clamped_u=zeros.clone(),
+            clamped_v=zeros.clone(),
+            mu_u=torch.zeros_like(cost),
+            mu_v=torch.zeros_like(cost),
+        )
+
+    def running(self) -> Tensor:
+        """Indices of the members still running."""
+        return (self.code == RUNNING).nonzero().flatten()
+
+    def update(
+        self,
+        idx: Tensor,
+        iteration: int,
+        policy: Policy,
+        new: Trajectory,
+        new_cost: Tensor,
+        gamma: Tensor,
+        max_state: float,
+        tol_cost: float,
+        tol_control: float,
+    ) -> Tensor:
+        """Record iteration ``iteration`` of members ``idx``: a step to ``new`` (cost
+        ``new_cost``) taken with ``gamma`` (0: none accepted) under ``policy``.
+
+        A diverged member (non-finite pass or a state beyond ``max_state``) and a stalled
+        one keep their old nominal. Returns which of ``idx`` accepted their step (bool).
+        """
+        diverged = ~policy.finite | ~(new.is_sane(max_state) & torch.isfinite(new_cost))
+        stalled = ~diverged & (gamma == 0)
+        accepted = ~diverged & ~stalled
+        old_cost = self.cost[idx]
+        tiny = torch.finfo(old_cost.dtype).tiny
+        self.change[idx] = (new_cost - old_cost).abs() / old_cost.abs().clamp_min(tiny)
+        self.step[idx] = largest_step(self.nominal.select(idx), new)
+        self.nominal = self.nominal.scatter(idx[accepted], new.select(accepted))
+        self.cost[idx[accepted]] = new_cost[accepted]
+        self.iterations[idx] = iteration
+        self.clamped_u[idx] += policy.clamped_u
+        self.clamped_v[idx] += policy.clamped_v
+        done = accepted & (self.change[idx] <= tol_cost) & (self.step[idx] <= tol_control)
+        self.code[idx[done]] = CONVERGED
+        self.code[idx[stalled]] = STALLED
+        self.code[idx[diverged]] = DIVERGED
+        self.stopped_at[idx[diverged]] = iteration
+        return accepted
+
+    def finish(self, finite: Tensor) -> None:
+        """After the last iteration: members still running reached max_iter; a member whose
+        final backward pass is not ``finite`` (B,) is diverged."""
+        self.code[self.code == RUNNING] = MAX_ITERATIONS
+        self.code[~finite] = DIVERGED
+
+
+def largest_step(old: Trajectory, new: Trajectory) -> Tensor:
+    """max_k |u_new - u_old| + max_k |v_new - v_old| per member, (B,)."""
+    total = torch.zeros(old.u.shape[0], dtype=old.u.dtype, device=old.u.device)
+    for a, b in ((old.u, new.u), (old.v, new.v)):
+        if a.shape[-1]:
+            total = total + (b - a).abs().flatten(1).amax(dim=1)
+    return torch.nan_to_num(total, nan=float("inf"))

@@ -1,0 +1,471 @@
+"""Flight logs: one flight per file (NPZ or CSV), checked on the way in.
+
+A log holds, per sample k = 0..T-1, SI units, world frame z up:
+
+    key                shape   meaning
+    t                  (T,)    time [s], strictly increasing, evenly sampled
+    pos, vel           (T, 3)  position [m], velocity [m/s], world frame
+    quat               (T, 4)  attitude body to world, scalar last (x, y, z, w)
+    body_rates         (T, 3)  angular velocity [rad/s], body frame
+    rotor_speeds       (T, 4)  rotor speeds [rad/s] (the state)
+    rotor_speeds_cmd   (T, 4)  rotor-speed command [rad/s] held over [t_k, t_k+1)
+    wind               (T, 3)  optional: wind velocity [m/s], world frame
+
+NPZ files hold these keys as arrays. CSV files have one header row and the columns
+``t, pos_0, pos_1, pos_2, vel_0, ..., quat_0..3, body_rates_0..2, rotor_speeds_0..3,
+rotor_speeds_cmd_0..3`` and optionally ``wind_0..2``. Extra keys or columns are ignored and
+named once in a warning.
+
+Every `FlightLog` is checked when it is built, so a broken file never silently enters
+training: a `ValueError` names the file and the row (the 0-based sample index) of the first
+problem found. Sanity ranges (`SANITY_LIMITS`) are generous bounds on what a small
+multirotor can do; a value beyond them is a unit mistake or a blow-up, not a flight.
+
+Attitude becomes the model's Z-X-Y Euler angles (``R = Rz(psi) Rx(phi) Ry(theta)``, as
+`torch_gtddp.models.quadrotor.rotation_matrix`), unwrapped over time. Quaternion sign flips
+between samples are harmless: q and -q give the same angles.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import warnings
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+LOG_KEYS = ("t", "pos", "vel", "quat", "body_rates", "rotor_speeds", "rotor_speeds_cmd")
+OPTIONAL_KEYS = ("wind",)
+
+# Columns per key; "t" is the only one-dimensional key.
+KEY_WIDTHS = {
+    "t": 0,
+    "pos": 3,
+    "vel": 3,
+    "quat": 4,
+    "body_rates": 3,
+    "rotor_speeds": 4,
+    "rotor_speeds_cmd": 4,
+    "wind": 3,
+}
+
+LOG_SUFFIXES = (".npz", ".csv")
+
+# Largest plausible values for a small multirotor, per sample. Norms for vectors, bounds
+# per entry for rotor speeds (which must also be >= 0). The hummingbird's rotors top out
+# at 1500 rad/s and a 2 pi flip stays far below 100 rad/s of body rate.
+SANITY_LIMITS = {
+    "pos": 1e3,  # |pos| [m]
+    "vel": 100.0,  # |vel| [m/s]
+    "body_rates": 100.0,  # |omega| [rad/s]
+    "rotor_speeds": 1e4,  # each rotor, in [0, 1e4] rad/s
+    "rotor_speeds_cmd": 1e4,
+    "wind": 50.0,  # |wind| [m/s]
+}
+
+QUATERNION_NORM_TOLERANCE = 1e-3  # | |q| - 1 | allowed per sample
+DT_TOLERANCE = 1e-3  # relative spread of the sampling step allowed
+
+
+@dataclass(frozen=True, eq=False)
+class FlightLog:
+    """One flight, SI units, world frame z up; float64 tensors on the CPU.
+
+    Construction checks dtypes and shapes only; `load_log` (and the simulator, through
+    `log_from_arrays`) also run the content checks of `check_log_arrays`.
+
+    Attributes:
+        t: (T,) time [s], strictly increasing, evenly sampled, T >= 2.
+        pos: (T, 3) position [m], world.
+        vel: (T, 3) velocity [m/s], world.
+        quat: (T, 4) attitude body to world, scalar last (x, y, z, w), unit norm.
+        body_rates: (T, 3) body angular velocity [rad/s].
+        rotor_speeds: (T, 4) rotor speeds [rad/s].
+        rotor_speeds_cmd: (T, 4) command [rad/s] applied over [t_k, t_k+1); the last row
+            is the command that would follow the last sample.
+        wind: (T, 3) wind velocity [m/s], world, or None.
+        source: the file path, or a label for a log made in memory.
+    """
+
+    t: Tensor
+    pos: Tensor
+    vel: Tensor
+    quat: Tensor
+    body_rates: Tensor
+    rotor_speeds: Tensor
+    rotor_speeds_cmd: Tensor
+    wind: Tensor | None
+    source: str
+
+    def __post_init__(self) -> None:
+        arrays = {key: getattr(self, key) for key in LOG_KEYS + OPTIONAL_KEYS if getattr(self, key) is not None}
+        for key, value in arrays.items():
+            if not isinstance(value, Tensor) or value.dtype != torch.float64 or value.device.type != "cpu":
+                got = f"{value.dtype} on {value.device}" if isinstance(value, Tensor) else type(value).__name__
+                raise ValueError(f"{self.source}: FlightLog.{key} must be a float64 CPU tensor, got {got}")
+        _check_keys_and_shapes({k: v.numpy() for k, v in arrays.items()}, self.source)
+
+    @property
+    def num_samples(self) -> int:
+        """T, the number of samples."""
+        return self.t.shape[0]
+
+    @property
+    def dt(self) -> float:
+        """The sampling step [s], (t_last - t_0) / (T - 1)."""
+        return float((self.t[-1] - self.t[0]) / (self.num_samples - 1))
+
+    def euler(self) -> Tensor:
+        """(T, 3) Z-X-Y Euler angles (phi, theta, psi) [rad], unwrapped over time."""
+        return unwrap_angles(euler_zxy_from_quaternion(self.quat), dim=0)
+
+    def states(self) -> Tensor:
+        """(T, 16) the quadrotor model's state [pos, euler ZXY, vel, body_rates, rotor_speeds].
+
+        The Euler angles are unwrapped over time, so a flip reads as a 2 pi pitch change.
+        """
+        return torch.cat((self.pos, self.euler(), self.vel, self.body_rates, self.rotor_speeds), dim=-1)
+
+
+# ---------------------------------------------------------------------------- attitude
+def euler_zxy_from_quaternion(quat: Tensor) -> Tensor:
+    """Z-X-Y Euler angles of a body-to-world quaternion.
+
+    Matches `torch_gtddp.models.quadrotor.rotation_matrix`: ``R = Rz(psi) Rx(phi) Ry(theta)``,
+    whose entries give ``R[2,1] = sin(phi)``, ``R[2,0] = -cos(phi) sin(theta)``,
+    ``R[2,2] = cos(phi) cos(theta)``, ``R[0,1] = -cos(phi) sin(psi)``, ``R[1,1] = cos(phi) cos(psi)``.
+
+    Args:
+        quat: (..., 4) quaternion (x, y, z, w), any sign; normalised here.
+
+    Returns:
+        (..., 3) angles (phi, theta, psi) [rad]: phi in [-pi/2, pi/2], theta and psi in (-pi, pi].
+    """
+    _check_last_dim("quat", quat, 4)
+    q = quat / torch.linalg.vector_norm(quat, dim=-1, keepdim=True)
+    x, y, z, w = q.unbind(-1)
+    r21 = 2.0 * (y * z + w * x)
+    r20 = 2.0 * (x * z - w * y)
+    r22 = 1.0 - 2.0 * (x * x + y * y)
+    r01 = 2.0 * (x * y - w * z)
+    r11 = 1.0 - 2.0 * (x * x + z * z)
+    # atan2 rather than asin for phi: accurate near +-90 deg, where asin loses digits.
+    phi = torch.atan2(r21, torch.sqrt(r20 * r20 + r22 * r22))
+    theta = torch.atan2(-r20, r22)
+    psi = torch.atan2(-r01, r11)
+    return torch.stack((phi, theta, psi), dim=-1)
+
+
+def quaternion_from_euler_zxy(euler: Tensor) -> Tensor:
+    """Body-to-world quaternion (x, y, z, w) of Z-X-Y Euler angles, ``q = q_z(psi) q_x(phi) q_y(theta)``.
+
+    Args:
+        euler: (..., 3) angles (phi, theta, psi) [rad].
+
+    Returns:
+        (..., 4) unit quaternion, scalar last; the sign is the product's (w may be negative).
+    """
+    _check_last_dim("euler", euler, 3)
+    half = 0.5 * euler
+    c, s = torch.cos(half), torch.sin(half)
+    zero = torch.zeros_like(half[..., 0])
+    q_x = torch.stack((s[..., 0], zero, zero, c[..., 0]), dim=-1)
+    q_y = torch.stack((zero, s[..., 1], zero, c[..., 1]), dim=-1)
+    q_z = torch.stack((zero, zero, s[..., 2], c[..., 2]), dim=-1)
+    return quaternion_product(quaternion_product(q_z, q_x), q_y)
+
+
+def quaternion_product(a: Tensor, b: Tensor) -> Tensor:
+    """Hamilton product ``a b`` of scalar-last quaternions (rotation b first, then a). (..., 4)."""
+    av, aw = a[..., :3], a[..., 3:]
+    bv, bw = b[..., :3], b[..., 3:]
+    vector = aw * bv + bw * av + torch.linalg.cross(av, bv, dim=-1)
+    scalar = aw * bw - (av * bv).sum(-1, keepdim=True)
+    return torch.cat((vector, scalar), dim=-1)
+
+
+def unwrap_angles(angles: Tensor, dim: int = 0) -> Tensor:
+    """Remove 2 pi jumps between neighbours along ``dim`` (as numpy.unwrap).
+
+    Each step is replaced by its equivalent in [-pi, pi); the first entry is kept.
+
+    Args:
+        angles: (...) angles [rad], any shape.
+        dim: the time dimension.
+
+    Returns:
+        a tensor of the same shape, continuous along ``dim``.
+    """
+    if angles.shape[dim] < 2:
+        return angles.clone()
+    steps = torch.diff(angles, dim=dim)
+    wrapped = torch.remainder(steps + math.pi, 2.0 * math.pi) - math.pi
+    correction = torch.cumsum(wrapped - steps, dim=dim)
+    first = angles.narrow(dim, 0, 1)
+    return torch.cat((first, angles.narrow(dim, 1, angles.shape[dim] - 1) + correction), dim=dim)
+
+
+# ---------------------------------------------------------------------------- checks
+def check_log_arrays(
+    arrays: dict[str, np.ndarray],
+    source: str,
+    *,
+    dt_tolerance: float = DT_TOLERANCE,
+    quat_tolerance: float = QUATERNION_NORM_TOLERANCE,
+) -> None:
+    """Raise ValueError, naming ``source`` and the first bad row, unless ``arrays`` is a sane flight.
+
+    Args:
+        arrays: key -> float array, the keys of `LOG_KEYS` and optionally ``wind``.
+        source: file path or label, quoted in every message.
+        dt_tolerance: largest allowed |t_k+1 - t_k - dt| / dt, dt the median step.
+        quat_tolerance: largest allowed | |q_k| - 1 |.
+    """
+    _check_keys_and_shapes(arrays, source)
+    t = arrays["t"]
+    count = t.shape[0]
+    for key, value in arrays.items():
+        bad = ~np.isfinite(value.reshape(count, -1)).all(axis=1)
+        if bad.any():
+            raise ValueError(f"{source}: row {_first(bad)}: '{key}' is not finite ({value[_first(bad)]})")
+
+    steps = np.diff(t)
+    if (steps <= 0).any():
+        row = _first(steps <= 0) + 1
+        raise ValueError(
+            f"{source}: row {row}: time does not increase (t = {float(t[row - 1])!r} then {float(t[row])!r})"
+        )
+    # Against the median step, so one gap is blamed on its own row rather than on every row.
+    dt = float(np.median(steps))
+    irregular = np.abs(steps - dt) > dt_tolerance * dt
+    if irregular.any():
+        row = _first(irregular) + 1
+        raise ValueError(
+            f"{source}: row {row}: irregular sampling, step {float(steps[row - 1])!r} s against the median "
+            f"{dt!r} s (relative tolerance {dt_tolerance})"
+        )
+
+    norm_error = np.abs(np.linalg.norm(arrays["quat"], axis=1) - 1.0)
+    if (norm_error > quat_tolerance).any():
+        row = _first(norm_error > quat_tolerance)
+        raise ValueError(
+            f"{source}: row {row}: quaternion {arrays['quat'][row]} has norm "
+            f"{float(np.linalg.norm(arrays['quat'][row]))!r}, not 1 within {quat_tolerance}"
+        )
+
+    for key in ("pos", "vel", "body_rates", "wind"):
+        if key in arrays:
+            size = np.linalg.norm(arrays[key], axis=1)
+            if (size > SANITY_LIMITS[key]).any():
+                row = _first(size > SANITY_LIMITS[key])
+                raise ValueError(
+                    f"{source}: row {row}: |{key}| = {float(size[row])!r} exceeds the sanity limit {SANITY_LIMITS[key]}"
+                )
+    for key in ("rotor_speeds", "rotor_speeds_cmd"):
+        value = arrays[key]
+        bad = ((value < 0) | (value > SANITY_LIMITS[key])).any(axis=1)
+        if bad.any():
+            row = _first(bad)
+            raise ValueError(f"{source}: row {row}: '{key}' = {value[row]} outside [0, {SANITY_LIMITS[key]}] rad/s")
+
+
+def _check_keys_and_shapes(arrays: dict[str, np.ndarray], source: str) -> None:
+    missing = [key for key in LOG_KEYS if key not in arrays]
+    if missing:
+        raise ValueError(f"{source}: missing key(s) {missing}; a log needs {list(LOG_KEYS)}")
+    t = arrays["t"]
+    if t.ndim != 1 or t.shape[0] < 2:
+        raise ValueError(f"{source}: 't' must have shape (T,) with T >= 2, got {t.shape}")
+    count = t.shape[0]
+    for key, value in arrays.items():
+        if key not in KEY_WIDTHS:
+            raise ValueError(f"{source}: unknown key '{key}'; a log holds {list(KEY_WIDTHS)}")
+        expected = (count,) if KEY_WIDTHS[key] == 0 else (count, KEY_WIDTHS[key])
+        if value.shape != expected:
+            raise ValueError(f"{source}: '{key}' must have shape {expected} (T = {count} from 't'), got {value.shape}")
+
+
+def _first(mask: np.ndarray) -> int:
+    return int(np.flatnonzero(mask)[0])
+
+
+# ---------------------------------------------------------------------------- files
+def load_log(
+    path: str | Path,
+    *,
+    dt_tolerance: float = DT_TOLERANCE,
+    quat_tolerance: float = QUATERNION_NORM_TOLERANCE,
+) -> FlightLog:
+    """Read and check one flight log, ``.npz`` or ``.csv`` by suffix.
+
+    Args:
+        path: the file.
+        dt_tolerance: relative spread of the sampling step allowed (see `check_log_arrays`).
+        quat_tolerance: | |q| - 1 | allowed per sample.
+
+    Returns:
+        the `FlightLog`, float64 CPU tensors, ``source = str(path)``.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: an unknown suffix, or a log that fails a check (naming the file and row).
+    """
+    path = Path(path)
+    _check_suffix(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no flight log at {path}")
+    arrays = _read_npz(path) if path.suffix.lower() == ".npz" else _read_csv(path)
+    return log_from_arrays(arrays, str(path), dt_tolerance=dt_tolerance, quat_tolerance=quat_tolerance)
+
+
+def load_logs(folder_or_paths: str | Path | Iterable[str | Path], **options) -> list[FlightLog]:
+    """Load every log of a folder (all ``*.npz`` and ``*.csv``, sorted by name) or of a list of files.
+
+    Args:
+        folder_or_paths: a folder, one file, or an iterable of files (loaded in the order given).
+        **options: passed to `load_log`.
+
+    Returns:
+        the logs, in order.
+
+    Raises:
+        ValueError: a folder with no log file, or an empty list.
+    """
+    if isinstance(folder_or_paths, (str, Path)):
+        place = Path(folder_or_paths)
+        if place.is_dir():
+            paths = sorted(p for p in place.iterdir() if p.is_file() and p.suffix.lower() in LOG_SUFFIXES)
+            if not paths:
+                raise ValueError(f"folder_or_paths: no *.npz or *.csv flight log in {place}")
+        else:
+            paths = [place]
+    else:
+        paths = [Path(p) for p in folder_or_paths]
+        if not paths:
+            raise ValueError("folder_or_paths: expected a folder or at least one file, got an empty list")
+    return [load_log(p, **options) for p in paths]
+
+
+def save_log(log: FlightLog, path: str | Path, *, overwrite: bool = False) -> Path:
+    """Write a log as ``.npz`` or ``.csv`` (by suffix), full float64 precision.
+
+    Args:
+        log: the flight.
+        path: the file to write; its folder is created if needed.
+        overwrite: replace an existing file; otherwise refuse.
+
+    Returns:
+        the path written.
+
+    Raises:
+        FileExistsError: ``path`` exists and ``overwrite`` is False.
+        ValueError: an unknown suffix, or ``log`` not a FlightLog.
+    """
+    if not isinstance(log, FlightLog):
+        raise ValueError(f"log: expected a FlightLog, got {type(log).__name__}")
+    path = Path(path)
+    _check_suffix(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {key: getattr(log, key).numpy() for key in LOG_KEYS + OPTIONAL_KEYS if getattr(log, key) is not None}
+    if path.suffix.lower() == ".npz":
+        with open(path, "wb") as handle:  # a handle, so numpy does not append its own suffix
+            np.savez(handle, **arrays)
+    else:
+        _write_csv(path, arrays)
+    return path
+
+
+def _check_suffix(path: Path) -> None:
+    if path.suffix.lower() not in LOG_SUFFIXES:
+        raise ValueError(f"path: expected a file ending in .npz or .csv, got {str(path)!r}")
+
+
+def log_from_arrays(arrays: dict[str, np.ndarray], source: str, **check_options) -> FlightLog:
+    """Check ``arrays`` with `check_log_arrays` and build the `FlightLog` (float64 CPU tensors).
+
+    Keys that are not log keys are ignored and named once in a warning.
+
+    Args:
+        arrays: key -> array (anything numpy converts to float64), shapes as in the module docstring.
+        source: file path or label, quoted in messages and kept as ``log.source``.
+        **check_options: ``dt_tolerance``, ``quat_tolerance`` of `check_log_arrays`.
+    """
+    known = LOG_KEYS + OPTIONAL_KEYS
+    extra = sorted(key for key in arrays if key not in known)
+    if extra:
+        warnings.warn(f"{source}: ignoring keys that are not flight-log keys: {extra}", stacklevel=3)
+    arrays = {key: np.asarray(value, dtype=np.float64) for key, value in arrays.items() if key in known}
+    check_log_arrays(arrays, source, **check_options)
+    tensors = {key: torch.from_numpy(np.ascontiguousarray(arrays[key])) for key in arrays}
+    return FlightLog(**{key: tensors.get(key) for key in known}, source=source)
+
+
+def _read_npz(path: Path) -> dict[str, np.ndarray]:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {key: data[key] for key in data.files}
+    except (OSError, ValueError) as error:  # truncated zip, pickled object arrays, ...
+        raise ValueError(f"{path}: not a readable .npz flight log ({error})") from error
+
+
+def _csv_columns(key: str) -> list[str]:
+    return [key] if KEY_WIDTHS[key] == 0 else [f"{key}_{j}" for j in range(KEY_WIDTHS[key])]
+
+
+def _read_csv(path: Path) -> dict[str, np.ndarray]:
+    with open(path, newline="") as handle:
+        reader = csv.reader(handle)
+        header = [name.strip() for name in next(reader, [])]
+        rows = []
+        for index, row in enumerate(reader):
+            if not row:
+                continue
+            if len(row) != len(header):
+                raise ValueError(f"{path}: row {index}: {len(row)} values for {len(header)} header columns")
+            try:
+                rows.append([float(value) for value in row])
+            except ValueError as error:
+                raise ValueError(f"{path}: row {index}: {error}") from error
+    if not header:
+        raise ValueError(f"{path}: empty CSV file; expected a header row")
+    table = np.array(rows, dtype=np.float64).reshape(len(rows), len(header))
+    position = {name: j for j, name in enumerate(header)}
+    arrays, used = {}, set()
+    for key in LOG_KEYS + OPTIONAL_KEYS:
+        columns = _csv_columns(key)
+        present = [c for c in columns if c in position]
+        if not present and key in OPTIONAL_KEYS:
+            continue
+        if len(present) != len(columns):
+            missing = [c for c in columns if c not in position]
+            raise ValueError(f"{path}: missing column(s) {missing} of key '{key}'")
+        values = table[:, [position[c] for c in columns]]
+        arrays[key] = values[:, 0] if KEY_WIDTHS[key] == 0 else values
+        used.update(columns)
+    # Extra columns travel as extra keys, so that log_from_arrays warns about them once.
+    for name in header:
+        if name not in used:
+            arrays[name] = table[:, position[name]]
+    return arrays
+
+
+def _write_csv(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    header = [column for key in arrays for column in _csv_columns(key)]
+    table = np.column_stack([arrays[key].reshape(arrays["t"].shape[0], -1) for key in arrays])
+    with open(path, "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(header)
+        # repr of a Python float is the shortest string that reads back to the same double.
+        writer.writerows([[repr(float(value)) for value in row] for row in table])
+
+
+def _check_last_dim(name: str, tensor: Tensor, size: int) -> None:
+    if tensor.shape[-1:] != (size,):
+        raise ValueError(f"{name} must have shape (..., {size}), got {tuple(tensor.shape)}")

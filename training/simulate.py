@@ -1,0 +1,468 @@
+"""Truth flights from the rotorpy simulator: seeded SE3-controller flights along varied paths, in wind.
+
+Each flight is rotorpy's ``Multirotor`` (aero on, ``control_abstraction="cmd_motor_speeds"``)
+flown by its stock ``SE3Control`` along a reference path drawn from the seed:
+
+* ``circle``: ``ThreeDCircularTraj``, radius 0.5-2 m, speed 0.5-3 m/s, a slow vertical wave;
+* ``figure_eight``: ``TwoDLissajous`` with y at twice the frequency of x, peak speed <= 3 m/s;
+* ``minsnap``: ``MinSnap`` through 3-5 random waypoints in a 4 x 4 x 2 m box, 0.5-2 m/s average;
+* ``hover``: ``HoverTraj`` at a point, started 0.1-0.5 m off it with a random velocity.
+
+Wind (``rotorpy.wind``): ``none``; ``constant`` (0.5-4 m/s horizontal, random direction,
++-0.3 m/s vertical); ``dryden`` (``DrydenGust``: mean 0-3 m/s horizontal, gust standard
+deviation 0.3-1.5 m/s horizontal and 0.1-0.5 m/s vertical); ``mixed`` draws one of the three
+per flight. Two facts about ``DrydenGust`` shape its use here: its filter is driven by
+uniform noise that is not scaled with dt, so ``sig_wind`` is not the standard deviation one
+gets; `dryden_unit_std` computes the realised standard deviation per unit ``sig_wind`` at the
+simulation step from the filter's impulse response, and ``sig_wind`` is scaled by it. And its
+horizontal time constant is about 12 s at 2 m altitude, so the filter is run for
+`DRYDEN_PRE_RUN` seconds before the flight starts, or every gust would start from zero.
+
+The loop is ours, not ``Environment.run``: at each sample t_k it takes the wind at t_k, the
+controller's command, clips it to the rotor limits as rotorpy does, records state, command
+and wind, and calls ``vehicle.step`` (rotorpy's own RK45 over [t_k, t_k+1) with that command
+and wind held). So ``rotor_speeds_cmd[k]`` is exactly the command applied over the step.
+
+Crashes: a flight whose state turns non-finite or exceeds rotorpy's own safety limits
+(|v| > 20 m/s or |omega| > 100 rad/s on any axis, ``rotorpy.simulate.safety_exit``) is
+thrown away and redrawn from the same seeded generator (``attempt`` in its settings counts
+the draws), up to `MAX_ATTEMPTS`.
+
+Determinism: each flight has its own ``numpy.random.Generator`` from
+``SeedSequence(seed).spawn``; rotorpy's Dryden filter draws from numpy's global generator,
+which is seeded from the flight's generator before the flight (and restored after).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from torch_gtddp.models.vehicles import VEHICLES, vehicle_params
+from torch_gtddp.training.logs import FlightLog, log_from_arrays, save_log
+
+WIND_KINDS = ("none", "constant", "dryden", "mixed")
+PATH_KINDS = ("circle", "figure_eight", "minsnap", "hover")
+FILE_FORMATS = ("npz", "csv")
+MAX_ATTEMPTS = 10
+DRYDEN_PRE_RUN = 60.0  # s, five horizontal time constants
+DRYDEN_ALTITUDE = 2.0  # m, sets the Dryden length scales
+SPEED_LIMIT = 20.0  # m/s per axis, rotorpy's safety_exit
+SPIN_LIMIT = 100.0  # rad/s per axis, rotorpy's safety_exit
+SETTINGS_FILE = "settings.json"
+
+
+def _rotorpy():
+    """Import rotorpy lazily: it is an optional dependency."""
+    try:
+        import rotorpy  # noqa: F401
+        from rotorpy.controllers.quadrotor_control import SE3Control
+        from rotorpy.vehicles.hummingbird_params import quad_params
+        from rotorpy.vehicles.multirotor import Multirotor
+    except ImportError as error:
+        raise ImportError(
+            f"simulating flights needs rotorpy: pip install 'torch-gtddp[sim]' (or pip install rotorpy) ({error})"
+        ) from error
+    return Multirotor, SE3Control, quad_params
+
+
+def rotorpy_version() -> str:
+    try:
+        return metadata.version("rotorpy")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def rotorpy_quad_params(vehicle: str) -> dict:
+    """rotorpy's parameter dict for one of our vehicles.
+
+    Starts from rotorpy's hummingbird dict (for the keys we do not model, such as its
+    controller gains) and writes our preset's physical numbers over it; for
+    ``rotorpy-hummingbird`` the result equals rotorpy's own dict (tests/test_vehicles.py
+    checks that the preset matches it).
+    """
+    _, _, base = _rotorpy()
+    p = vehicle_params(vehicle)
+    params = dict(base)
+    params.update(
+        mass=p.mass,
+        Ixx=p.inertia_xx,
+        Iyy=p.inertia_yy,
+        Izz=p.inertia_zz,
+        Ixy=0.0,
+        Iyz=0.0,
+        Ixz=0.0,
+        num_rotors=4,
+        rotor_pos={f"r{i + 1}": np.array([x, y, 0.0]) for i, (x, y) in enumerate(p.rotor_positions)},
+        rotor_directions=np.array(p.rotor_directions),
+        c_Dx=p.parasitic_drag[0],
+        c_Dy=p.parasitic_drag[1],
+        c_Dz=p.parasitic_drag[2],
+        k_eta=p.thrust_coefficient,
+        k_m=p.moment_coefficient,
+        k_d=p.rotor_drag_coefficient,
+        k_z=p.induced_inflow_coefficient,
+        k_h=p.translational_lift_coefficient,
+        k_flap=p.flapping_coefficient,
+        tau_m=1.0 / p.motor_gain,
+        rotor_speed_min=p.rotor_speed_min,
+        rotor_speed_max=p.rotor_speed_max,
+        motor_noise_std=0.0,
+    )
+    return params
+
+
+# ------------------------------------------------------------------ drawing settings
+def _uniform(rng: np.random.Generator, low: float, high: float) -> float:
+    return float(rng.uniform(low, high))
+
+
+def draw_path(rng: np.random.Generator) -> dict:
+    """A reference path's settings (JSON-able), kind uniform over `PATH_KINDS`."""
+    kind = PATH_KINDS[int(rng.integers(len(PATH_KINDS)))]
+    centre = [_uniform(rng, -2.0, 2.0), _uniform(rng, -2.0, 2.0), _uniform(rng, 1.0, 3.0)]
+    if kind == "circle":
+        radius = _uniform(rng, 0.5, 2.0)
+        speed = _uniform(rng, 0.5, 3.0)
+        return {
+            "kind": kind,
+            "center": centre,
+            "radius": [radius, radius, _uniform(rng, 0.0, 0.5)],
+            "freq": [speed / (2 * math.pi * radius)] * 2 + [_uniform(rng, 0.0, 0.3)],
+        }
+    if kind == "figure_eight":
+        A, B = _uniform(rng, 0.5, 2.0), _uniform(rng, 0.3, 1.5)
+        peak_speed = _uniform(rng, 0.5, 3.0)
+        omega = peak_speed / math.hypot(A, 2 * B)  # speed bound of (A w cos, 2 B w cos)
+        return {
+            "kind": kind, "A": A, "B": B, "a": omega, "b": 2 * omega, "delta": 0.0,
+            "x_offset": centre[0], "y_offset": centre[1], "height": centre[2],
+        }  # fmt: skip
+    if kind == "minsnap":
+        count = int(rng.integers(3, 6))
+        points = np.column_stack(
+            (rng.uniform(-2.0, 2.0, count), rng.uniform(-2.0, 2.0, count), rng.uniform(0.5, 2.5, count))
+        )
+        return {"kind": kind, "points": points.tolist(), "v_avg": _uniform(rng, 0.5, 2.0)}
+    offset = rng.normal(size=3)
+    offset *= _uniform(rng, 0.1, 0.5) / np.linalg.norm(offset)
+    return {
+        "kind": kind,
+        "x0": centre,
+        "start_offset": offset.tolist(),
+        "start_velocity": rng.uniform(-0.5, 0.5, size=3).tolist(),
+    }
+
+
+def draw_wind(rng: np.random.Generator, wind: str) -> dict:
+    """A wind's settings (JSON-able); ``mixed`` draws none, constant or dryden."""
+    kind = ("none", "constant", "dryden")[int(rng.integers(3))] if wind == "mixed" else wind
+    if kind == "none":
+        return {"kind": kind}
+    heading = _uniform(rng, -math.pi, math.pi)
+    if kind == "constant":
+        speed = _uniform(rng, 0.5, 4.0)
+        return {"kind": kind, "wind": [speed * math.cos(heading), speed * math.sin(heading), _uniform(rng, -0.3, 0.3)]}
+    mean = _uniform(rng, 0.0, 3.0)
+    return {
+        "kind": kind,
+        "avg_wind": [mean * math.cos(heading), mean * math.sin(heading), 0.0],
+        "gust_std": [_uniform(rng, 0.3, 1.5)] * 2 + [_uniform(rng, 0.1, 0.5)],
+        "altitude": DRYDEN_ALTITUDE,
+        "pre_run_s": DRYDEN_PRE_RUN,
+    }
+
+
+# ------------------------------------------------------------------ building rotorpy objects
+def build_trajectory(path: dict):
+    """The rotorpy trajectory object of `draw_path`'s settings."""
+    from rotorpy.trajectories.circular_traj import ThreeDCircularTraj
+    from rotorpy.trajectories.hover_traj import HoverTraj
+    from rotorpy.trajectories.lissajous_traj import TwoDLissajous
+    from rotorpy.trajectories.minsnap import MinSnap
+
+    kind = path["kind"]
+    if kind == "circle":
+        return ThreeDCircularTraj(
+            center=np.array(path["center"]), radius=np.array(path["radius"]), freq=np.array(path["freq"])
+        )
+    if kind == "figure_eight":
+        keys = ("A", "B", "a", "b", "delta", "x_offset", "y_offset", "height")
+        return TwoDLissajous(**{key: path[key] for key in keys})
+    if kind == "minsnap":
+        return MinSnap(np.array(path["points"]), v_avg=path["v_avg"], verbose=False)
+    return HoverTraj(x0=np.array(path["x0"]))
+
+
+def dryden_unit_std(dt: float, altitude: float = DRYDEN_ALTITUDE) -> np.ndarray:
+    """Stationary standard deviation (3,) [m/s] of rotorpy's Dryden gust per unit ``sig_wind`` at step dt.
+
+    rotorpy's filter (rotorpy/wind/dryden_utils.py, ``GustModelBase.run``) is
+    ``C1 y_k = C4 u_k + C5 u_k-1 + C6 u_k-2 - C2 y_k-1 - C3 y_k-2`` with u uniform on [-1, 1]
+    (variance 1/3); the output variance is 1/3 times the sum of the squared impulse response.
+    """
+    from rotorpy.wind.dryden_utils import DrydenWind
+    from scipy.signal import lfilter
+
+    wind = DrydenWind(0.0, 0.0, 0.0, 1.0, 1.0, 1.0, altitude)
+    stds = []
+    for gust in (wind.wx_gust, wind.wy_gust, wind.wz_gust):
+        if dt > gust.dt:
+            raise ValueError(f"rate: the Dryden filter needs a step <= {gust.dt} s, got {dt}")
+        c1 = 1.0 + 2 * gust.delta / dt + 4 * gust.gamma / dt**2
+        c2 = 2.0 - 8 * gust.gamma / dt**2
+        c3 = 1.0 - 2 * gust.delta / dt + 4 * gust.gamma / dt**2
+        b = np.array([gust.alpha + 2 * gust.beta / dt, 2 * gust.alpha, gust.alpha - 2 * gust.beta / dt]) / c1
+        impulse = np.zeros(int(400.0 / dt))  # 400 s: far beyond the ~12 s time constant
+        impulse[0] = 1.0
+        response = lfilter(b, [1.0, c2 / c1, c3 / c1], impulse)
+        stds.append(math.sqrt(np.sum(response**2) / 3.0))
+    return np.array(stds)
+
+
+def build_wind(wind: dict, dt: float):
+    """The rotorpy wind object of `draw_wind`'s settings; a Dryden gust comes pre-run.
+
+    Uses numpy's global generator (as rotorpy's Dryden filter does); seed it first.
+    """
+    from rotorpy.wind.default_winds import ConstantWind, NoWind
+
+    if wind["kind"] == "none":
+        return NoWind()
+    if wind["kind"] == "constant":
+        return ConstantWind(*wind["wind"])
+    from rotorpy.wind.dryden_winds import DrydenGust
+
+    sig_wind = np.array(wind["gust_std"]) / dryden_unit_std(dt, wind["altitude"])
+    gust = DrydenGust(dt=dt, avg_wind=np.array(wind["avg_wind"]), sig_wind=sig_wind, altitude=wind["altitude"])
+    for _ in range(round(wind["pre_run_s"] / dt)):
+        gust.update(0.0, None)
+    return gust
+
+
+# ------------------------------------------------------------------ flying
+def fly(path: dict, wind: dict, *, quad_params: dict, duration: float, rate: float, source: str) -> FlightLog | None:
+    """One flight; None if it crashed (non-finite, or past rotorpy's speed or spin limits).
+
+    Returns:
+        the log, ``round(duration * rate) + 1`` samples at t_k = k / rate.
+    """
+    Multirotor, SE3Control, _ = _rotorpy()
+    dt = 1.0 / rate
+    count = round(duration * rate) + 1
+    trajectory = build_trajectory(path)
+    wind_profile = build_wind(wind, dt)
+    vehicle = Multirotor(quad_params, aero=True, control_abstraction="cmd_motor_speeds")
+    controller = SE3Control(quad_params)
+
+    flat = trajectory.update(0.0)
+    position, velocity = np.array(flat["x"], dtype=float), np.array(flat["x_dot"], dtype=float)
+    if path["kind"] == "hover":
+        position = position + np.array(path["start_offset"])
+        velocity = np.array(path["start_velocity"])
+    hover_speed = math.sqrt(quad_params["mass"] * 9.81 / (4 * quad_params["k_eta"]))
+    state = {
+        "x": position,
+        "v": velocity,
+        "q": np.array([0.0, 0.0, 0.0, 1.0]),
+        "w": np.zeros(3),
+        "wind": np.zeros(3),
+        "rotor_speeds": np.full(4, hover_speed),
+    }
+    low, high = quad_params["rotor_speed_min"], quad_params["rotor_speed_max"]
+    rows = {key: [] for key in ("pos", "vel", "quat", "body_rates", "rotor_speeds", "rotor_speeds_cmd", "wind")}
+    for k in range(count):
+        t = k * dt
+        state["wind"] = np.asarray(wind_profile.update(t, state["x"]), dtype=float)
+        command = controller.update(t, state, trajectory.update(t))["cmd_motor_speeds"]
+        command = np.clip(command, low, high)  # as Multirotor.step does
+        for key, value in (
+            ("pos", state["x"]), ("vel", state["v"]), ("quat", state["q"]), ("body_rates", state["w"]),
+            ("rotor_speeds", state["rotor_speeds"]), ("rotor_speeds_cmd", command), ("wind", state["wind"]),
+        ):  # fmt: skip
+            rows[key].append(np.array(value, dtype=float))
+        if not _sane(state):
+            return None
+        if k + 1 < count:
+            state = vehicle.step(state, {"cmd_motor_speeds": command}, dt)
+    arrays = {key: np.stack(value) for key, value in rows.items()}
+    arrays["t"] = dt * np.arange(count)
+    return log_from_arrays(arrays, source)
+
+
+def _sane(state: dict) -> bool:
+    values = np.concatenate([np.ravel(state[key]) for key in ("x", "v", "q", "w", "rotor_speeds")])
+    return bool(
+        np.isfinite(values).all()
+        and np.all(np.abs(state["v"]) <= SPEED_LIMIT)
+        and np.all(np.abs(state["w"]) <= SPIN_LIMIT)
+    )
+
+
+def _check_options(num_flights, seed, wind, duration, rate, vehicle) -> None:
+    if not isinstance(num_flights, int) or isinstance(num_flights, bool) or num_flights < 1:
+        raise ValueError(f"num_flights: expected an integer >= 1, got {num_flights!r}")
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ValueError(f"seed: expected an integer >= 0, got {seed!r}")
+    if wind not in WIND_KINDS:
+        raise ValueError(f"wind: expected one of {', '.join(WIND_KINDS)}, got {wind!r}")
+    if not (isinstance(rate, (int, float)) and math.isfinite(rate) and 20.0 <= rate <= 10000.0):
+        raise ValueError(f"rate: expected a number of samples per second in [20, 10000], got {rate!r}")
+    if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration * rate >= 1):
+        raise ValueError(f"duration: expected a positive number of seconds of at least one step, got {duration!r}")
+    if vehicle not in VEHICLES:
+        raise ValueError(f"vehicle: expected one of {', '.join(VEHICLES)}, got {vehicle!r}")
+
+
+def simulate_flights(
+    num_flights: int,
+    *,
+    seed: int,
+    wind: str = "none",
+    duration: float = 12.0,
+    rate: float = 100.0,
+    vehicle: str = "rotorpy-hummingbird",
+    progress: bool = True,
+) -> list[tuple[FlightLog, dict]]:
+    """Seeded rotorpy flights (see the module docstring for what is drawn).
+
+    Args:
+        num_flights: how many flights.
+        seed: the run's seed; flight i draws from ``SeedSequence(seed).spawn(num_flights)[i]``.
+        wind: one of `WIND_KINDS`.
+        duration: seconds per flight; rate: samples (and controller steps) per second.
+        vehicle: one of ``torch_gtddp.models.vehicles.VEHICLES``.
+        progress: show a tqdm progress bar.
+
+    Returns:
+        (log, settings) per flight; settings is JSON-able: ``index``, ``seed`` (the flight's
+        own integer seed), ``attempt``, ``path`` and ``wind`` as drawn, ``wall_time_s``.
+
+    Raises:
+        ValueError: a bad argument. RuntimeError: a flight crashed `MAX_ATTEMPTS` times.
+    """
+    _check_options(num_flights, seed, wind, duration, rate, vehicle)
+    quad_params = rotorpy_quad_params(vehicle)
+    from tqdm.auto import tqdm
+
+    flights = []
+    children = np.random.SeedSequence(seed).spawn(num_flights)
+    saved_global_state = np.random.get_state()
+    try:
+        for index in tqdm(range(num_flights), desc="flights", unit="flight", disable=not progress):
+            rng = np.random.default_rng(children[index])
+            flight_seed = int(children[index].generate_state(1)[0])
+            for attempt in range(1, MAX_ATTEMPTS + 1):  # noqa: B007 (recorded below)
+                path, wind_settings = draw_path(rng), draw_wind(rng, wind)
+                np.random.seed(int(rng.integers(2**32)))  # rotorpy's Dryden filter uses the global generator
+                start = time.perf_counter()
+                log = fly(path, wind_settings, quad_params=quad_params, duration=duration, rate=rate,
+                          source=f"flight {index} (seed {seed})")  # fmt: skip
+                if log is not None:
+                    break
+            else:
+                raise RuntimeError(f"flight {index} (seed {seed}) crashed in all {MAX_ATTEMPTS} draws")
+            settings = {
+                "index": index,
+                "seed": flight_seed,
+                "attempt": attempt,
+                "path": path,
+                "wind": wind_settings,
+                "wall_time_s": time.perf_counter() - start,
+            }
+            flights.append((log, settings))
+    finally:
+        np.random.set_state(saved_global_state)
+    return flights
+
+
+def flight_file_name(index: int, file_format: str) -> str:
+    return f"flight_{index:03d}.{file_format}"
+
+
+def check_output_folder(out: str | Path, num_flights: int, file_format: str, *, overwrite: bool) -> Path:
+    """Refuse (FileExistsError naming the file) a folder that holds logs or settings, unless ``overwrite``."""
+    if file_format not in FILE_FORMATS:
+        raise ValueError(f"file_format: expected one of {', '.join(FILE_FORMATS)}, got {file_format!r}")
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out: {out} exists and is not a folder")
+    if not overwrite and out.is_dir():
+        existing = sorted(out.glob("flight_*.npz")) + sorted(out.glob("flight_*.csv")) + sorted(out.glob(SETTINGS_FILE))
+        if existing:
+            raise FileExistsError(
+                f"{existing[0]} exists; pass overwrite=True (--overwrite) to replace the run in {out}"
+            )
+    return out
+
+
+def write_flights(
+    flights: list[tuple[FlightLog, dict]],
+    out: str | Path,
+    *,
+    run_settings: dict,
+    file_format: str = "npz",
+    overwrite: bool = False,
+) -> list[Path]:
+    """Write ``flight_000.<format>``, ... and ``settings.json`` into ``out``.
+
+    With ``overwrite``, the folder's earlier ``flight_*`` logs are removed first, so that a
+    smaller run does not leave stale flights behind.
+
+    Args:
+        flights: from `simulate_flights`.
+        out: the folder (created if needed).
+        run_settings: run-wide entries for settings.json (seed, duration, rate, vehicle, wind...);
+            the per-flight settings go under ``flights``.
+
+    Returns:
+        the log paths written.
+    """
+    out = check_output_folder(out, len(flights), file_format, overwrite=overwrite)
+    out.mkdir(parents=True, exist_ok=True)
+    if overwrite:
+        for old in sorted(out.glob("flight_*.npz")) + sorted(out.glob("flight_*.csv")):
+            old.unlink()
+    paths = []
+    for log, settings in flights:
+        paths.append(save_log(log, out / flight_file_name(settings["index"], file_format), overwrite=overwrite))
+    document = dict(run_settings)
+    document.update(rotorpy_version=rotorpy_version(), flights=[settings for _, settings in flights])
+    (out / SETTINGS_FILE).write_text(json.dumps(document, indent=2) + "\n")
+    return paths
+
+
+def simulate_to_folder(
+    out: str | Path,
+    num_flights: int,
+    *,
+    seed: int,
+    wind: str = "none",
+    duration: float = 12.0,
+    rate: float = 100.0,
+    vehicle: str = "rotorpy-hummingbird",
+    file_format: str = "npz",
+    overwrite: bool = False,
+    progress: bool = True,
+) -> list[Path]:
+    """`simulate_flights` then `write_flights`; the folder is checked before any flight is flown."""
+    _check_options(num_flights, seed, wind, duration, rate, vehicle)
+    check_output_folder(out, num_flights, file_format, overwrite=overwrite)
+    flights = simulate_flights(
+        num_flights, seed=seed, wind=wind, duration=duration, rate=rate, vehicle=vehicle, progress=progress
+    )
+    run_settings = {
+        "seed": seed,
+        "num_flights": num_flights,
+        "wind": wind,
+        "duration": duration,
+        "rate": rate,
+        "vehicle": vehicle,
+        "file_format": file_format,
+    }
+    return write_flights(flights, out, run_settings=run_settings, file_format=file_format, overwrite=overwrite)
