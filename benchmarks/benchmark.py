@@ -382,8 +382,9 @@ def run_comparison(sizes, args, record: dict, save: Callable[[], None]) -> list[
         record["notes"].append(note)
     factory = dict(dtype=args.torch_dtype, device=args.torch_device)
     x0_at = lambda B: torch.tensor([[math.pi, 0.0]], **factory).repeat(B, 1)  # noqa: E731
+    # Both solvers start from the same tensor (a float32 pi would move our optimum by 5e-8).
     problem_at = lambda B: pendulum_problem(  # noqa: E731
-        dt=DT, batch=B, adversary=False, theta0=torch.full((B,), math.pi), **factory
+        dt=DT, batch=B, adversary=False, theta0=x0_at(B)[:, 0], **factory
     )
     options = SolverOptions(max_iter=args.max_iter, gamma=args.gamma, compile=args.compile)
     ours_runner = _ours(problem_at, options)

@@ -1,0 +1,104 @@
+"""The Monte Carlo runner and its statistics against independent references."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from torch_gtddp import SolverOptions, solve
+from torch_gtddp.models.pendulum import PendulumDynamics, pendulum_problem
+from torch_gtddp.robustness.pendulum import PendulumRobustnessSettings, run_pendulum_experiment
+from torch_gtddp.robustness.rollout import DynamicsTruth, FeedbackPolicy, fly
+from torch_gtddp.robustness.statistics import mean_confidence_interval, student_t_quantile
+
+F64 = torch.float64
+
+
+@pytest.fixture(scope="module")
+def pendulum_policies():
+    options = SolverOptions(max_iter=60)
+    game = solve(pendulum_problem(dt=0.05, batch=2), options=options)
+    ddp = pendulum_problem(dt=0.1, adversary=False)
+    continuous = solve(ddp, options=SolverOptions(method="continuous", max_iter=30))
+    return game, continuous
+
+
+def test_t_quantiles_match_scipy():
+    stats = pytest.importorskip("scipy.stats")
+    for dof in (10, 30, 99, 999):
+        for p in (0.9, 0.975, 0.995):
+            assert student_t_quantile(p, dof) == pytest.approx(stats.t.ppf(p, dof), abs=1e-4)
+
+
+def test_the_interval_covers_a_known_mean_95_percent_of_the_time():
+    generator = torch.Generator().manual_seed(1)
+    samples = 3.0 + 2.0 * torch.randn(2000, 30, generator=generator, dtype=F64)  # 2000 experiments of 30
+    covered = 0
+    for row in samples:
+        ci = mean_confidence_interval(row)
+        covered += ci.low <= 3.0 <= ci.high
+    # Binomial(2000, 0.95): standard deviation 0.49 %; 4 of them either side.
+    assert abs(covered / 2000 - 0.95) < 0.02
+    with pytest.raises(ValueError, match="^samples: expected finite"):
+        mean_confidence_interval(torch.tensor([1.0, float("nan")]))
+
+
+def test_an_undisturbed_run_in_the_solved_model_reproduces_the_nominal(pendulum_policies):
+    game, continuous = pendulum_policies
+    policy = FeedbackPolicy.from_result(game)
+    # The nominal is the saddle point: the maximiser played v*. Played back as the
+    # disturbance, with the discrete game's own step (explicit Euler, one step a knot):
+    runs = fly(DynamicsTruth(PendulumDynamics()), policy, game.x[:, 0], game.v, integrator="euler")
+    torch.testing.assert_close(runs.x, game.x, rtol=0, atol=1e-12)
+    torch.testing.assert_close(runs.u, game.u, rtol=0, atol=1e-12)
+    # A continuous solution flown continuously, RK4 at 20 substeps a knot: to integration accuracy.
+    # A continuous solution flown with RK4 at 20 substeps a knot. (The continuous maximiser's
+    # v* is piecewise linear and the runner holds a disturbance per interval, so this check
+    # is on DDP's solution, which has none.) What remains is the solver's own: its forward
+    # pass feeds back on a Hermite-interpolated nominal between grid times, which the
+    # piecewise-linear controls it stores do not carry. Measured: 4.9e-3 at dt = 0.1,
+    # 1.6e-4 at 0.05, 8.8e-6 at 0.025 (about dt^4); the runner's integration error is far below.
+    runs = fly(DynamicsTruth(PendulumDynamics()), FeedbackPolicy.from_result(continuous), continuous.x[:, 0],
+               torch.zeros(1, 10, 1, dtype=F64), substeps=20)
+    assert float((runs.x - continuous.x).abs().max()) < 1e-2
+
+
+def test_a_batch_of_runs_equals_the_runs_one_by_one(pendulum_policies):
+    game, _ = pendulum_policies
+    generator = torch.Generator().manual_seed(3)
+    d = torch.randn(5, 20, 1, generator=generator, dtype=F64)
+    x0 = game.x[:1, 0].expand(5, 2) + 0.05 * torch.randn(5, 2, generator=generator, dtype=F64)
+    policy = FeedbackPolicy.from_result(game).take(torch.tensor([0, 1, 0, 1, 1]))
+    batch = fly(DynamicsTruth(PendulumDynamics()), policy, x0, d, substeps=4)
+    for r in range(5):
+        one = fly(DynamicsTruth(PendulumDynamics()), policy.take(torch.tensor([r])), x0[r:r + 1], d[r:r + 1],
+                  substeps=4)
+        torch.testing.assert_close(batch.x[r], one.x[0], rtol=1e-13, atol=1e-13)
+
+
+def test_feedback_rejects_a_disturbance_better_than_open_loop(pendulum_policies):
+    game, _ = pendulum_policies
+    d = torch.full((1, 20, 1), 0.5, dtype=F64)
+    policy = FeedbackPolicy.from_result(game).take(torch.tensor([0]))
+    open_loop = FeedbackPolicy(policy.times, policy.x, policy.u, torch.zeros_like(policy.K))
+    closed = fly(DynamicsTruth(PendulumDynamics()), policy, game.x[:1, 0], d)
+    opened = fly(DynamicsTruth(PendulumDynamics()), open_loop, game.x[:1, 0], d)
+    drift = lambda runs: float((runs.x[0] - game.x[0]).norm(dim=-1).max())  # noqa: E731
+    assert drift(closed) < 0.5 * drift(opened)
+
+
+def test_the_experiment_is_deterministic_for_a_seed():
+    settings = PendulumRobustnessSettings(dt=0.05, R_v_values=(1.0,), noise_std=(1.0,), biases=(0.5,), runs=50,
+                                          substeps=2, seed=7)
+    first, again = run_pendulum_experiment(settings), run_pendulum_experiment(settings)
+    assert first["table"] == again["table"]
+    other = run_pendulum_experiment(PendulumRobustnessSettings(**{**settings.__dict__, "seed": 8}))
+    assert other["table"]["noise 1"] != first["table"]["noise 1"]
+    assert other["table"]["bias +0.5"] == first["table"]["bias +0.5"]  # no randomness in a bias
+    cell = first["table"]["noise 1"]["GT-DDP R_v=1"]
+    assert cell["final_error"]["n"] == 50 and math.isfinite(cell["cost"]["mean"])
+    # Undisturbed, every run is the same run: a zero-width interval.
+    none = first["table"]["none"]["DDP"]["final_error"]
+    assert none["ci_low"] == pytest.approx(none["ci_high"], abs=1e-12)

@@ -1,0 +1,1 @@
+"""Robustness experiments: policies flown against disturbances and model error, Monte Carlo."""

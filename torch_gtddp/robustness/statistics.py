@@ -1,0 +1,66 @@
+"""Means with confidence intervals for Monte Carlo results."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+
+@dataclass(frozen=True)
+class MeanCI:
+    """The sample mean of ``n`` runs and its two-sided confidence interval [low, high]."""
+
+    mean: float
+    low: float
+    high: float
+    std: float
+    n: int
+    level: float
+
+    def as_dict(self) -> dict:
+        return {"mean": self.mean, "ci_low": self.low, "ci_high": self.high, "std": self.std, "n": self.n,
+                "level": self.level}
+
+
+def normal_quantile(p: float) -> float:
+    """The standard normal quantile z_p, 0 < p < 1."""
+    return math.sqrt(2.0) * float(torch.special.erfinv(torch.tensor(2.0 * p - 1.0, dtype=torch.float64)))
+
+
+def student_t_quantile(p: float, dof: int) -> float:
+    """The Student t quantile t_{p, dof}, by the Cornish-Fisher expansion in 1/dof
+    (Abramowitz and Stegun 26.7.5); within 1e-4 of the exact value for dof >= 10, which
+    the tests check against scipy."""
+    if dof < 1:
+        raise ValueError(f"dof: expected an integer >= 1, got {dof!r}")
+    z = normal_quantile(p)
+    v = float(dof)
+    return (
+        z
+        + (z**3 + z) / (4 * v)
+        + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * v**2)
+        + (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / (384 * v**3)
+        + (79 * z**9 + 776 * z**7 + 1482 * z**5 - 1920 * z**3 - 945 * z) / (92160 * v**4)
+    )
+
+
+def mean_confidence_interval(samples: Tensor, level: float = 0.95) -> MeanCI:
+    """The mean of ``samples`` (R,) with its Student-t confidence interval at ``level``.
+
+    Raises a ValueError naming ``samples`` for fewer than 2 values or non-finite ones: a
+    run that diverged must be counted and reported, not averaged in as NaN.
+    """
+    samples = samples.detach().reshape(-1).to(torch.float64)
+    if samples.numel() < 2:
+        raise ValueError(f"samples: expected at least 2 values, got {samples.numel()}")
+    if not torch.isfinite(samples).all():
+        raise ValueError(f"samples: expected finite values, got {int((~torch.isfinite(samples)).sum())} NaN/inf")
+    if not 0 < level < 1:
+        raise ValueError(f"level: expected a number in (0, 1), got {level!r}")
+    n = samples.numel()
+    mean, std = float(samples.mean()), float(samples.std(correction=1))
+    half = student_t_quantile(0.5 + level / 2, n - 1) * std / math.sqrt(n)
+    return MeanCI(mean, mean - half, mean + half, std, n, level)
