@@ -118,13 +118,14 @@ def value_path(
     params: Tensor | None,
     options: SolverOptions,
     *,
-    regularize: bool = False,
+    regularize: Tensor | None = None,
 ) -> ValuePath:
     """Integrate (17a-c) from t_f to 0 along ``nominal``, from the terminal conditions (18).
 
     The state is [V, E, V_x, V_xx] flattened, (B, 2+n+n*n), with E the integral of (17a)
     less L: the batch shares one adaptive step.
-    ``regularize`` applies Remark 2 to L_cc at every evaluation.
+    ``regularize`` (B,) bool: the members to which Remark 2 is applied (to L_cc, at every
+    evaluation); None: none.
     """
     n, m_u, times = problem.n, problem.m_u, problem.times
     B = nominal.x.shape[0]
@@ -173,10 +174,15 @@ def backward(
     _, clamped_u, clamped_v, no_saddle = regularize_hessian(
         L_zz[..., n:, n:].flatten(0, 1), m_u, options.xi_u, options.xi_v
     )
-    regularize = bool((clamped_u + clamped_v).amax() > 0)  # flags are 0/1 in the dtype
+    # Remark 2 per member: a member whose L_cc has (38)-(39) everywhere is solved exactly as
+    # it would be alone, unregularised, whatever the others need (flags are 0/1 in the dtype).
+    regularize = (clamped_u + clamped_v).reshape(B, -1).amax(dim=1) > 0  # (B,)
     values = value_path(problem, nominal, params, options, regularize=regularize)
 
-    game = _LocalGame(n, m_u, regularize, options.xi_u, options.xi_v)
+    # The policy at the B*(N+1) grid points, flattened member-major: each member's switch
+    # repeated over its N+1 grid times.
+    at_knots = regularize.repeat_interleave(times.numel())
+    game = _LocalGame(n, m_u, at_knots, options.xi_u, options.xi_v)
     l, K, _, _, _ = game(
         F_x.flatten(0, 1),
         torch.cat([F_u, F_v], -1).flatten(0, 1),
@@ -314,9 +320,14 @@ def nominal_path(problem: Problem, nominal: Trajectory, params: Tensor | None) -
 
 
 class _LocalGame:
-    """The local game (10a-i) at R points, its saddle-point policy (12)-(16) and value rates (17)."""
+    """The local game (10a-i) at R points, its saddle-point policy (12)-(16) and value rates (17).
 
-    def __init__(self, n: int, m_u: int, regularize: bool, xi_u: float, xi_v: float):
+    ``regularize``: (R,) bool, the points whose L_cc gets Remark 2, or None for none.
+    """
+
+    def __init__(self, n: int, m_u: int, regularize: Tensor | None, xi_u: float, xi_v: float):
+        if regularize is not None and not bool(regularize.any()):
+            regularize = None  # nobody needs it: skip the eigendecompositions
         self.n, self.m_u, self.regularize, self.xi_u, self.xi_v = n, m_u, regularize, xi_u, xi_v
 
     def __call__(
@@ -338,8 +349,11 @@ class _LocalGame:
         Q_xx = L_zz[:, :n, :n] + V_xx_F_x + V_xx_F_x.mT  # (10d)
         Q_cc = L_zz[:, n:, n:]  # (10e, f, i)
         Q_cx = L_zz[:, n:, :n] + F_c.mT @ V_xx  # (10g-h)
-        if self.regularize:  # Remark 2, only where the user's L_cc lacks (38)-(39)
-            Q_cc = regularize_hessian(Q_cc, self.m_u, self.xi_u, self.xi_v)[0]
+        if self.regularize is not None:  # Remark 2, only for members whose L_cc lacks (38)-(39)
+            # torch.where, not the clamp for all: eigh's reconstruction of a definite L_cc
+            # differs from it by rounding, and a member alone would not be clamped at all.
+            clamped = regularize_hessian(Q_cc, self.m_u, self.xi_u, self.xi_v)[0]
+            Q_cc = torch.where(self.regularize[:, None, None], clamped, Q_cc)
         l, K = saddle_point_policy(Q_cc, Q_c, Q_cx)  # (12)-(16)
         return (l, K, *value_expansion(Q_x, Q_xx, Q_c, Q_cx, l, K))  # (17a-c)
 

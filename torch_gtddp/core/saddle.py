@@ -45,6 +45,20 @@ def value_expansion(
     leaves g_x + H_xc l; in (36) K'H_cx + K'H_cc K = 0 leaves H_xx + H_xc K. Same values,
     four small matrix products a knot fewer.
 
+    After regularisation (Remark 2's clamps, `knot_step`'s damping) the blocks passed are the
+    regularised ones, so this is (34)-(36) of the game that was solved, not of the
+    unregularised Theta as in Tassa, Erez and Todorov (2012), eq. (11); the two differ by
+    l'(H~ - H)l/2, K'(H~ - H)l and K'(H~ - H)K. Kept so because (a) V_x = g_x + H~_xc l
+    = g_x + K'g_c is then exactly the gradient of the cost-to-go under the feedback K
+    applied, for any regularisation, so the step rule's linear term sum l'g_c is the
+    rollout's true slope at gamma = 0 (the literal form adds (H_xc + K'H)l, a full-step
+    extrapolation: on the pendulum at R_v = 0.011, dt = 0.05 its prediction misses the
+    rollout by 15-30 % as gamma -> 0, this one by O(gamma)); (b) the step rule's
+    gamma*(2 - gamma)*E is this form's own prediction; (c) a fixed point (l = 0, g_c = 0)
+    is the same under both, so the saddle point returned does not depend on the choice; and
+    (d) on the flip (dt = 0.05, 50 iterations) the literal form ends at cost 1.88e6 against
+    1.13e6 (tests/test_value_expansion.py).
+
     Args:
         g_x (B, n), H_xx (B, n, n), g_c (B, m), H_cx (B, m, n): the local game.
         l (B, m), K (B, m, n): its saddle-point policy.
