@@ -1,0 +1,66 @@
+"""``python -m torch_gtddp evaluate``: analytic against learned model on held-out flight logs."""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+FIGURES = ("accelerations.png", "error_histograms.png")
+
+
+def register(commands) -> None:
+    """Add the ``evaluate`` command to an argparse subparsers object."""
+    p = commands.add_parser(
+        "evaluate",
+        help="compare the analytic and a learned model on held-out flight logs",
+        description="One-step acceleration RMSE against central differences and open-loop position error "
+        "after 0.5 s and 1.0 s under the logged commands, analytic against learned, with the cut in percent.",
+    )
+    p.add_argument("--logs", required=True, help="folder of held-out flight logs")
+    p.add_argument("--model", required=True, help="checkpoint written by `train`")
+    p.add_argument("--json", default=None, help="write the results as JSON to this file")
+    p.add_argument("--out", default=None, help="folder for the PNGs (accelerations over one flight, error histograms)")
+    p.add_argument("--overwrite", action="store_true", help="replace existing output files")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Evaluate and print the table; 0 on success, 2 on bad input (message on stderr)."""
+    from torch_gtddp.training.checkpoint import load_checkpoint
+    from torch_gtddp.training.evaluate import acceleration_figure, error_histogram_figure, evaluate_models, format_table
+    from torch_gtddp.training.logs import load_logs
+
+    outputs = ([Path(args.json)] if args.json else []) + ([Path(args.out) / f for f in FIGURES] if args.out else [])
+    clash = [str(p) for p in outputs if p.exists()]
+    if clash and not args.overwrite:
+        print(f"error: would overwrite {', '.join(clash)}; pass --overwrite", file=sys.stderr)
+        return 2
+    if args.json and not Path(args.json).parent.is_dir():
+        print(f"error: --json: folder {Path(args.json).parent} does not exist", file=sys.stderr)
+        return 2
+    try:
+        model, metadata = load_checkpoint(args.model)
+        logs = load_logs(args.logs)
+        results = evaluate_models(logs, model)
+    except (ValueError, FileNotFoundError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    seen = set(metadata.get("training_files", {}).values())
+    overlap = [log.source for log in logs if hashlib.sha256(Path(log.source).read_bytes()).hexdigest() in seen]
+    if overlap:
+        print(
+            f"warning: {len(overlap)} of these {len(logs)} flights were used in training: the figures are not held-out",
+            file=sys.stderr,
+        )
+    results["trained_on_overlap"] = len(overlap)
+    print(format_table(results))
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2, sort_keys=True))
+    if args.out:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        acceleration_figure(logs[0], model).savefig(Path(args.out) / FIGURES[0], dpi=110)
+        error_histogram_figure(logs, model).savefig(Path(args.out) / FIGURES[1], dpi=110)
+    return 0

@@ -1,0 +1,428 @@
+"""Fit a `LearnedQuadrotorDynamics` to flight logs: one-step plus multi-step loss, AdamW, early stop.
+
+Loss per optimiser step (both terms are dimensionless, about 1 for a model that is as
+wrong as the analytic one):
+
+* one-step: the network's body-frame accelerations against the central-difference
+  targets (minus the analytic model's, in residual form), each component divided by the
+  output scale (its spread over the training samples);
+* multi-step: windows of `window_duration` seconds rolled out from the logged state under
+  the logged inputs (and wind) held over each step, integrated with torchdiffeq's fixed
+  step rk4 (`rollout_substeps` steps per log step), against the logged pose, velocity and
+  body rates; each group (pos, euler, vel, body rates) is divided by the analytic model's
+  RMS error on the training windows, so no group dominates by its units.
+
+Why rk4 with two substeps per log step: see `training.rollout` (5 ms motors).
+
+AdamW with a cosine learning-rate schedule, early stopping on the validation loss (the
+best epoch's weights are returned), everything seeded.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from matplotlib.figure import Figure
+from torch import Tensor
+from tqdm.auto import tqdm
+
+from torch_gtddp.models.quadrotor import EULER, QuadrotorDynamics, rotation_matrix
+from torch_gtddp.training.dataset import (
+    OneStepSamples,
+    Windows,
+    flight_tensors,
+    one_step_samples,
+    rollout_windows,
+    split_flights,
+)
+from torch_gtddp.training.features import body_frame_features
+from torch_gtddp.training.logs import FlightLog
+from torch_gtddp.training.model import LearnedModelConfig, LearnedQuadrotorDynamics, freeze
+from torch_gtddp.training.rollout import analytic_derivative, rollout_held_inputs
+
+DTYPES = {"float32": torch.float32, "float64": torch.float64}
+# State groups of the rollout loss: (name, slice of the 16-vector). Rotor speeds are left
+# out: their rows are analytic and exact in both forms, the network cannot change them.
+ROLLOUT_GROUPS = (
+    ("position", slice(0, 3)),
+    ("euler", slice(3, 6)),
+    ("velocity", slice(6, 9)),
+    ("body_rates", slice(9, 12)),
+)
+
+
+@dataclass(frozen=True)
+class TrainingOptions:
+    """How to train; saved in the checkpoint's metadata.
+
+    Attributes:
+        epochs: most epochs; each is `steps_per_epoch` optimiser steps.
+        steps_per_epoch: optimiser steps per epoch; each takes a 1/steps_per_epoch share
+            of the one-step samples, so an epoch sees every sample once.
+        rollout_steps_per_epoch: how many of those steps add the multi-step loss on a batch
+            of `rollout_batch_size` random windows. Rollouts cost about 100x a one-step
+            batch (240 model calls, backpropagated), so they are spread thinly.
+        learning_rate: AdamW's initial step.
+        final_learning_rate_ratio: the cosine schedule ends at learning_rate times this.
+        weight_decay: AdamW's decoupled weight decay (per unit learning rate). Measured on
+            held-out rotorpy flights with wind input (translational RMSE cut): 16 flights,
+            0 -> 0.5: 88.9 -> 89.6 % (1.0 underfits: 88.0 %); 32 flights, 0 -> 0.5: 88.7 ->
+            91.8 %, where without decay the train loss ends 100x below validation.
+        gradient_clip: largest gradient norm per step (0: no clipping). A rollout through
+            a window that starts to diverge gives a huge gradient that wrecks the network
+            in one step (seen: loss 0.14 -> 4.9 within an epoch without clipping).
+        rollout_weight: weight of the multi-step loss (0: one-step loss only).
+        window_duration: length of the multi-step windows [s] (0.2-0.5 s).
+        window_stride: spacing of the window starts [s].
+        rollout_batch_size: windows per multi-step batch.
+        rollout_substeps: rk4 steps per log step in the rollouts (see the module docstring).
+        patience: epochs without a better validation loss before stopping. As many as
+            the default epochs: with 2-5 validation flights the validation loss is noisy,
+            and 12 stopped 32-flight runs at epoch 30-35, before the cosine schedule's low
+            learning rates (held-out translational cut 89.3 %, against 91.8 % run to the end).
+            The returned weights are the best validation epoch's either way.
+        validation_fraction, test_fraction: of the flights, split by flight.
+        seed: seeds the split, the initial weights and the batches.
+        device: "cpu" or "cuda".
+        dtype: "float32" (faster) or "float64" for training; the model is returned in float64.
+        threads: torch CPU threads while training (0: leave torch's setting). One is
+            fastest here: the ops are small and a shared core hands work off slowly (a
+            64x64 layer at batch 128 took 8 ms on 2 busy threads, 0.2 ms on one).
+        progress: show a tqdm progress bar.
+    """
+
+    epochs: int = 60
+    steps_per_epoch: int = 50
+    rollout_steps_per_epoch: int = 1
+    learning_rate: float = 3e-3
+    final_learning_rate_ratio: float = 0.05
+    weight_decay: float = 0.5
+    gradient_clip: float = 1.0
+    rollout_weight: float = 0.1
+    window_duration: float = 0.3
+    window_stride: float = 0.1
+    rollout_batch_size: int = 64
+    rollout_substeps: int = 2
+    patience: int = 60
+    validation_fraction: float = 0.15
+    test_fraction: float = 0.15
+    seed: int = 0
+    device: str = "cpu"
+    dtype: str = "float32"
+    threads: int = 1
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "steps_per_epoch", "rollout_batch_size", "rollout_substeps", "patience"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name}: expected a positive int, got {value!r}")
+        for name in ("learning_rate", "window_duration", "window_stride"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: expected a positive number, got {value!r}")
+        for name in ("rollout_weight", "weight_decay", "gradient_clip"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name}: expected a number >= 0, got {value!r}")
+        for name in ("rollout_steps_per_epoch", "threads"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ValueError(f"{name}: expected an int >= 0, got {value!r}")
+        if self.rollout_steps_per_epoch > self.steps_per_epoch:
+            raise ValueError(
+                f"rollout_steps_per_epoch: expected at most steps_per_epoch = {self.steps_per_epoch}, "
+                f"got {self.rollout_steps_per_epoch}"
+            )
+        if not 0 < self.final_learning_rate_ratio <= 1:
+            raise ValueError(
+                f"final_learning_rate_ratio: expected a number in (0, 1], got {self.final_learning_rate_ratio!r}"
+            )
+        if self.dtype not in DTYPES:
+            raise ValueError(f"dtype: expected one of {tuple(DTYPES)}, got {self.dtype!r}")
+        if not isinstance(self.device, str) or self.device.split(":")[0] not in ("cpu", "cuda"):
+            raise ValueError(f"device: expected 'cpu' or 'cuda[:i]', got {self.device!r}")
+        if self.device.startswith("cuda") and not torch.cuda.is_available():
+            raise ValueError(f"device: {self.device!r} asked for but CUDA is not available")
+
+
+@dataclass(frozen=True)
+class TrainingReport:
+    """What a training run did.
+
+    Attributes:
+        train_loss, validation_loss: per epoch (total loss).
+        validation_one_step, validation_rollout: the two terms of the validation loss.
+        best_epoch: 0-based epoch whose weights are returned.
+        epochs_run: epochs done before the stop.
+        stopped_early: whether patience ran out.
+        wall_time_s: training time.
+        split: flight indices {"train", "validation", "test"} into the given logs.
+        sources: each log's source, in the given order.
+        rollout_scales: the analytic model's RMS rollout error per state group.
+        options: the `TrainingOptions` as a dict.
+    """
+
+    train_loss: tuple[float, ...]
+    validation_loss: tuple[float, ...]
+    validation_one_step: tuple[float, ...]
+    validation_rollout: tuple[float, ...]
+    best_epoch: int
+    epochs_run: int
+    stopped_early: bool
+    wall_time_s: float
+    split: dict
+    sources: tuple[str, ...]
+    rollout_scales: dict
+    options: dict = field(default_factory=dict)
+
+
+# ------------------------------------------------------------------ normalisation
+def body_frame_targets(model: LearnedQuadrotorDynamics, samples: OneStepSamples) -> Tensor:
+    """What the network should output at each sample: (S, 6) body-frame (accel, angular accel).
+
+    Residual form: the central-difference accelerations minus the analytic model's; full
+    form: the accelerations themselves. The translational part is rotated into the body.
+    """
+    accel, angular = samples.accel, samples.angular_accel
+    if model.config.form == "residual":
+        base = model.analytic(samples.x, samples.u, torch.zeros_like(samples.u))
+        accel = accel - base[:, 6:9]
+        angular = angular - base[:, 9:12]
+    rotation = rotation_matrix(samples.x[:, EULER])
+    accel_body = (rotation * accel.unsqueeze(-1)).sum(-2)  # R^T a
+    return torch.cat((accel_body, angular), dim=-1)
+
+
+def fit_normalization(model: LearnedQuadrotorDynamics, samples: OneStepSamples, targets: Tensor) -> None:
+    """Set the model's feature and output buffers from the training samples' mean and spread.
+
+    A feature that never varies (the wind, without wind input, or a constant input) gets
+    scale 1, so it passes through unscaled instead of being divided by zero.
+    """
+    wind = samples.wind if model.config.wind_input else torch.zeros_like(samples.wind)
+    features = body_frame_features(samples.x, samples.u, wind)
+    feature_scale = features.std(dim=0)
+    varies = feature_scale > 1e-8 * (1 + features.abs().amax(0))
+    feature_scale = torch.where(varies, feature_scale, torch.ones_like(feature_scale))
+    output_scale = targets.std(dim=0).clamp_min(1e-6)
+    model.set_normalization(features.mean(0), feature_scale, targets.mean(0), output_scale)
+
+
+# -------------------------------------------------------------------------- losses
+def one_step_loss(model: LearnedQuadrotorDynamics, samples: OneStepSamples, targets: Tensor) -> Tensor:
+    """Mean squared (network output - target) / output_scale over samples and 6 components."""
+    predicted = model.learned_accelerations(samples.x, samples.u, samples.wind)
+    return (((predicted - targets) / model.output_scale) ** 2).mean()
+
+
+def rollout_group_errors(predicted: Tensor, logged: Tensor) -> dict[str, Tensor]:
+    """Mean squared error per state group over windows and steps. (W, K+1, 16) each -> {group: ()}."""
+    return {name: ((predicted[..., s] - logged[..., s]) ** 2).mean() for name, s in ROLLOUT_GROUPS}
+
+
+def rollout_loss(model, windows: Windows, scales: dict[str, float], substeps: int) -> Tensor:
+    """Sum over state groups of MSE / scale^2 of windows rolled out from their logged start."""
+    predicted = rollout_held_inputs(
+        model.state_derivative, windows.x[:, 0], windows.u, windows.wind, windows.dt, substeps
+    )
+    errors = rollout_group_errors(predicted, windows.x)
+    return sum(errors[name] / scales[name] ** 2 for name, _ in ROLLOUT_GROUPS) / len(ROLLOUT_GROUPS)
+
+
+def analytic_rollout_scales(dynamics: QuadrotorDynamics, windows: Windows, substeps: int) -> dict[str, float]:
+    """RMS error of the analytic model per state group on these windows (floored, > 0)."""
+    with torch.no_grad():
+        predicted = rollout_held_inputs(
+            analytic_derivative(dynamics), windows.x[:, 0], windows.u, windows.wind, windows.dt, substeps
+        )
+        errors = rollout_group_errors(predicted, windows.x)
+    floors = {"position": 1e-4, "euler": 1e-4, "velocity": 1e-3, "body_rates": 1e-3}
+    return {name: max(float(errors[name].sqrt()), floors[name]) for name, _ in ROLLOUT_GROUPS}
+
+
+# ------------------------------------------------------------------------ training
+DEFAULT_MODEL_CONFIG = LearnedModelConfig()  # frozen, so one shared default instance is safe
+
+
+def train_model(
+    logs: list[FlightLog],
+    config: LearnedModelConfig = DEFAULT_MODEL_CONFIG,
+    options: TrainingOptions = TrainingOptions(),
+) -> tuple[LearnedQuadrotorDynamics, TrainingReport]:
+    """Train a learned model on the flights; the test flights are held out (see `report.split`).
+
+    Args:
+        logs: flights of one vehicle, one common sampling step; at least 3 flights (one
+            each for train, validation and test with the default fractions).
+        config: the model to build.
+        options: how to train.
+
+    Returns:
+        (model, report): the model at its best validation epoch, float64, on the CPU, in
+        eval mode with frozen parameters; and the `TrainingReport`.
+    """
+    if not isinstance(config, LearnedModelConfig):
+        raise ValueError(f"config: expected a LearnedModelConfig, got {type(config).__name__}")
+    if not isinstance(options, TrainingOptions):
+        raise ValueError(f"options: expected a TrainingOptions, got {type(options).__name__}")
+    if not isinstance(logs, (list, tuple)) or not all(isinstance(log, FlightLog) for log in logs):
+        raise ValueError("logs: expected a list of FlightLog")
+    if config.wind_input and any(log.wind is None for log in logs):
+        missing = [log.source for log in logs if log.wind is None][:3]
+        raise ValueError(f"logs: wind_input=True needs logged wind, missing in {missing}")
+    previous_threads = torch.get_num_threads()
+    if options.threads:
+        torch.set_num_threads(options.threads)
+    try:
+        return _train(logs, config, options)
+    finally:
+        torch.set_num_threads(previous_threads)
+
+
+def _train(logs: list[FlightLog], config: LearnedModelConfig, options: TrainingOptions):
+    start_time = time.perf_counter()
+    torch.manual_seed(options.seed)
+    generator = torch.Generator().manual_seed(options.seed)
+    split = split_flights(
+        len(logs), validation=options.validation_fraction, test=options.test_fraction, seed=options.seed
+    )
+
+    model = LearnedQuadrotorDynamics(config)
+    flights = [flight_tensors(log, model.analytic) for log in logs]
+    train_flights = [flights[i] for i in split.train]
+    val_flights = [flights[i] for i in split.validation] or train_flights
+
+    train_samples = one_step_samples(train_flights)
+    val_samples = one_step_samples(val_flights)
+    train_targets = body_frame_targets(model, train_samples)
+    val_targets = body_frame_targets(model, val_samples)
+    fit_normalization(model, train_samples, train_targets)
+    use_rollout = options.rollout_weight > 0
+    if use_rollout:
+        train_windows = rollout_windows(train_flights, options.window_duration, options.window_stride)
+        val_windows = rollout_windows(val_flights, options.window_duration, options.window_stride)
+        scales = analytic_rollout_scales(model.analytic, train_windows, options.rollout_substeps)
+    else:
+        scales = {}
+
+    dtype, device = DTYPES[options.dtype], torch.device(options.device)
+    model.to(device=device, dtype=dtype)
+    train_samples, val_samples = _to(train_samples, device, dtype), _to(val_samples, device, dtype)
+    train_targets, val_targets = train_targets.to(device, dtype), val_targets.to(device, dtype)
+    if use_rollout:
+        train_windows, val_windows = _to(train_windows, device, dtype), _to(val_windows, device, dtype)
+
+    # AdamW: decoupled decay pulls every weight toward zero at the same rate whatever its
+    # gradient scale; in residual form zero last-layer weights are the analytic model.
+    optimizer = torch.optim.AdamW(
+        model.network.parameters(), lr=options.learning_rate, weight_decay=options.weight_decay
+    )
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(
+        optimizer, T_max=options.epochs, eta_min=options.learning_rate * options.final_learning_rate_ratio
+    )
+    steps = options.steps_per_epoch
+    sample_batch = math.ceil(len(train_samples) / steps)
+    rollout_count = options.rollout_steps_per_epoch if use_rollout else 0
+    # The steps that add the multi-step loss, spread evenly over the epoch.
+    rollout_steps = {round(i * steps / rollout_count) for i in range(rollout_count)} if rollout_count else set()
+
+    history = {"train": [], "val": [], "val_one": [], "val_roll": []}
+    best = (math.inf, -1, None)
+    stopped_early = False
+    bar = tqdm(range(options.epochs), desc="train", unit="epoch", disable=not options.progress, leave=False)
+    for epoch in bar:
+        model.train()
+        sample_order = torch.randperm(len(train_samples), generator=generator).to(device)
+        epoch_loss = 0.0
+        for step in range(steps):
+            idx = sample_order[step * sample_batch : (step + 1) * sample_batch]
+            loss = one_step_loss(model, _take(train_samples, idx), train_targets[idx])
+            if step in rollout_steps:
+                count = min(options.rollout_batch_size, len(train_windows))
+                widx = torch.randperm(len(train_windows), generator=generator)[:count].to(device)
+                loss = loss + options.rollout_weight * rollout_loss(
+                    model, _take(train_windows, widx), scales, options.rollout_substeps
+                )
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if options.gradient_clip:
+                torch.nn.utils.clip_grad_norm_(model.network.parameters(), options.gradient_clip)
+            optimizer.step()
+            epoch_loss += loss.item() / steps
+        scheduler.step()
+
+        model.eval()
+        with torch.no_grad():
+            val_one = float(one_step_loss(model, val_samples, val_targets))
+            val_roll = float(rollout_loss(model, val_windows, scales, options.rollout_substeps)) if use_rollout else 0.0
+        val_total = val_one + options.rollout_weight * val_roll
+        for key, value in (("train", epoch_loss), ("val", val_total), ("val_one", val_one), ("val_roll", val_roll)):
+            history[key].append(value)
+        bar.set_postfix(train=f"{epoch_loss:.3g}", val=f"{val_total:.3g}")
+        if val_total < best[0]:
+            best = (val_total, epoch, {k: v.detach().clone() for k, v in model.state_dict().items()})
+        elif epoch - best[1] >= options.patience:
+            stopped_early = True
+            break
+    bar.close()
+
+    model.load_state_dict(best[2])
+    model.to(device="cpu", dtype=torch.float64)
+    freeze(model)
+    report = TrainingReport(
+        train_loss=tuple(history["train"]),
+        validation_loss=tuple(history["val"]),
+        validation_one_step=tuple(history["val_one"]),
+        validation_rollout=tuple(history["val_roll"]),
+        best_epoch=best[1],
+        epochs_run=len(history["train"]),
+        stopped_early=stopped_early,
+        wall_time_s=time.perf_counter() - start_time,
+        split={"train": list(split.train), "validation": list(split.validation), "test": list(split.test)},
+        sources=tuple(log.source for log in logs),
+        rollout_scales=scales,
+        options=vars(options).copy(),
+    )
+    return model, report
+
+
+def _to(data, device: torch.device, dtype: torch.dtype):
+    """The same dataclass with every tensor field moved to this device and dtype."""
+    return type(data)(**{k: (v.to(device, dtype) if isinstance(v, Tensor) else v) for k, v in vars(data).items()})
+
+
+def _take(data, idx: Tensor):
+    """The same dataclass with every tensor field indexed by idx along dim 0."""
+    return type(data)(**{k: (v[idx] if isinstance(v, Tensor) else v) for k, v in vars(data).items()})
+
+
+# ---------------------------------------------------------------------- loss curve
+def loss_curve_figure(report: TrainingReport) -> Figure:
+    """Training and validation loss per epoch, log scale, best epoch marked."""
+    figure = Figure(figsize=(6.4, 4.0), layout="constrained")
+    axes = figure.add_subplot()
+    epochs = range(1, report.epochs_run + 1)
+    axes.semilogy(epochs, report.train_loss, label="train (total)")
+    axes.semilogy(epochs, report.validation_loss, label="validation (total)")
+    axes.semilogy(epochs, report.validation_one_step, "--", label="validation one-step")
+    if any(report.validation_rollout):
+        axes.semilogy(epochs, report.validation_rollout, ":", label="validation multi-step")
+    axes.axvline(report.best_epoch + 1, color="0.5", linewidth=0.8, label=f"best epoch {report.best_epoch + 1}")
+    axes.set_xlabel("epoch")
+    axes.set_ylabel("loss (normalised)")
+    axes.legend()
+    return figure
+
+
+def save_loss_curve(report: TrainingReport, path: str | Path, *, overwrite: bool = False) -> Path:
+    """Write `loss_curve_figure` as a PNG; refuses to overwrite unless asked."""
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise ValueError(f"path: {path} exists; pass overwrite=True to replace it")
+    loss_curve_figure(report).savefig(path, dpi=120)
+    return path
