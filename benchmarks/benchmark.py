@@ -2,19 +2,35 @@
 
     python benchmarks/benchmark.py [--quick] [--out out/benchmark] [--overwrite]
         [--device cpu|cuda] [--dtype float64|float32] [--threads T] [--max-case-s S] [--skip SUITES]
-        [--compile]
+        [--compile] [--rules before,paper,fast] [--tol-expected TOL] [--mpc-starts pi,spread]
+        [--quadrotor-jacobians autodiff,analytic] [--quadrotor-sizes 1,16,256] [--sizes 1,16,...]
 
 Suites (each case: warm-up, then timed solves; see `measure`):
 
-- ``gtddp_discrete``: discrete GT-DDP on the paper's pendulum game, dt = 0.01, members spread
-  over theta0 = pi +- 0.25 (`pendulum_problem`'s default), B = 1, 16, 256, 1024, 4096.
+Our solver runs the pendulum under each rule of ``--rules``, side by side: ``before``, the
+paper's fixed gamma = 0.8 with the tol_cost / tol_control stop and every derivative by
+torch.func (what the library did before issue 15); ``paper``, the same steps with the models'
+own derivatives (``PendulumDynamics.jacobians``, the quadratic costs' ``expansion``); and
+``fast``, backtracking from gamma = 1 with the expected-change stop (``tol_expected``,
+default 1e-10) and the models' own derivatives. Default: before,fast.
+
+- ``gtddp_discrete_<rule>``: discrete GT-DDP on the paper's pendulum game, dt = 0.01, members
+  spread over theta0 = pi +- 0.25 (`pendulum_problem`'s default; B = 1 is theta0 = pi),
+  B = 1, 16, 256, 1024, 4096, 16384.
 - ``gtddp_continuous``: the same with ``method="continuous"``, if the library has it, at a
   capped ``max_iter`` (default 10: a timing case; quick mode B = 1, 16 only).
-- ``quadrotor_gtddp``: the quadrotor flip game at B = 1, 16, 256 (quick: 1, 16) with a
-  capped ``max_iter`` (default 10: a timing case, not a converged solve).
-- ``ddp_vs_mpc``: single-player DDP (m_v = 0) on the pendulum, every member starting at
-  x0 = [pi, 0], against mpc.pytorch's iLQR on the identical problem; both solutions' costs
-  are recomputed by one independent rollout and checked against J* = 3.91763.
+- ``quadrotor_gtddp_<jacobians>``: the quadrotor flip game at B = 1, 16, 256 (quick: 1, 16)
+  with the library's defaults and a capped ``max_iter`` (default 10: a timing case, not a
+  converged solve), with the dynamics' Jacobians by torch.func (``autodiff``) and in closed
+  form (``analytic``, `torch_gtddp.models.quadrotor_jacobians`, attached to the model for the
+  run if the model does not supply them itself). "per iter" there is the median of the
+  solver's own per-iteration times (``SolveResult.stats["iteration_time_s"]``), without the
+  initial rollout and the final backward passes that a solve adds.
+- ``ddp_vs_mpc_<starts>``: single-player DDP (m_v = 0) on the pendulum against mpc.pytorch's
+  iLQR on the identical problem, from the same float64 tensor of starts: ``pi`` (every
+  member at x0 = [pi, 0]) and ``spread`` (theta0 spread over pi +- 0.25). Both solutions'
+  costs are recomputed by one independent rollout; at ``pi`` they are checked against
+  J* = 3.91763, and the two solvers' costs against each other.
 
 A case whose one solve, extrapolated from the suite's smaller sizes, would exceed
 ``--max-case-s`` is skipped with a note.
@@ -30,6 +46,10 @@ freed by earlier cases back) above the RSS before it. The CPU figure counts ever
 process touches (Python objects, allocator slack), and can still miss memory an allocator
 kept from earlier cases.
 
+Per case the output gives the time per problem and the peak memory per problem (the peak
+increase over B), and per suite the batch size where the CPU saturates: the smallest B whose
+time per problem is within 25 % of the suite's best.
+
 Prints a table per suite and writes ``benchmark.json`` (all numbers and machine info) to
 ``--out``; the JSON is rewritten after every case so an interrupted run keeps its cases.
 """
@@ -40,6 +60,7 @@ import argparse
 import ctypes
 import dataclasses
 import datetime
+import functools
 import gc
 import hashlib
 import importlib
@@ -61,12 +82,13 @@ import torch_gtddp
 from torch_gtddp import SolverOptions, solve
 from torch_gtddp.models.pendulum import PendulumDynamics, pendulum_problem
 from torch_gtddp.models.registry import PROBLEMS
+from torch_gtddp.models.starts import evenly_spread
 from torch_gtddp.solver.methods import METHODS
 
 J_STAR = 3.91763  # explicit-Euler optimum of the single-player pendulum at dt = 0.01
 DT = 0.01
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
-FULL_SIZES = (1, 16, 256, 1024, 4096)
+FULL_SIZES = (1, 16, 256, 1024, 4096, 16384)
 QUICK_SIZES = (1, 16, 256)
 
 
@@ -185,7 +207,42 @@ def _per_case(case: dict, B: int) -> dict:
     case["per_iteration_s"] = wall / it_max if it_max else float("nan")
     case["per_problem_s"] = wall / B
     case["per_problem_iteration_s"] = wall / it_sum if it_sum else float("nan")
+    case["memory"]["peak_increase_per_problem_mb"] = case["memory"]["peak_increase_mb"] / B
     return case
+
+
+def saturation(cases: list[dict], within: float = 1.25) -> int | None:
+    """The smallest B whose time per problem is within ``within`` of the best of ``cases``:
+    where a larger batch stops buying throughput (the CPU, or device, is saturated)."""
+    timed = [c for c in cases if "per_problem_s" in c]
+    if not timed:
+        return None
+    best = min(c["per_problem_s"] for c in timed)
+    return min(c["B"] for c in timed if c["per_problem_s"] <= within * best)
+
+
+def rule_options(rule: str, args) -> dict:
+    """`SolverOptions` fields of a step rule of ``--rules``."""
+    if rule in ("before", "paper"):  # the paper's fixed gamma, stopping on tol_cost and tol_control
+        return dict(step_rule="fixed", gamma=args.gamma, tol_expected=0.0)
+    if rule == "fast":  # full steps where the local model agrees, stopping when it predicts no change
+        return dict(step_rule="backtracking", gamma=1.0, tol_expected=args.tol_expected)
+    raise ValueError(f"--rules: expected 'before', 'paper' or 'fast', got {rule!r}")
+
+
+def _autodiff(fn: Callable) -> Callable:
+    """``fn`` without the derivatives it supplies: torch.func differentiates it."""
+    return lambda *args: fn(*args)
+
+
+def rule_problem(rule: str, problem):
+    """``problem`` as a rule runs it: "before" with every derivative by torch.func, as the
+    library did before the models supplied theirs; the other rules as it comes."""
+    if rule != "before":
+        return problem
+    return dataclasses.replace(problem, dynamics=_autodiff(problem.dynamics),
+                               running_cost=_autodiff(problem.running_cost),
+                               terminal_cost=_autodiff(problem.terminal_cost))
 
 
 def _estimate(previous: list[dict], B: int) -> float | None:
@@ -239,12 +296,31 @@ def _ours(problem_at: Callable[[int], object], options: SolverOptions) -> Callab
                 "cost_max": float(cost.max()),
                 "status_counts": counts,
                 "solver_wall_time_s": result.wall_time_s,
+                "iteration_time_median_s": statistics.median(result.stats["iteration_time_s"] or [float("nan")]),
                 "_u": result.u,
             }
 
         return run
 
     return runner
+
+
+def _flip_problem(flip, jacobians: str, **kwargs):
+    """The flip problem with the dynamics' Jacobians by torch.func ("autodiff") or in closed
+    form ("analytic"). Until `QuadrotorDynamics` supplies its own ``jacobians``, the closed
+    form of `torch_gtddp.models.quadrotor_jacobians` is attached to this problem's model."""
+    from torch_gtddp.models.quadrotor_jacobians import quadrotor_jacobians
+
+    problem = flip.quadrotor_flip_problem(**kwargs)
+    model = problem.dynamics
+    if jacobians == "analytic" and not callable(getattr(model, "jacobians", None)):
+        model.jacobians = functools.partial(quadrotor_jacobians, model)
+    elif jacobians == "autodiff" and callable(getattr(model, "jacobians", None)):
+        # A plain function of the same model has no ``jacobians``: torch.func differentiates it.
+        problem = dataclasses.replace(problem, dynamics=lambda x, u, v, t: model(x, u, v, t))
+    elif jacobians not in ("analytic", "autodiff"):
+        raise ValueError(f"--quadrotor-jacobians: expected 'autodiff' or 'analytic', got {jacobians!r}")
+    return problem
 
 
 # ----------------------------------------------------------------------------- mpc.pytorch
@@ -369,8 +445,9 @@ def run_suite(name: str, sizes, runner, args, record: dict, save: Callable[[], N
     return cases
 
 
-def run_comparison(sizes, args, record: dict, save: Callable[[], None]) -> list[dict] | None:
-    """Single-player DDP against mpc.pytorch, every member at x0 = [pi, 0]."""
+def run_comparison(sizes, args, record: dict, save: Callable[[], None], starts: str) -> list[dict] | None:
+    """Single-player DDP under each of ``args.rules`` against mpc.pytorch, from the same
+    float64 starts: ``starts`` "pi" (every member at x0 = [pi, 0]) or "spread" (pi +- 0.25)."""
     try:
         importlib.import_module("mpc.mpc")
         have_mpc = True
@@ -381,20 +458,35 @@ def run_comparison(sizes, args, record: dict, save: Callable[[], None]) -> list[
         print(f"  NOTE: {note}")
         record["notes"].append(note)
     factory = dict(dtype=args.torch_dtype, device=args.torch_device)
-    x0_at = lambda B: torch.tensor([[math.pi, 0.0]], **factory).repeat(B, 1)  # noqa: E731
-    # Both solvers start from the same tensor (a float32 pi would move our optimum by 5e-8).
-    problem_at = lambda B: pendulum_problem(  # noqa: E731
-        dt=DT, batch=B, adversary=False, theta0=x0_at(B)[:, 0], **factory
-    )
-    options = SolverOptions(max_iter=args.max_iter, gamma=args.gamma, compile=args.compile)
-    ours_runner = _ours(problem_at, options)
-    mpc_runner = _mpc_runner(x0_at, args.max_iter, args.mpc_eps, round(1.0 / DT)) if have_mpc else None
+
+    def x0_at(B: int) -> Tensor:
+        # Both solvers start from this one tensor (a float32 pi would move our optimum by 5e-8).
+        theta = torch.full((B,), math.pi, **factory)
+        if starts == "spread":
+            theta = math.pi + evenly_spread(B, 0.5, **factory)
+        return torch.stack([theta, torch.zeros_like(theta)], dim=-1)
+
+    def problem_at(B: int, rule: str):
+        return rule_problem(rule, pendulum_problem(dt=DT, batch=B, adversary=False, theta0=x0_at(B)[:, 0], **factory))
+
+    runners = []
+    ours_settings = {}
+    for rule in args.rules:
+        options = SolverOptions(max_iter=args.max_iter, compile=args.compile, **rule_options(rule, args))
+        runners.append((f"ours_{rule}", _ours(functools.partial(problem_at, rule=rule), options), []))
+        ours_settings[rule] = {"gamma": options.gamma, "step_rule": options.step_rule,
+                               "tol_expected": options.tol_expected, "max_iter": args.max_iter,
+                               "tol_cost": options.tol_cost, "tol_control": options.tol_control,
+                               "compile": options.compile}
+    if have_mpc:
+        runners.append(("mpc", _mpc_runner(x0_at, args.max_iter, args.mpc_eps, round(1.0 / DT)), []))
     rows: list[dict] = []
-    record["suites"]["ddp_vs_mpc"] = {
+    name = f"ddp_vs_mpc_{starts}"
+    where = "every member x0 = [pi, 0]" if starts == "pi" else "theta0 spread over pi +- 0.25"
+    record["suites"][name] = {
         "settings": {
-            "problem": "pendulum, m_v = 0, dt = 0.01, t_f = 1, every member x0 = [pi, 0], J* = 3.91763",
-            "ours": {"gamma": args.gamma, "max_iter": args.max_iter, "tol_cost": options.tol_cost,
-                     "tol_control": options.tol_control, "compile": options.compile},
+            "problem": f"pendulum, m_v = 0, dt = 0.01, t_f = 1, {where}, J*(pi) = 3.91763",
+            "ours": ours_settings,
             "mpc": {"available": have_mpc, "lqr_iter": args.max_iter, "eps": args.mpc_eps,
                     "grad_method": "ANALYTIC", "u_lower/u_upper": None,
                     "stop": "max over batch of ||full du||_2 < eps, or 5 iterations without improvement"}
@@ -402,19 +494,15 @@ def run_comparison(sizes, args, record: dict, save: Callable[[], None]) -> list[
         },
         "rows": rows,
     }
-    done_ours: list[dict] = []
-    done_mpc: list[dict] = []
     for B in sizes:
         row: dict = {"B": B}
-        for label, runner, done in (("ours", ours_runner, done_ours), ("mpc", mpc_runner, done_mpc)):
-            if runner is None:
-                continue
+        for label, runner, done in runners:
             estimate = _estimate(done, B)
             if estimate is not None and estimate > args.max_case_s:
                 row[label] = {"skipped": f"one solve estimated at {estimate:.0f} s > --max-case-s {args.max_case_s:g}"}
-                print(f"  ddp_vs_mpc {label} B={B}: {row[label]['skipped']}", flush=True)
+                print(f"  {name} {label} B={B}: {row[label]['skipped']}", flush=True)
                 continue
-            print(f"  ddp_vs_mpc {label} B={B} ...", end="", flush=True)
+            print(f"  {name} {label} B={B} ...", end="", flush=True)
             try:
                 case = measure(runner(B), args.torch_device, args.repeats, args.min_time)
             except Exception as error:
@@ -424,20 +512,26 @@ def run_comparison(sizes, args, record: dict, save: Callable[[], None]) -> list[
             case = _per_case({"B": B, **case}, B)
             J = independent_cost(x0_at(B), case.pop("_u"))
             case["cost_recomputed_mean"] = float(J.mean())
-            case["cost_rel_error_vs_J_star_max"] = float(((J - J_STAR) / J_STAR).abs().max())
+            if starts == "pi":
+                case["cost_rel_error_vs_J_star_max"] = float(((J - J_STAR) / J_STAR).abs().max())
             case["_J"] = J
             print(f" {_fmt_s(case['wall_s'])} per solve ({case['repeats']} timed)", flush=True)
             row[label] = case
             done.append(case)
-        ours, theirs = row.get("ours", {}), row.get("mpc", {})
-        if "_J" in ours and "_J" in theirs:
-            row["ratio_mpc_over_ours_per_problem"] = theirs["wall_s"] / ours["wall_s"]
-            row["ratio_mpc_over_ours_per_iteration"] = theirs["per_iteration_s"] / ours["per_iteration_s"]
-            row["cost_rel_difference_max"] = float(((ours["_J"] - theirs["_J"]) / theirs["_J"]).abs().max())
-        for case in (ours, theirs):
-            case.pop("_J", None)
+        theirs = row.get("mpc", {})
+        for label, _, _ in runners[:len(args.rules)]:
+            ours = row.get(label, {})
+            if "_J" in ours and "_J" in theirs:
+                row[f"ratio_mpc_over_{label}_per_problem"] = theirs["wall_s"] / ours["wall_s"]
+                row[f"ratio_mpc_over_{label}_per_iteration"] = theirs["per_iteration_s"] / ours["per_iteration_s"]
+                difference = (ours["_J"] - theirs["_J"]) / theirs["_J"]
+                row[f"cost_rel_difference_{label}_max"] = float(difference.abs().max())
+        for label, _, _ in runners:
+            row.get(label, {}).pop("_J", None)
         rows.append(row)
         save()
+    for label, _, done in runners:
+        record["suites"][name].setdefault("saturation_B", {})[label] = saturation(done)
     return rows
 
 
@@ -460,69 +554,93 @@ def _table(headers: list[str], rows: list[list[str]]) -> str:
     return "\n".join([line(headers), line(["-" * w for w in widths])] + [line(r) for r in rows])
 
 
+def _mem_per_problem(c: dict) -> str:
+    per = c["memory"]["peak_increase_per_problem_mb"]
+    return f"{per * 1024:.3g} KiB" if per < 1 else f"{per:.3g} MB"
+
+
 def print_suite(name: str, suite: dict) -> None:
     print(f"\n{name}  {json.dumps(suite['settings'])}")
-    headers = ["B", "iters max/mean", "per solve", "per iter", "per problem", "per prob-iter",
-               "cost mean", "status", "peak mem MB (+)"]
+    headers = ["B", "iters max/mean", "per solve", "per iter", "iter (median)", "per problem", "per prob-iter",
+               "cost mean", "status", "peak mem MB (+)", "mem/problem"]
     rows = []
     for c in suite["cases"]:
         if "wall_s" not in c:
             short = f"skipped (est. {c['estimated_s']:.0f} s)" if "skipped" in c else "error (see JSON)"
-            rows.append([str(c["B"]), "-", "-", "-", "-", "-", "-", short, "-"])
+            rows.append([str(c["B"]), "-", "-", "-", "-", "-", "-", "-", short, "-", "-"])
             continue
         status = ",".join(f"{k}:{v}" for k, v in c["status_counts"].items())
         rows.append([
             str(c["B"]), f"{c['iterations_max']}/{c['iterations_mean']:.3g}", _fmt_s(c["wall_s"]),
-            _fmt_s(c["per_iteration_s"]), _fmt_s(c["per_problem_s"]), _fmt_s(c["per_problem_iteration_s"]),
-            f"{c['cost_mean']:.7g}", status,
-            f"{c['memory']['peak_mb']:.0f} (+{c['memory']['peak_increase_mb']:.0f})",
+            _fmt_s(c["per_iteration_s"]), _fmt_s(c.get("iteration_time_median_s")), _fmt_s(c["per_problem_s"]),
+            _fmt_s(c["per_problem_iteration_s"]), f"{c['cost_mean']:.7g}", status,
+            f"{c['memory']['peak_mb']:.0f} (+{c['memory']['peak_increase_mb']:.0f})", _mem_per_problem(c),
         ])
     print(_table(headers, rows))
+    suite["saturation_B"] = saturation(suite["cases"])
+    print(f"saturates at B = {suite['saturation_B']} (smallest B within 25 % of the best time per problem)")
 
 
-def print_comparison(suite: dict) -> None:
-    print(f"\nddp_vs_mpc  {json.dumps(suite['settings'])}")
-    headers = ["B", "ours/solve", "ours it", "ours /problem", "mpc/solve", "mpc it", "mpc /problem",
-               "mpc/ours", "per iter", "ours relerr J*", "mpc relerr J*", "|ours-mpc|/J", "mem MB ours/mpc (+)"]
+def print_comparison(name: str, suite: dict) -> None:
+    print(f"\n{name}  {json.dumps(suite['settings'])}")
+    first = suite["rows"][0] if suite["rows"] else {}
+    labels = [k for k in first if k != "B" and not k.startswith(("ratio", "cost_rel"))]
+    headers = ["B"]
+    for label in labels:
+        headers += [f"{label} /solve", "it", "/problem", "mem/problem"]
+    ours = [label for label in labels if label != "mpc"]
+    headers += [f"mpc/{label}" for label in ours] + [f"|{label}-mpc|/J" for label in ours]
     rows = []
     for r in suite["rows"]:
-        o, m = r.get("ours", {}), r.get("mpc", {})
-        get = lambda c, k, f: f(c[k]) if k in c else "skipped" if "skipped" in c else "error" if "error" in c else "-"  # noqa: E731
-        mem = lambda c: f"+{c['memory']['peak_increase_mb']:.0f}" if "memory" in c else "-"  # noqa: E731
-        rows.append([
-            str(r["B"]), get(o, "wall_s", _fmt_s), get(o, "iterations_max", str), get(o, "per_problem_s", _fmt_s),
-            get(m, "wall_s", _fmt_s), get(m, "iterations_max", str), get(m, "per_problem_s", _fmt_s),
-            f"{r['ratio_mpc_over_ours_per_problem']:.3g}x" if "ratio_mpc_over_ours_per_problem" in r else "-",
-            f"{r['ratio_mpc_over_ours_per_iteration']:.3g}x" if "ratio_mpc_over_ours_per_iteration" in r else "-",
-            get(o, "cost_rel_error_vs_J_star_max", lambda v: f"{v:.1e}"),
-            get(m, "cost_rel_error_vs_J_star_max", lambda v: f"{v:.1e}"),
-            f"{r['cost_rel_difference_max']:.1e}" if "cost_rel_difference_max" in r else "-",
-            f"{mem(o)}/{mem(m)}",
-        ])
+        cells = [str(r["B"])]
+        for label in labels:
+            c = r.get(label, {})
+            if "wall_s" in c:
+                cells += [_fmt_s(c["wall_s"]), str(c["iterations_max"]), _fmt_s(c["per_problem_s"]),
+                          _mem_per_problem(c)]
+            else:
+                cells += ["skipped" if "skipped" in c else "error" if "error" in c else "-", "-", "-", "-"]
+        for label in ours:
+            ratio = r.get(f"ratio_mpc_over_{label}_per_problem")
+            cells.append(f"{ratio:.3g}x" if ratio is not None else "-")
+        for label in ours:
+            diff = r.get(f"cost_rel_difference_{label}_max")
+            cells.append(f"{diff:.1e}" if diff is not None else "-")
+        rows.append(cells)
     print(_table(headers, rows))
-    print("(mpc/ours: mpc's time over ours per solve, the same per problem; per iter: per iteration. "
-          "relerr J* is against the rounded 3.91763, so ~1e-6 is the floor; both costs are recomputed "
-          "by one independent Euler rollout of each solver's controls)")
+    print("(mpc/ours: mpc's time over ours per solve, the same per problem; both costs are recomputed by one "
+          "independent Euler rollout of each solver's controls; mpc's batch runs until its slowest member stops)")
+
+
+def _case(record: dict, suite: str, B: int, label: str | None = None) -> dict | None:
+    data = record["suites"].get(suite, {})
+    if label is None:
+        found = next((c for c in data.get("cases", []) if c["B"] == B), None)
+    else:
+        found = next((r.get(label) for r in data.get("rows", []) if r["B"] == B), None)
+    return found if found and "wall_s" in found else None
 
 
 def evaluate_aims(record: dict) -> list[dict]:
-    """The project's targets, checked against this run's numbers."""
+    """The project's targets (issue 15), checked against this run's numbers."""
     aims = []
-    rows = record["suites"].get("ddp_vs_mpc", {}).get("rows", [])
-    r1024 = next((r for r in rows if r["B"] == 1024), None)
-    ratio = r1024.get("ratio_mpc_over_ours_per_problem") if r1024 else None
-    aims.append({"aim": "DDP at B = 1024 >= 10x faster per problem than mpc.pytorch (same run)",
-                 "measured": ratio, "met": None if ratio is None else ratio >= 10})
-    cases = record["suites"].get("gtddp_discrete", {}).get("cases", [])
-    c1024 = next((c for c in cases if c["B"] == 1024 and "wall_s" in c), None)
-    wall = c1024["wall_s"] if c1024 else None
-    aims.append({"aim": "GT-DDP at B = 1024 under 1 s per solve", "measured": wall,
-                 "met": None if wall is None else wall < 1.0})
-    timed = [c for c in cases if "wall_s" in c and c["B"] > 1]
-    best = min(timed, key=lambda c: c["per_problem_s"]) if timed else None
-    aims.append({"aim": "batched GT-DDP under 0.64 ms per problem",
-                 "measured": best and best["per_problem_s"], "at_B": best and best["B"],
-                 "met": None if best is None else best["per_problem_s"] < 0.64e-3})
+
+    def aim(text: str, measured, met) -> None:
+        aims.append({"aim": text, "measured": measured, "met": None if measured is None else met(measured)})
+
+    for starts in ("pi", "spread"):
+        suite = f"ddp_vs_mpc_{starts}"
+        row = next((r for r in record["suites"].get(suite, {}).get("rows", []) if r["B"] == 1024), {})
+        ratio = row.get("ratio_mpc_over_ours_fast_per_problem")
+        aim(f"DDP at B = 1024 >= 10x faster per problem than mpc.pytorch ({starts} starts, fast rule)",
+            ratio, lambda v: v >= 10)
+    c = _case(record, "gtddp_discrete_fast", 1024)
+    aim("GT-DDP at B = 1024 <= 0.3 ms per problem (fast rule)", c and c["per_problem_s"], lambda v: v <= 0.3e-3)
+    c = _case(record, "gtddp_discrete_fast", 1)
+    aim("the pendulum game at B = 1 <= 50 ms (fast rule)", c and c["wall_s"], lambda v: v <= 0.05)
+    c = _case(record, "quadrotor_gtddp_analytic", 1)
+    aim("a flip iteration at B = 1 <= 50 ms (analytic Jacobians, median iteration)",
+        c and c["iteration_time_median_s"], lambda v: v <= 0.05)
     return aims
 
 
@@ -601,10 +719,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sizes", type=lambda s: tuple(int(b) for b in s.split(",")),
                         help="pendulum batch sizes, comma separated (default: 1,16,256,1024,4096; quick 1,16,256)")
     parser.add_argument("--max-iter", type=int, default=100, help="pendulum solves' max_iter (ours and mpc)")
-    parser.add_argument("--gamma", type=float, default=0.8, help="our pendulum step multiplier (the paper's 0.8)")
+    parser.add_argument("--gamma", type=float, default=0.8, help="the paper rule's step multiplier (the paper's 0.8)")
+    parser.add_argument("--rules", type=lambda s: tuple(r for r in s.split(",") if r), default=("before", "fast"),
+                        help="how our solver runs the pendulum, comma separated: before (the paper's fixed gamma, "
+                             "every derivative by torch.func: the library before issue 15), paper (fixed gamma, "
+                             "the models' own derivatives), fast (backtracking from gamma = 1 with the "
+                             "expected-change stop, the models' own derivatives); default before,fast")
+    parser.add_argument("--tol-expected", type=float, default=1e-10, help="the fast rule's tol_expected")
+    parser.add_argument("--mpc-starts", type=lambda s: tuple(r for r in s.split(",") if r), default=("pi", "spread"),
+                        help="ddp_vs_mpc starts, comma separated: pi, spread (default both)")
+    parser.add_argument("--quadrotor-jacobians", type=lambda s: tuple(r for r in s.split(",") if r),
+                        default=("autodiff", "analytic"),
+                        help="the flip's dynamics Jacobians, comma separated: autodiff (torch.func), analytic")
     parser.add_argument("--continuous-max-iter", type=int, default=10,
                         help="continuous method's max_iter: a timing case by default (one B = 1 solve of 100 "
                              "iterations takes minutes here)")
+    parser.add_argument("--quadrotor-sizes", type=lambda s: tuple(int(b) for b in s.split(",")),
+                        help="quadrotor batch sizes, comma separated (default 1,16,256; quick 1,16)")
     parser.add_argument("--quadrotor-max-iter", type=int, default=10, help="quadrotor timing solves' max_iter")
     parser.add_argument("--mpc-eps", type=float, default=1e-7, help="mpc.pytorch's eps on ||du||_2")
     parser.add_argument("--repeats", type=int, help="most timed solves per case (default 5; quick 3)")
@@ -619,7 +750,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="SolverOptions(compile=True) for the discrete suites (compile time is in the warm-up, "
                              "reported as warmup_s, not in the timed solves)")
     parser.add_argument("--skip", default="", help="suites to leave out, comma separated: "
-                        "gtddp_discrete,gtddp_continuous,quadrotor_gtddp,ddp_vs_mpc")
+                        "gtddp_discrete,gtddp_continuous,quadrotor_gtddp,ddp_vs_mpc (each with all its rules)")
     args = parser.parse_args(argv)
 
     if args.threads is not None:
@@ -668,13 +799,17 @@ def main(argv: list[str] | None = None) -> int:
              "other processes compete for the cores and CPU timings will be inflated"
              + (" (try --threads 1)" if m["torch_threads"] > 1 else ""))
     factory = dict(dtype=args.torch_dtype, device=args.torch_device)
-    base = SolverOptions(max_iter=args.max_iter, gamma=args.gamma, compile=args.compile)
+    for rule in args.rules:
+        rule_options(rule, args)  # a misspelled rule fails before any timing
 
     if "gtddp_discrete" not in skip:
-        runner = _ours(lambda B: pendulum_problem(dt=DT, batch=B, adversary=True, **factory), base)
-        run_suite("gtddp_discrete", args.sizes, runner, args, record, save,
-                  {"problem": "pendulum game, dt = 0.01, theta0 spread over pi +- 0.25", "method": "discrete",
-                   "gamma": args.gamma, "max_iter": args.max_iter, "compile": args.compile})
+        for rule in args.rules:
+            options = SolverOptions(max_iter=args.max_iter, compile=args.compile, **rule_options(rule, args))
+            runner = _ours(lambda B, r=rule: rule_problem(r, pendulum_problem(dt=DT, batch=B, **factory)), options)
+            run_suite(f"gtddp_discrete_{rule}", args.sizes, runner, args, record, save,
+                      {"problem": "pendulum game, dt = 0.01, theta0 spread over pi +- 0.25", "method": "discrete",
+                       "rule": rule, "gamma": options.gamma, "step_rule": options.step_rule,
+                       "tol_expected": options.tol_expected, "max_iter": args.max_iter, "compile": args.compile})
 
     if "gtddp_continuous" not in skip:
         if "continuous" in METHODS:
@@ -697,23 +832,26 @@ def main(argv: list[str] | None = None) -> int:
             options = SolverOptions(max_iter=args.quadrotor_max_iter, gamma=gamma, compile=args.compile,
                                     step_rule=defaults.get("step_rule", "fixed"),
                                     regularization=defaults.get("regularization", "remark2"))
-            sizes = (1, 16) if q else (1, 16, 256)
-            runner = _ours(lambda B: flip.quadrotor_flip_problem(dt=DT, batch=B, **factory), options)
-            run_suite("quadrotor_gtddp", sizes, runner, args, record, save,
-                      {"problem": "quadrotor flip game (n = 16, m_u = m_v = 4), dt = 0.01, library defaults",
-                       "method": "discrete", "gamma": gamma, "max_iter": args.quadrotor_max_iter,
-                       "compile": args.compile, "step_rule": options.step_rule,
-                       "regularization": options.regularization,
-                       "note": f"timing case: max_iter capped at {args.quadrotor_max_iter}, not a converged solve"})
+            sizes = args.quadrotor_sizes or ((1, 16) if q else (1, 16, 256))
+            for jacobians in args.quadrotor_jacobians:
+                runner = _ours(lambda B, j=jacobians: _flip_problem(flip, j, dt=DT, batch=B, **factory), options)
+                run_suite(f"quadrotor_gtddp_{jacobians}", sizes, runner, args, record, save,
+                          {"problem": "quadrotor flip game (n = 16, m_u = m_v = 4), dt = 0.01, library defaults",
+                           "method": "discrete", "gamma": gamma, "max_iter": args.quadrotor_max_iter,
+                           "compile": args.compile, "step_rule": options.step_rule,
+                           "regularization": options.regularization, "jacobians": jacobians,
+                           "note": f"timing case: max_iter capped at {args.quadrotor_max_iter}, not a converged "
+                                   "solve; 'iter (median)' is the solver's own median iteration time"})
         except ImportError as error:
             note(f"torch_gtddp.models.quadrotor_flip not importable ({error}): quadrotor not benchmarked")
 
     if "ddp_vs_mpc" not in skip:
-        run_comparison(args.sizes, args, record, save)
+        for starts in args.mpc_starts:
+            run_comparison(args.sizes, args, record, save, starts)
 
     for name, suite in record["suites"].items():
-        if name == "ddp_vs_mpc":
-            print_comparison(suite)
+        if name.startswith("ddp_vs_mpc"):
+            print_comparison(name, suite)
         else:
             print_suite(name, suite)
     record["aims"] = evaluate_aims(record)

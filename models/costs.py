@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor, nn
 
 
 def _quadratic(e: Tensor, W: Tensor) -> Tensor:
     return (e * (e @ W.mT)).sum(-1)
+
+
+def _symmetric(W: Tensor) -> Tensor:
+    # d(e'We)/de = (W + W')e: the weights need not be given symmetric.
+    return W + W.mT
 
 
 class QuadraticRunningCost(nn.Module):
@@ -30,6 +36,16 @@ class QuadraticRunningCost(nn.Module):
         e = x - self.x_goal
         return self.scale * (_quadratic(e, self.Q) + _quadratic(u, self.R_u) - _quadratic(v, self.R_v))
 
+    def expansion(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """L (...,), its gradient (..., nz) and its constant Hessian (nz, nz) in z = [x, u, v],
+        nz = n + m_u + m_v, in closed form; the solver broadcasts the Hessian to every knot
+        instead of differentiating L there (`torch_gtddp.core.derivatives.cost_expansion`)."""
+        Q, R_u, R_v = _symmetric(self.Q), _symmetric(self.R_u), _symmetric(self.R_v)
+        e = x - self.x_goal
+        gradient = self.scale * torch.cat([e @ Q.mT, u @ R_u.mT, -(v @ R_v.mT)], dim=-1)
+        hessian = self.scale * torch.block_diag(Q, R_u, -R_v)
+        return self.forward(x, u, v, t), gradient, hessian.to(x.dtype)
+
 
 class QuadraticTerminalCost(nn.Module):
     """phi = scale * (x - x_goal)' Q_f (x - x_goal); Q_f = 0 gives no terminal cost."""
@@ -42,3 +58,8 @@ class QuadraticTerminalCost(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         return self.scale * _quadratic(x - self.x_goal, self.Q_f)
+
+    def expansion(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """phi (...,), its gradient (..., n) and its constant Hessian (n, n) in closed form."""
+        Q_f = _symmetric(self.Q_f)
+        return self.forward(x), self.scale * ((x - self.x_goal) @ Q_f.mT), (self.scale * Q_f).to(x.dtype)

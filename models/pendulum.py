@@ -31,6 +31,18 @@ class PendulumDynamics(nn.Module):
         accel = (torque - self.damping * omega + gravity) / self.inertia
         return torch.stack([omega, accel], dim=-1)
 
+    def jacobians(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """F_x (..., 2, 2), F_u (..., 2, m_u), F_v (..., 2, m_v) in closed form, used by the
+        solver instead of torch.func (`torch_gtddp.core.derivatives`)."""
+        theta = x[..., 0]
+        zero, one = torch.zeros_like(theta), torch.ones_like(theta)
+        stiffness = self.mass * self.gravity * self.length * torch.cos(theta) / self.inertia
+        F_x = torch.stack([torch.stack([zero, one], -1),
+                           torch.stack([stiffness, torch.full_like(theta, -self.damping / self.inertia)], -1)], -2)
+        # Every input is a torque on theta'' alone: the column [0, 1/I] for each.
+        column = torch.stack([zero, one / self.inertia], -1).unsqueeze(-1)
+        return F_x, column.expand(*column.shape[:-1], u.shape[-1]), column.expand(*column.shape[:-1], v.shape[-1])
+
 
 def pendulum_problem(
     *,

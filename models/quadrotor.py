@@ -96,6 +96,7 @@ import torch
 from torch import Tensor
 
 from torch_gtddp.core.checks import require_positive
+from torch_gtddp.models.quadrotor_jacobians import quadrotor_jacobians
 
 STATE_DIM = 16
 CONTROL_DIM = 4
@@ -132,6 +133,8 @@ EULER_MAX_MOTOR_STEP = 1.0
 RK4_MAX_MOTOR_STEP = 2.5
 
 LAYOUTS = ("+", "x")
+# Coordinates of the inputs u and v: the paper's wrench deviation, or per-rotor speed commands.
+INPUTS = ("wrench", "rotor_speeds")
 
 
 def layout_rotor_positions(layout: str, arm_length: float) -> tuple[tuple[float, float], ...]:
@@ -382,23 +385,38 @@ class QuadrotorDynamics(torch.nn.Module):
     solver's vmap calls it) or a batch; constants are Python floats, so the output
     takes the dtype and device of ``x`` and works under ``torch.func`` transforms.
 
+    With ``input="rotor_speeds"`` both inputs are instead rotor-speed command deviations
+    ``w_des - w_h`` per rotor [rad/s], ``G = [0; k_m I]``: the same dynamics read in other
+    coordinates (``u_wrench = 2 w_h A u_rotor``), in which the vehicle's speed limits
+    [rotor_speed_min, rotor_speed_max] are a box, ``rotor_speed_box``.
+
     Args:
         params: physical constants; the GRASP Hummingbird by default (presets by name:
             ``torch_gtddp.models.vehicles.vehicle_params``).
+        input: "wrench" (the paper's, default) or "rotor_speeds".
     """
 
     state_dim = STATE_DIM
     control_dim = CONTROL_DIM
+    # Closed-form F_x, F_u, F_v, used by the solver instead of torch.func (tested against it).
+    jacobians = quadrotor_jacobians
 
-    def __init__(self, params: QuadrotorParams = QuadrotorParams()) -> None:
+    def __init__(self, params: QuadrotorParams = QuadrotorParams(), input: str = "wrench") -> None:
         super().__init__()
         if not isinstance(params, QuadrotorParams):
             raise TypeError(f"params must be a QuadrotorParams, got {type(params).__name__}")
+        if input not in INPUTS:
+            raise ValueError(f"input: expected one of {INPUTS}, got {input!r}")
         self.params = params
+        self.input = input
         self._mixer = params.mixer_rows()
         self._mixer_inverse = _inverse_rows(self._mixer)
-        gain = params.motor_gain / (2.0 * params.hover_motor_speed)
-        self._motor_input_gain = tuple(tuple(gain * a for a in row) for row in self._mixer_inverse)
+        if input == "wrench":
+            gain = params.motor_gain / (2.0 * params.hover_motor_speed)
+            self._motor_input_gain = tuple(tuple(gain * a for a in row) for row in self._mixer_inverse)
+        else:
+            self._motor_input_gain = tuple(tuple(params.motor_gain * float(i == j) for j in range(4))
+                                           for i in range(4))
         # G is a constant; keep one copy per (dtype, device) instead of rebuilding it
         # (a host-to-device copy on GPU) at every dynamics call.
         self._input_matrix_cache: dict[tuple[torch.dtype, torch.device], Tensor] = {}
@@ -414,6 +432,19 @@ class QuadrotorDynamics(torch.nn.Module):
         rest = torch.zeros(12, dtype=dtype, device=device)
         motors = torch.full((4,), self.hover_motor_speed, dtype=dtype, device=device)
         return torch.cat((rest, motors))
+
+    def rotor_speed_box(self, rotor_speed_max: float | None = None) -> tuple[float, float]:
+        """The box (lo, hi) [rad/s] of a rotor-speed input that keeps w_des in the vehicle's
+        [rotor_speed_min, rotor_speed_max] (or ``rotor_speed_max`` given here):
+        ``(w_min - w_h, w_max - w_h)``, hi = inf for an unbounded vehicle."""
+        w_h = self.hover_motor_speed
+        high = self.params.rotor_speed_max if rotor_speed_max is None else rotor_speed_max
+        return self.params.rotor_speed_min - w_h, high - w_h
+
+    def wrench_input_map(self, dtype: torch.dtype = torch.float64, device=None) -> Tensor:
+        """M (4, 4) with u_wrench = M u_rotor, ``2 w_h A``: the linearised mixer between the
+        two input coordinates (exactly the map under which both give the same dynamics)."""
+        return 2.0 * self.hover_motor_speed * self.mixer_matrix(dtype, device)
 
     def hover_control(self, dtype: torch.dtype = torch.float64, device: torch.device | str | None = None) -> Tensor:
         """The input that holds hover, zero by construction of u. Shape (4,)."""
@@ -444,7 +475,8 @@ class QuadrotorDynamics(torch.nn.Module):
 
         Inverts the model's own linearised input map ``w_des = w_h + A^-1 u / (2 w_h)``, so
         that ``f(x) + G u`` has motor rows ``k_m (w_cmd - w)`` exactly. This is how a logged
-        rotor-speed command becomes the model's input.
+        rotor-speed command becomes the model's input. With ``input="rotor_speeds"``:
+        ``u = w_cmd - w_h``.
 
         Args:
             motor_command: (..., 4) commanded rotor speeds w_cmd [rad/s].
@@ -454,11 +486,14 @@ class QuadrotorDynamics(torch.nn.Module):
         """
         _check_last_dim("motor_command", motor_command, CONTROL_DIM)
         w_h = self.hover_motor_speed
+        if self.input == "rotor_speeds":
+            return motor_command - w_h
         offset = (2.0 * w_h) * (motor_command - w_h)
         return torch.stack([_dot(row, offset) for row in self._mixer], dim=-1)
 
     def motor_command_for_input(self, u: Tensor) -> Tensor:
-        """The rotor-speed command the model gives an input: ``w_des = w_h + A^-1 u / (2 w_h)``.
+        """The rotor-speed command the model gives an input: ``w_des = w_h + A^-1 u / (2 w_h)``
+        (``w_h + u`` with ``input="rotor_speeds"``).
 
         Args:
             u: (..., 4) input, deviation of (thrust, moments) from hover.
@@ -468,6 +503,8 @@ class QuadrotorDynamics(torch.nn.Module):
         """
         _check_last_dim("u", u, CONTROL_DIM)
         w_h = self.hover_motor_speed
+        if self.input == "rotor_speeds":
+            return w_h + u
         speeds = torch.stack([_dot(row, u) for row in self._mixer_inverse], dim=-1)
         return w_h + speeds / (2.0 * w_h)
 

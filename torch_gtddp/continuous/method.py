@@ -68,6 +68,23 @@ from torch_gtddp.core.saddle import saddle_point_policy, value_expansion
 from torch_gtddp.core.trajectory import Policy, Trajectory
 
 
+def _refuse_bounds(problem: Problem) -> None:
+    """Control bounds are the discrete method's only.
+
+    Here the local game is solved at every evaluation of the value ODEs' right-hand side;
+    on a box its active sets switch inside an integration step, so the right-hand side
+    jumps there and the adaptive step control of dopri5 / rosenbrock23 (which assumes a
+    smooth field) would have to locate every switch, per member, to keep its order.
+    """
+    for name in ("u_bounds", "v_bounds"):
+        if getattr(problem, name) is not None:
+            raise ValueError(
+                f"{name}: control bounds are not available with method='continuous' (the box game's "
+                "active sets switch inside ODE steps, a non-smooth value-ODE right-hand side the "
+                "adaptive integrators cannot step over); use method='discrete'"
+            )
+
+
 def initial(problem: Problem, options: SolverOptions) -> tuple[Trajectory, Tensor]:
     """Roll the initial controls out from x0 and check L's curvature along the result.
 
@@ -77,6 +94,7 @@ def initial(problem: Problem, options: SolverOptions) -> tuple[Trajectory, Tenso
         ValueError: naming ``running_cost`` where L_uu is not positive definite or L_vv not
             negative definite at some grid time of the initial nominal (eqs. 10e-f, 38-39).
     """
+    _refuse_bounds(problem)
     u, v = _extend(problem.u_init), _extend(problem.v_init)
     traj, cost, _ = rollout(problem, problem.x0, u, v, problem.params, options)
     _require_saddle_curvature(problem, traj, traj.is_sane(options.max_state))
@@ -87,6 +105,7 @@ def initial_from(problem: Problem, warm: Trajectory, K: Tensor, options: SolverO
     """The first nominal from a warm start: ``warm`` (controls (B, N+1, m)) tracked by
     c = c_w + K (x - x_w) from x0 = ``warm.x[:, 0]``, K (B, N+1, m, n), integrated like the
     nonlinear forward pass; and its cost. Raises like `initial`."""
+    _refuse_bounds(problem)
     traj, cost, _ = policy_rollout(problem, warm, Policy.feedback(K), problem.params, options)
     _require_saddle_curvature(problem, traj, traj.is_sane(options.max_state) & torch.isfinite(cost))
     return traj, cost

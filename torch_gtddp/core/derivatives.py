@@ -3,6 +3,12 @@
 Every function here takes batch-first tensors: ``x`` (B, N, n), ``u`` (B, N, m_u),
 ``v`` (B, N, m_v), knot times ``t`` (N,) and optional per-member ``params`` (B, P), and
 evaluates the user's per-sample function at all B x N points in one vmapped call.
+
+Known derivatives: a dynamics object with a method ``jacobians(x, u, v, t[, p])`` and a
+cost with a method ``expansion(x, u, v, t[, p])`` (terminal: ``expansion(x[, p])``) supply
+their own, batched over leading dims, and torch.func is then not used for them (the
+contracts are in `dynamics_jacobians`, `cost_expansion` and `terminal_expansion`). Any other
+function is differentiated by torch.func, the default.
 """
 
 from __future__ import annotations
@@ -12,6 +18,12 @@ from typing import Callable
 import torch
 from torch import Tensor
 from torch.func import grad_and_value, jacrev, vjp, vmap
+
+
+def supplied(fn: Callable, name: str) -> Callable | None:
+    """``fn``'s own derivative method ``name`` ("jacobians" or "expansion"), or None."""
+    method = getattr(fn, name, None)
+    return method if callable(method) else None
 
 
 def _with_params(args: tuple, params: Tensor | None) -> tuple:
@@ -78,14 +90,60 @@ def dynamics_jacobians(
     Used for the continuous dynamics F (giving F_x, F_u, F_v of eq. 8) and for the discrete
     step map (giving A, B_u, B_v of eq. 25).
 
+    If ``fn`` has a method ``jacobians(x, u, v, t[, p])`` taking x (M, n), u (M, m_u),
+    v (M, m_v), t (M,), p (M, P) and returning (M, n, n), (M, n, m_u), (M, n, m_v), it is
+    called once on all B*N points instead of torch.func (`supplied`).
+
     Returns:
         (B, N, n, n), (B, N, n, m_u), (B, N, n, m_v).
     """
     B, N = x.shape[:2]
+    own = supplied(fn, "jacobians")
+    if own is not None:
+        jac = own(*_flatten_knots(x, u, v, t, params))
+        return _as(x.dtype, *(j.reshape(B, N, *j.shape[1:]) for j in jac))
     # Reverse mode, although F is square-ish: torch 2.13's forward-mode AD runs Python
     # decompositions and measured 2-3x slower here (pendulum and quadrotor, benchmarks/).
     jac = vmap(jacrev(fn, argnums=(0, 1, 2)))(*_flatten_knots(x, u, v, t, params))
     return _as(x.dtype, *(j.reshape(B, N, *j.shape[1:]) for j in jac))
+
+
+# Stage nodes c_i (stage i starts from x + c_i dt k_{i-1}, at t + c_i dt) and weights of the
+# explicit step maps in `torch_gtddp.discrete.discretization`, for the chain rule below.
+_STAGES = {"euler": ((0.0,), (1.0,)), "rk4": ((0.0, 0.5, 0.5, 1.0), (1 / 6, 1 / 3, 1 / 3, 1 / 6))}
+
+
+def step_jacobians(dynamics: Callable, integrator: str, dt: float) -> Callable | None:
+    """The batched ``jacobians`` of the step map ``integrator`` ("euler" or "rk4") of
+    ``dynamics``, from the dynamics' own `jacobians` by the chain rule through the stages;
+    None when ``dynamics`` supplies none (torch.func then differentiates the step map).
+
+    The returned function maps x (M, n), u (M, m_u), v (M, m_v), t (M,)[, p (M, P)] to
+    A (M, n, n), B_u (M, n, m_u), B_v (M, n, m_v) of x_{k+1} = step(x_k, u_k, v_k, t_k).
+    """
+    own = supplied(dynamics, "jacobians")
+    if own is None:
+        return None
+    nodes, weights = _STAGES[integrator]
+
+    def jacobians(x: Tensor, u: Tensor, v: Tensor, t: Tensor, *p: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        eye = torch.eye(x.shape[-1], dtype=x.dtype, device=x.device).expand(*x.shape, x.shape[-1])
+        total = k = dk = None
+        for i, (c, w) in enumerate(zip(nodes, weights)):
+            # x_i = x + c_i dt k_{i-1} and its derivative in (x, u, v); k_i = F(x_i, u, v).
+            x_i = x if i == 0 else x + (c * dt) * k
+            F_x, F_u, F_v = own(x_i, u, v, t + c * dt, *p)
+            if i == 0:
+                dk = (F_x, F_u, F_v)
+            else:
+                dk = (F_x @ (eye + (c * dt) * dk[0]), F_x @ ((c * dt) * dk[1]) + F_u,
+                      F_x @ ((c * dt) * dk[2]) + F_v)
+            total = tuple(w * d for d in dk) if total is None else tuple(a + w * d for a, d in zip(total, dk))
+            if i + 1 < len(nodes):  # the stage value, needed only between the stages of rk4
+                k = vmap(dynamics)(x_i, u, v, t + c * dt, *p)
+        return eye + dt * total[0], dt * total[1], dt * total[2]
+
+    return jacobians
 
 
 def cost_expansion(
@@ -96,11 +154,22 @@ def cost_expansion(
     Derivatives are taken with respect to the stacked ``z = [x, u, v]`` so that every cross
     block (L_xu, L_xv, L_uv) comes out of one call.
 
+    If ``fn`` has a method ``expansion(x, u, v, t[, p])`` taking x (M, n), u (M, m_u),
+    v (M, m_v), t (M,), p (M, P) and returning the value (M,), the gradient (M, nz) and the
+    Hessian, (M, nz, nz) or a constant (nz, nz), nz = n+m_u+m_v, it is used instead of
+    torch.func; a constant Hessian is broadcast to every knot as a view, not copied.
+
     Returns:
         value (B, N), gradient (B, N, n+m_u+m_v), Hessian (B, N, n+m_u+m_v, n+m_u+m_v).
     """
     B, N, n = x.shape
     m_u = u.shape[-1]
+    own = supplied(fn, "expansion")
+    if own is not None:
+        value, grad, hess = own(*_flatten_knots(x, u, v, t, params))
+        nz = grad.shape[-1]
+        hess = hess.expand(B, N, nz, nz) if hess.ndim == 2 else hess.reshape(B, N, nz, nz)
+        return _as(x.dtype, value.reshape(B, N), grad.reshape(B, N, nz), hess)
 
     def stacked(z: Tensor, *rest: Tensor) -> Tensor:
         return fn(z[:n], z[n : n + m_u], z[n + m_u :], *rest)
@@ -124,9 +193,16 @@ def terminal_expansion(
     Args:
         x: final states (B, n).
 
+    If ``fn`` has a method ``expansion(x[, p])`` taking x (B, n), p (B, P) and returning
+    (B,), (B, n) and (B, n, n) or a constant (n, n), it is used instead of torch.func.
+
     Returns:
         (B,), (B, n), (B, n, n).
     """
+    own = supplied(fn, "expansion")
+    if own is not None:
+        value, grad, hess = own(*_with_params((x,), params))
+        return _as(x.dtype, value, grad, hess.expand(x.shape[0], *hess.shape[-2:]) if hess.ndim == 2 else hess)
 
     def gradient(x_: Tensor, *rest: Tensor) -> tuple[Tensor, tuple[Tensor, Tensor]]:
         g, value = grad_and_value(fn)(x_, *rest)

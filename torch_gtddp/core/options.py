@@ -19,10 +19,14 @@ class SolverOptions:
     Attributes:
         method: "discrete" (Sec. III, eqs. 25-37) or "continuous" (Sec. II, eqs. 8-19).
         max_iter: most iterations (backward pass + forward pass) per batch member.
-        gamma: step multiplier on the feed-forward terms, in (0, 1]; the paper uses 0.8.
-        step_rule: "fixed" takes gamma every iteration (the paper); "backtracking" halves
-            it, up to ``backtracks`` times, until the actual cost change agrees with the
-            local model's prediction (see `torch_gtddp.solver.step`).
+        gamma: step multiplier on the feed-forward terms, in (0, 1]; the paper uses 0.8 with
+            the fixed rule (the default). Under "backtracking" it is the first multiplier tried.
+        step_rule: "fixed" takes gamma every iteration (the paper's rule, the default);
+            "backtracking" halves it, up to ``backtracks`` times, until the actual cost
+            change agrees with the local model's prediction (see `torch_gtddp.solver.step`).
+            From gamma = 1 that is a full step wherever the model agrees: with
+            ``tol_expected=1e-10`` the pendulum reaches the fixed rule's optimum (to 1e-8) in
+            4-5 iterations where the paper's gamma = 0.8 takes 14, and mpc.pytorch 9.
         backtracks: most halvings of gamma per iteration under "backtracking".
         model_agreement: accepted |actual - predicted change| relative to the size of the
             predicted terms, under "backtracking".
@@ -33,6 +37,16 @@ class SolverOptions:
         tol_cost: convergence needs |J_new - J_old| <= tol_cost * |J_old| ...
         tol_control: ... and max|u_new - u_old| + max|v_new - v_old| <= tol_control.
             Tolerances below 100 machine epsilons of the problem's dtype are raised to that.
+        tol_expected: a second way to converge, for any step rule (0, the default, turns it
+            off): after an accepted step whose backward pass predicted a relative change
+            |E| <= tol_expected * |J| (E = `Policy.expected_change`, the local model's
+            change for a full step) and whose actual relative change was at most
+            tol_expected too. Near the optimum the full step of "backtracking" from
+            gamma = 1 converges quadratically, so the answer no longer changes after it;
+            this stops one or two iterations before ``tol_control`` is met (crocoddyl
+            and mpc.pytorch stop alike). For a game E is the sum of both players' terms,
+            which can cancel; the test on the actual change guards against that only in
+            part, so keep it tight (1e-10 and below).
         xi_u: Remark 2 floor on the eigenvalues of Theta_uu (Q_uu in continuous time).
         xi_v: Remark 2 ceiling -xi_v on the eigenvalues of Theta_vv.
         regularization: "remark2" is the paper's (Remark 2 eigenvalue clamping only);
@@ -64,6 +78,7 @@ class SolverOptions:
     integrator: str = "euler"
     tol_cost: float = 1e-10
     tol_control: float = 1e-7
+    tol_expected: float = 0.0
     xi_u: float = 1e-8
     xi_v: float = 1e-8
     max_state: float = 1e8
@@ -90,6 +105,8 @@ class SolverOptions:
         for name in ("tol_cost", "tol_control", "xi_u", "xi_v", "max_state", "rtol", "atol", "model_agreement",
                      "mu_min", "mu_max"):
             require_positive(name, getattr(self, name))
+        if not (isinstance(self.tol_expected, (int, float)) and 0 <= self.tol_expected < 1):
+            raise ValueError(f"tol_expected: expected a number in [0, 1) (0: off), got {self.tol_expected!r}")
         if self.mu_max < self.mu_min:
             raise ValueError(f"mu_max: expected >= mu_min = {self.mu_min!r}, got {self.mu_max!r}")
         # Each formulation declares what it supports; they live above this module, which

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -49,6 +50,11 @@ class Problem:
             (B, m_u), ``v`` (B, m_v), a shared scalar ``t``, ``p`` (B, P)) and broadcast over
             them, as the models in ``torch_gtddp.models`` do: rollouts then call them
             directly instead of through vmap, which is faster. Derivatives always vmap.
+        u_bounds: optional box (lo, hi) of the minimiser's controls, lo <= u <= hi; each a
+            number, a shared (m_u,) or a per-member (B, m_u) tensor, with -inf / +inf for
+            an unbounded side. Stored as two (B, m_u) tensors. Initial controls outside
+            are clipped into it, with a warning.
+        v_bounds: the same for the maximiser (its disturbance budget), (m_v,) or (B, m_v).
     """
 
     dynamics: Dynamics
@@ -64,6 +70,8 @@ class Problem:
     v_init: Tensor | None = None
     params: Tensor | None = None
     batched: bool = False
+    u_bounds: tuple | None = None
+    v_bounds: tuple | None = None
     num_steps: int = field(init=False)
 
     def __post_init__(self) -> None:
@@ -80,6 +88,7 @@ class Problem:
         object.__setattr__(self, "num_steps", int(round(steps)))
         self._check_x0()
         self._check_controls()
+        self._check_bounds()
         self._check_params()
         self._check_functions()
 
@@ -125,6 +134,65 @@ class Problem:
             elif not torch.isfinite(value).all():
                 raise ValueError(f"{name}: expected finite values, got NaN or inf")
             object.__setattr__(self, name, value.to(dtype=self.dtype, device=self.device))
+
+    def control_bounds(self) -> tuple[Tensor, Tensor] | None:
+        """Both players' boxes stacked, rows [u, v]: (lower, upper), each (B, m_u + m_v), with
+        +-inf for a player without bounds; None if neither player is bounded."""
+        if self.u_bounds is None and self.v_bounds is None:
+            return None
+        B, factory = self.batch_size, dict(dtype=self.dtype, device=self.device)
+        sides = []
+        for side, sign in ((0, -1.0), (1, 1.0)):
+            parts = []
+            for box, m in ((self.u_bounds, self.m_u), (self.v_bounds, self.m_v)):
+                parts.append(torch.full((B, m), sign * float("inf"), **factory) if box is None else box[side])
+            sides.append(torch.cat(parts, dim=-1))
+        return sides[0], sides[1]
+
+    def _check_bounds(self) -> None:
+        """Bring u_bounds / v_bounds to two (B, m) tensors each, and clip the initial controls."""
+        B, factory = self.batch_size, dict(dtype=self.dtype, device=self.device)
+        for name, m, init in (("u_bounds", self.m_u, "u_init"), ("v_bounds", self.m_v, "v_init")):
+            box = getattr(self, name)
+            if box is None:
+                continue
+            if not isinstance(box, (tuple, list)) or len(box) != 2:
+                raise ValueError(f"{name}: expected a pair (lo, hi), got {box!r}")
+            sides = []
+            for side_name, side in zip(("lo", "hi"), box):
+                try:
+                    value = torch.as_tensor(side, **factory)
+                except (TypeError, ValueError, RuntimeError) as error:
+                    raise ValueError(f"{name}: {side_name} is not a number or tensor: {error}") from error
+                if value.ndim > 2 or (value.ndim >= 1 and value.shape[-1] != m) or (
+                    value.ndim == 2 and value.shape[0] != B
+                ):
+                    raise ValueError(
+                        f"{name}: expected {side_name} as a number, (m,) = ({m},) or (B, m) = ({B}, {m}), "
+                        f"got shape {tuple(value.shape)}"
+                    )
+                if torch.isnan(value).any():
+                    raise ValueError(f"{name}: {side_name} contains NaN")
+                sides.append(value.expand(B, m).clone())
+            lo, hi = sides
+            if (lo == float("inf")).any() or (hi == -float("inf")).any():
+                raise ValueError(f"{name}: expected lo < +inf and hi > -inf, got lo={lo.tolist()}, hi={hi.tolist()}")
+            if (lo > hi).any():
+                b, i = (int(j) for j in (lo > hi).nonzero()[0])
+                raise ValueError(
+                    f"{name}: expected lo <= hi, got lo = {float(lo[b, i])!r} > hi = {float(hi[b, i])!r} "
+                    f"for member {b}, component {i}"
+                )
+            object.__setattr__(self, name, (lo, hi))
+            controls = getattr(self, init)
+            clipped = torch.minimum(torch.maximum(controls, lo[:, None]), hi[:, None])
+            if not torch.equal(clipped, controls):
+                members = (clipped != controls).flatten(1).any(1).nonzero().flatten().tolist()
+                warnings.warn(
+                    f"{init}: members {members} start outside {name}; their initial controls were clipped into it",
+                    stacklevel=4,
+                )
+                object.__setattr__(self, init, clipped)
 
     def _check_params(self) -> None:
         p = self.params

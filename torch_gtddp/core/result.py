@@ -17,6 +17,8 @@ _FORMAT = "torch_gtddp.SolveResult"
 _VERSION = 1
 _TENSORS = ("x", "u", "v", "l_u", "K_u", "l_v", "K_v", "times", "cost", "cost_history", "iterations",
             "clamped_u", "clamped_v", "no_saddle_knots")
+# Present only in results of problems with control bounds (and files written since).
+_OPTIONAL_TENSORS = ("active_u", "active_v")
 
 
 class Status(enum.Enum):
@@ -58,6 +60,9 @@ class SolveResult:
             as the continuous method's ``function_evaluations``.
         options: the `SolverOptions` of the solve.
         problem_sizes: the problem's n, m_u, m_v, num_steps, dt and t_f.
+        active_u, active_v: (B,) knots of the returned trajectory where some bound of u / of
+            v is active in the box-constrained local game; None for a problem without
+            ``u_bounds`` / ``v_bounds``.
     """
 
     x: Tensor
@@ -81,6 +86,8 @@ class SolveResult:
     stats: dict = field(default_factory=dict)
     options: SolverOptions | None = None
     problem_sizes: dict = field(default_factory=dict)
+    active_u: Tensor | None = None
+    active_v: Tensor | None = None
 
     @property
     def converged(self) -> Tensor:
@@ -102,6 +109,8 @@ class SolveResult:
         if path.exists() and not overwrite:
             raise FileExistsError(f"path: {path} exists; pass overwrite=True to replace it")
         record = {name: getattr(self, name).detach().cpu() for name in _TENSORS}
+        record.update({name: getattr(self, name).detach().cpu() for name in _OPTIONAL_TENSORS
+                       if getattr(self, name) is not None})
         record.update(
             format=_FORMAT,
             version=_VERSION,
@@ -139,6 +148,7 @@ class SolveResult:
         options = json.loads(record["options"])
         return SolveResult(
             **{name: record[name] for name in _TENSORS},
+            **{name: record[name] for name in _OPTIONAL_TENSORS if isinstance(record.get(name), Tensor)},
             status=tuple(Status(s) for s in record["status"]),
             messages=tuple(record["messages"]),
             wall_time_s=record["wall_time_s"],

@@ -56,11 +56,15 @@ class Trajectory:
         u: (B, N, m_u) minimiser controls at t_0..t_{N-1} (the continuous method stores
             N+1 samples of its piecewise-linear controls).
         v: (B, N, m_v) maximiser controls, likewise.
+        bounds: None, or each member's control box (lower, upper), each (B, m_u + m_v),
+            rows [u, v], +-inf where unbounded (`Problem.control_bounds`). It travels with
+            the nominal, so that every subset of members the solver works on has its own.
     """
 
     x: Tensor
     u: Tensor
     v: Tensor
+    bounds: tuple[Tensor, Tensor] | None = None
 
     def select(self, index: Tensor) -> "Trajectory":
         """The trajectories of members ``index`` only."""
@@ -93,6 +97,9 @@ class Policy:
         finite: (B,) False where the pass produced NaN or inf.
         stats: extra per-pass figures of a method (e.g. ODE function evaluations).
         linearization: the (A, B_c) the pass used, kept for the linearised forward pass.
+        active_u, active_v: None, or with control bounds (B,) the knots where some bound of
+            u / of v is active in the box-constrained local game.
+        box_unsolved: None, or (B,) the knots whose box game's active sets did not settle.
     """
 
     l: Tensor
@@ -104,6 +111,9 @@ class Policy:
     finite: Tensor
     stats: dict
     linearization: tuple[Tensor, Tensor] | None = None
+    active_u: Tensor | None = None
+    active_v: Tensor | None = None
+    box_unsolved: Tensor | None = None
 
     @staticmethod
     def feedback(K: Tensor) -> "Policy":

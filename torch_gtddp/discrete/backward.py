@@ -6,9 +6,10 @@ import torch
 from torch import Tensor
 
 from torch_gtddp.core import smallmat
+from torch_gtddp.core.box import box_saddle_point
 from torch_gtddp.core.regularization import regularize_hessian
 from torch_gtddp.core.saddle import saddle_point_policy, value_expansion
-from torch_gtddp.core.trajectory import Policy
+from torch_gtddp.core.trajectory import Policy, Trajectory
 from torch_gtddp.discrete.compiled import compiled
 
 
@@ -23,6 +24,7 @@ def knot_step(
     xi_v: float,
     damping: tuple[Tensor, Tensor] | None = None,
     fused: bool = False,
+    box: tuple[Tensor, Tensor] | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """One knot of the recursion: from V at t_{k+1} to the policy at t_k and V at t_k.
 
@@ -42,10 +44,14 @@ def knot_step(
         m_u: minimiser size; xi_u, xi_v: Remark 2 constants.
         damping: None, or (mu_u, mu_v), each (B,) >= 0.
         fused: small-matrix forms that torch.compile fuses (`smallmat`).
+        box: None, or the box (lower, upper), each (B, m), of the step c = [du, dv] (the
+            control bounds minus the nominal controls): the local game is then solved on
+            it (`box_saddle_point`). Not with ``fused``.
 
     Returns:
-        l (B, m), K (B, m, n), dV (B,), V_x (B, n), V_xx (B, n, n) at t_k and the Remark 2
-        flags (3, B): Theta_uu clamped, Theta_vv clamped, no saddle point.
+        l (B, m), K (B, m, n), dV (B,), V_x (B, n), V_xx (B, n, n) at t_k and the flags
+        (3, B): Theta_uu clamped, Theta_vv clamped, no saddle point; with ``box`` (6, B),
+        adding: a bound of u active, a bound of v active, the box game unsolved.
     """
     n = V_x.shape[-1]
     matmul = smallmat.matmul if fused else torch.matmul
@@ -65,9 +71,16 @@ def knot_step(
         H_cx = H_cx + shift[:, :, :n]
         H_cc = H_cc + shift[:, :, n:] * own
     H_cc, *flags = regularize_hessian(H_cc, m_u, xi_u, xi_v)  # Remark 2
-    l, K = saddle_point_policy(H_cc, g_c, H_cx, fused)  # (29)-(33)
-    dV, V_x, V_xx = value_expansion(g_x, H_xx, g_c, H_cx, l, K, fused)  # (34)-(36)
-    return l, K, dV, V_x, V_xx, torch.stack(flags)
+    if box is None:
+        l, K = saddle_point_policy(H_cc, g_c, H_cx, fused)  # (29)-(33)
+        dV, V_x, V_xx = value_expansion(g_x, H_xx, g_c, H_cx, l, K, fused)  # (34)-(36)
+        return l, K, dV, V_x, V_xx, torch.stack(flags)
+    l, K, dV, active, solved = box_saddle_point(H_cc, g_c, H_cx, *box, m_u)
+    # (35)-(36) keep their collapsed forms: K is zero on the clamped rows and the free rows
+    # satisfy H_FF l_F + H_Fc l_c = -g_F, so K'(g_c + H_cc l) = 0 and K'H_cc K = -K'H_cx still.
+    _, V_x, V_xx = value_expansion(g_x, H_xx, g_c, H_cx, l, K, fused)
+    extra = torch.stack([active[:, :m_u].any(-1), active[:, m_u:].any(-1), ~solved]).to(H_cc.dtype)
+    return l, K, dV, V_x, V_xx, torch.cat([torch.stack(flags), extra])
 
 
 def backward_pass(
@@ -82,6 +95,7 @@ def backward_pass(
     xi_v: float,
     damping: tuple[Tensor, Tensor] | None = None,
     fused: bool = False,
+    bounds: tuple[Tensor, Tensor] | None = None,
 ) -> Policy:
     """Sweep eqs. (27) and (34)-(36) from t_N back to t_0.
 
@@ -96,17 +110,26 @@ def backward_pass(
         damping: None, or per-member state-space regularisation (mu_u, mu_v), each (B,);
             see `knot_step`.
         fused: run each knot as one torch.compile'd `knot_step` (same values).
+        bounds: None, or the box (lower, upper), each (B, N, m), of each knot's step
+            c = [du, dv]; see `knot_step`. Not with ``fused``.
 
     Returns:
-        the policy at the N knots, with per-member regularisation counts.
+        the policy at the N knots, with per-member regularisation counts (and, with
+        ``bounds``, per-member counts of knots with an active bound and unsolved box games).
     """
+    if fused and bounds is not None:
+        raise ValueError(
+            "compile: control bounds (u_bounds / v_bounds) are not available with compile=True: "
+            "the box game's active-set iterations stop on data, which torch.compile cannot fuse"
+        )
     N = A.shape[1]
     F = torch.cat([A, B_c], dim=-1)
     step = compiled(knot_step) if fused else knot_step
     ls, Ks, dVs, flags = [], [], [], []
     for k in reversed(range(N)):
+        box = None if bounds is None else (bounds[0][:, k], bounds[1][:, k])
         l, K, dV, V_x, V_xx, flag = step(
-            F[:, k], cost_grad[:, k], cost_hess[:, k], V_x, V_xx, m_u, xi_u, xi_v, damping, fused
+            F[:, k], cost_grad[:, k], cost_hess[:, k], V_x, V_xx, m_u, xi_u, xi_v, damping, fused, box
         )
         ls.append(l)
         Ks.append(K)
@@ -115,8 +138,22 @@ def backward_pass(
     # Stacked time-major (contiguous copies), read batch-first through a transposed view.
     l = torch.stack(ls[::-1]).transpose(0, 1)
     K = torch.stack(Ks[::-1]).transpose(0, 1)
-    clamped_u, clamped_v, no_saddle = torch.stack(flags).sum(dim=0).round().long()
+    counts = torch.stack(flags).sum(dim=0).round().long()
+    clamped_u, clamped_v, no_saddle = counts[:3]
+    active = {} if bounds is None else dict(active_u=counts[3], active_v=counts[4], box_unsolved=counts[5])
     finite = torch.isfinite(l).flatten(1).all(1) & torch.isfinite(K).flatten(1).all(1)
     finite &= torch.isfinite(V_x).all(1) & torch.isfinite(V_xx).flatten(1).all(1)
     expected = torch.stack(dVs).sum(dim=0)
-    return Policy(l, K, expected, clamped_u, clamped_v, no_saddle, finite, stats={})
+    return Policy(l, K, expected, clamped_u, clamped_v, no_saddle, finite, stats={}, **active)
+
+
+def step_box(nominal: Trajectory) -> tuple[Tensor, Tensor] | None:
+    """Each knot's box of the step c = [du, dv]: the control bounds less the nominal controls.
+
+    Returns None without bounds, else (lower, upper), each (B, N, m); 0 lies inside as the
+    nominal is feasible (the problem clips the initial controls, the rollouts clamp).
+    """
+    if nominal.bounds is None:
+        return None
+    c_bar = torch.cat([nominal.u, nominal.v], dim=-1)
+    return nominal.bounds[0].unsqueeze(1) - c_bar, nominal.bounds[1].unsqueeze(1) - c_bar

@@ -28,9 +28,13 @@ def rollout(step: Callable, x0: Tensor, u: Tensor, v: Tensor, times: Tensor) -> 
 
 
 def policy_knot(
-    step: Callable, x: Tensor, x_bar: Tensor, feedforward: Tensor, K: Tensor, t: Tensor, m_u: int
+    step: Callable, x: Tensor, x_bar: Tensor, feedforward: Tensor, K: Tensor, t: Tensor, m_u: int,
+    bounds: tuple[Tensor, Tensor] | None = None,
 ) -> tuple[Tensor, Tensor]:
     """One knot of the policy rollout: c = feedforward + K (x - x_bar), then x' = step(x, c).
+
+    With ``bounds`` (lower, upper), each (B, m), c is clamped to them first: the feedback
+    term may push a control out of its box, and a real actuator saturates there.
 
     Args:
         x, x_bar: (B, n); feedforward: (B, m); K: (B, m, n); t: ().
@@ -39,6 +43,8 @@ def policy_knot(
         x' (B, n) and c (B, m).
     """
     c = feedforward + (K * (x - x_bar).unsqueeze(-2)).sum(-1)
+    if bounds is not None:
+        c = torch.minimum(torch.maximum(c, bounds[0]), bounds[1])
     return step(x, c[:, :m_u], c[:, m_u:], t), c
 
 
@@ -47,32 +53,42 @@ def policy_rollout(
 ) -> Trajectory:
     """Nonlinear forward pass: c_k = c_bar_k + gamma*l_k + K_k (x_k - x_bar_k), c = [u, v].
 
-    ``fused`` runs each knot as one torch.compile'd `policy_knot` (same values).
+    ``fused`` runs each knot as one torch.compile'd `policy_knot` (same values). With
+    ``nominal.bounds`` each c_k is clamped to them (not with ``fused``).
     """
+    if fused and nominal.bounds is not None:
+        raise ValueError("compile: control bounds (u_bounds / v_bounds) are not available with compile=True")
     m_u = nominal.u.shape[-1]
     knot = compiled(policy_knot) if fused else policy_knot
     feedforward = torch.cat([nominal.u, nominal.v], dim=-1) + gamma * policy.l
     x = nominal.x[:, 0]
     xs, cs = [x], []
     for k in range(feedforward.shape[1]):
-        x, c = knot(step, x, nominal.x[:, k], feedforward[:, k], policy.K[:, k], times[k], m_u)
+        x, c = knot(step, x, nominal.x[:, k], feedforward[:, k], policy.K[:, k], times[k], m_u, nominal.bounds)
         xs.append(x)
         cs.append(c)
     c = torch.stack(cs, dim=1)
-    return Trajectory(torch.stack(xs, dim=1), c[..., :m_u], c[..., m_u:])
+    return Trajectory(torch.stack(xs, dim=1), c[..., :m_u], c[..., m_u:], nominal.bounds)
 
 
 def linearized_update(nominal: Trajectory, policy: Policy, gamma: float) -> tuple[Tensor, Tensor]:
     """Algorithm 1, lines 8-10: propagate dx_{k+1} = A dx_k + B_c dc_k with dc = l + K dx.
 
-    Returns the updated controls u_bar + gamma*du (B, N, m_u) and v_bar + gamma*dv.
+    Returns the updated controls u_bar + gamma*du (B, N, m_u) and v_bar + gamma*dv. With
+    ``nominal.bounds`` each dc is clamped to the box less the nominal, so that the update
+    stays inside it (the box is convex and gamma <= 1).
     """
     A, B_c = policy.linearization
     m_u = nominal.u.shape[-1]
+    if nominal.bounds is not None:
+        c_bar = torch.cat([nominal.u, nominal.v], dim=-1)
+        lower, upper = nominal.bounds[0].unsqueeze(1) - c_bar, nominal.bounds[1].unsqueeze(1) - c_bar
     dx = torch.zeros_like(nominal.x[:, 0])
     dcs = []
     for k in range(A.shape[1]):
         dc = policy.l[:, k] + (policy.K[:, k] @ dx.unsqueeze(-1)).squeeze(-1)
+        if nominal.bounds is not None:
+            dc = torch.minimum(torch.maximum(dc, lower[:, k]), upper[:, k])
         dx = (A[:, k] @ dx.unsqueeze(-1) + B_c[:, k] @ dc.unsqueeze(-1)).squeeze(-1)
         dcs.append(dc)
     dc = torch.stack(dcs, dim=1)

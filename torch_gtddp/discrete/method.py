@@ -14,20 +14,26 @@ from torch_gtddp.core.derivatives import (
     evaluate_at_knots,
     evaluate_over_members,
     over_members,
+    step_jacobians,
     terminal_expansion,
 )
 from torch_gtddp.core.options import SolverOptions
 from torch_gtddp.core.problem import Problem
 from torch_gtddp.core.trajectory import Policy, Trajectory
-from torch_gtddp.discrete.backward import backward_pass
+from torch_gtddp.discrete.backward import backward_pass, step_box
 from torch_gtddp.discrete.compiled import compiled
 from torch_gtddp.discrete.discretization import STEP_MAPS
 from torch_gtddp.discrete.forward import linearized_update, policy_rollout, rollout
 
 
 def step_map(problem: Problem, options: SolverOptions) -> Callable:
-    """Per-sample x_{k+1} = step(x_k, u_k, v_k, t_k[, p])."""
-    return STEP_MAPS[options.integrator](problem.dynamics, problem.dt)
+    """Per-sample x_{k+1} = step(x_k, u_k, v_k, t_k[, p]); it carries ``jacobians`` (used
+    instead of torch.func) when the dynamics supply theirs (`derivatives.step_jacobians`)."""
+    step = STEP_MAPS[options.integrator](problem.dynamics, problem.dt)
+    jacobians = step_jacobians(problem.dynamics, options.integrator, problem.dt)
+    if jacobians is not None:
+        step.jacobians = jacobians
+    return step
 
 
 def _maybe_compiled(fn: Callable, options: SolverOptions) -> Callable:
@@ -49,7 +55,7 @@ def initial(problem: Problem, options: SolverOptions) -> tuple[Trajectory, Tenso
     """Roll the initial controls out from x0: the first nominal and its cost."""
     step = over_members(step_map(problem, options), problem.params, problem.batched)
     x = rollout(step, problem.x0, problem.u_init, problem.v_init, problem.times)
-    traj = Trajectory(x, problem.u_init, problem.v_init)
+    traj = Trajectory(x, problem.u_init, problem.v_init, problem.control_bounds())
     return traj, trajectory_cost(problem, traj, problem.params, options)
 
 
@@ -57,6 +63,7 @@ def initial_from(problem: Problem, warm: Trajectory, K: Tensor, options: SolverO
     """The first nominal from a warm start: ``warm`` (controls (B, N, m)) tracked by
     c = c_w + K (x - x_w) from x0 = ``warm.x[:, 0]``, K (B, N, m, n); and its cost."""
     step = over_members(step_map(problem, options), problem.params, problem.batched)
+    warm = dataclasses.replace(warm, bounds=problem.control_bounds())  # the tracking law saturates too
     traj = policy_rollout(step, warm, Policy.feedback(K), 1.0, problem.times, fused=options.compile)
     return traj, trajectory_cost(problem, traj, problem.params, options)
 
@@ -81,7 +88,7 @@ def backward(
     B_c = torch.cat([B_u, B_v], dim=-1)
     policy = backward_pass(
         A, B_c, grad * problem.dt, hess * problem.dt, V_x, V_xx, problem.m_u, options.xi_u, options.xi_v,
-        damping=damping, fused=options.compile,
+        damping=damping, fused=options.compile, bounds=step_box(nominal),
     )
     if options.forward_pass == "linearized":
         policy = dataclasses.replace(policy, linearization=(A, B_c))
@@ -97,7 +104,7 @@ def forward(
         traj = policy_rollout(step, nominal, policy, options.gamma, problem.times, fused=options.compile)
     else:
         u, v = linearized_update(nominal, policy, options.gamma)
-        traj = Trajectory(rollout(step, nominal.x[:, 0], u, v, problem.times), u, v)
+        traj = Trajectory(rollout(step, nominal.x[:, 0], u, v, problem.times), u, v, nominal.bounds)
     return traj, trajectory_cost(problem, traj, params, options)
 
 

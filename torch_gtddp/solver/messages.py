@@ -10,17 +10,27 @@ from torch_gtddp.solver.state import CODES, SolverState
 
 
 def describe_members(
-    state: SolverState, no_saddle_knots: Tensor, options: SolverOptions
+    state: SolverState,
+    no_saddle_knots: Tensor,
+    options: SolverOptions,
+    active_u: Tensor | None = None,
+    active_v: Tensor | None = None,
+    box_unsolved: Tensor | None = None,
 ) -> tuple[tuple[Status, ...], tuple[str, ...]]:
     """The B statuses and messages of a finished solve.
 
     ``no_saddle_knots`` (B,): knots of the returned trajectory where the unregularised
     Theta_vv is not negative definite; a member that converged or ran out of iterations
-    there is reported `Status.NO_SADDLE_POINT`.
+    there is reported `Status.NO_SADDLE_POINT`. With control bounds, ``active_u``,
+    ``active_v`` and ``box_unsolved`` (B,) count the returned trajectory's knots with an
+    active bound of each player and with a box game whose active sets did not settle; the
+    message then ends with them.
     """
     statuses, messages = [], []
     for b, code in enumerate(state.code.tolist()):
         status, message = _describe(CODES[code], b, state, int(no_saddle_knots[b]), options)
+        if active_u is not None:
+            message += _bounds(int(active_u[b]), int(active_v[b]), int(box_unsolved[b]))
         statuses.append(status)
         messages.append(message)
     return tuple(statuses), tuple(messages)
@@ -37,6 +47,11 @@ def _describe(
     if no_saddle:
         return Status.NO_SADDLE_POINT, _no_saddle(no_saddle, float(state.mu_v[b]), options, ending)
     return status, ending
+
+
+def _bounds(active_u: int, active_v: int, unsolved: int) -> str:
+    unsettled = f"; at {unsolved} knots the box game's active sets did not settle" if unsolved else ""
+    return f"; bounds active at {active_u} knots for u, {active_v} for v{unsettled}"
 
 
 def _stalled(options: SolverOptions, iteration: int) -> str:

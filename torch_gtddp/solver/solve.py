@@ -45,6 +45,12 @@ def solve(
     (the discrete flip's controls replayed in continuous time miss the goal by 5.9 m).
     """
     method = method_named(options.method)
+    if options.compile and problem.control_bounds() is not None:
+        # Before any compilation starts: the refusal should not cost a compile.
+        raise ValueError(
+            "compile: control bounds (u_bounds / v_bounds) are not available with compile=True: "
+            "the box game's active-set iterations stop on data, which torch.compile cannot fuse"
+        )
     started = time.perf_counter()
     eps = torch.finfo(problem.dtype).eps
     tol_cost, tol_control = max(options.tol_cost, 100 * eps), max(options.tol_control, 100 * eps)
@@ -71,7 +77,8 @@ def solve(
         else:
             policy = method.backward(problem, old, params, options)
             new, new_cost, gamma = take_step(method, problem, old, old_cost, policy, params, options)
-        accepted = state.update(idx, it, policy, new, new_cost, gamma, options.max_state, tol_cost, tol_control)
+        accepted = state.update(idx, it, policy, new, new_cost, gamma, options.max_state, tol_cost, tol_control,
+                                options.tol_expected)
         if adaptive:
             relax_after_step(state.mu_u, state.mu_v, idx, accepted, gamma, options)
 
@@ -81,13 +88,20 @@ def solve(
         if progress is not None:
             progress(it, state.cost, int(state.running().numel()))
 
-    # The gains are those of the game the last steps were taken in (regularised if adaptive);
-    # the saddle-point check is on the game itself, without the regularisation.
+    # The saddle-point check is on the game itself, without the regularisation; so are the
+    # gains, except where only the regularisation gives the game a saddle point.
     bare = method.backward(problem, state.nominal, problem.params, options)
-    damping = (state.mu_u, state.mu_v) if adaptive else None
-    final = method.backward(problem, state.nominal, problem.params, options, damping) if adaptive else bare
+    final = bare
+    if adaptive:
+        # A member whose own game has a saddle point along the returned trajectory gets its
+        # own gains. The regularised ones are damped by mu B'B, which can dwarf R dt (on
+        # rotorpy's hummingbird mu_u = 0.1 shrinks the tracking gains 1000-fold): too weak to fly.
+        damped = method.backward(problem, state.nominal, problem.params, options, (state.mu_u, state.mu_v))
+        needs_damping = ~bare.finite | (bare.no_saddle > 0)
+        final = bare.scatter(needs_damping.nonzero().flatten(), damped.select(needs_damping))
     state.finish(final.finite)
-    status, messages = describe_members(state, bare.no_saddle, options)
+    status, messages = describe_members(state, bare.no_saddle, options, final.active_u, final.active_v,
+                                        final.box_unsolved)
     m_u = problem.m_u
     return SolveResult(
         x=state.nominal.x,
@@ -113,6 +127,8 @@ def solve(
         options=options,
         problem_sizes=dict(n=problem.n, m_u=problem.m_u, m_v=problem.m_v, num_steps=problem.num_steps,
                            dt=problem.dt, t_f=problem.t_f),
+        active_u=final.active_u,
+        active_v=final.active_v,
     )
 
 

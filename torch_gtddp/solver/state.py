@@ -79,12 +79,15 @@ class SolverState:
         max_state: float,
         tol_cost: float,
         tol_control: float,
+        tol_expected: float = 0.0,
     ) -> Tensor:
         """Record iteration ``iteration`` of members ``idx``: a step to ``new`` (cost
         ``new_cost``) taken with ``gamma`` (0: none accepted) under ``policy``.
 
-        A diverged member (non-finite pass or a state beyond ``max_state``) and a stalled
-        one keep their old nominal. Returns which of ``idx`` accepted their step (bool).
+        A member converges on an accepted step that meets ``tol_cost`` and ``tol_control``,
+        or, with ``tol_expected`` > 0, `expected_change_converged`. A diverged member
+        (non-finite pass or a state beyond ``max_state``) and a stalled one keep their old
+        nominal. Returns which of ``idx`` accepted their step (bool).
         """
         diverged = ~policy.finite | ~(new.is_sane(max_state) & torch.isfinite(new_cost))
         stalled = ~diverged & (gamma == 0)
@@ -99,6 +102,9 @@ class SolverState:
         self.clamped_u[idx] += policy.clamped_u
         self.clamped_v[idx] += policy.clamped_v
         done = accepted & (self.change[idx] <= tol_cost) & (self.step[idx] <= tol_control)
+        if tol_expected > 0:
+            E = policy.expected_change
+            done |= accepted & expected_change_converged(E, old_cost, self.change[idx], tol_expected)
         self.code[idx[done]] = CONVERGED
         self.code[idx[stalled]] = STALLED
         self.code[idx[diverged]] = DIVERGED
@@ -110,6 +116,17 @@ class SolverState:
         final backward pass is not ``finite`` (B,) is diverged."""
         self.code[self.code == RUNNING] = MAX_ITERATIONS
         self.code[~finite] = DIVERGED
+
+
+def expected_change_converged(expected: Tensor, cost: Tensor, change: Tensor, tol: float) -> Tensor:
+    """(B,) True where the local model predicts no further change: |E| <= tol |J| for the
+    expected change E of the backward pass at the nominal of cost J, and the step taken
+    changed J by at most ``tol`` relative (``change``), so that a model which predicts
+    little while the cost still moves (or a game whose players' terms cancel in E) goes
+    on. ``tol`` is raised to 100 machine epsilons of the cost's dtype."""
+    tol = max(tol, 100 * torch.finfo(cost.dtype).eps)
+    tiny = torch.finfo(cost.dtype).tiny
+    return (expected.abs() <= tol * cost.abs().clamp_min(tiny)) & (change <= tol)
 
 
 def largest_step(old: Trajectory, new: Trajectory) -> Tensor:

@@ -1,6 +1,6 @@
 """The step rule: which multiplier gamma of the feed-forward terms each member takes.
 
-"fixed" is the paper's: gamma as given. "backtracking" suits a game, where a plain
+"fixed" is the paper's: gamma as given (the paper's 0.8). "backtracking" suits a game, where a plain
 cost-decrease test is wrong (the maximiser's step raises the cost): it halves gamma until
 the rollout is sane and the actual change of J agrees with the local model's prediction
 gamma*(2 - gamma)*E (eq. 34's terms, E = `Policy.expected_change`; its linear and quadratic
@@ -10,6 +10,12 @@ As gamma shrinks the model error falls like gamma^2 while the terms fall like ga
 smooth problem accepts some step; a member that accepts none keeps its nominal and is
 reported stalled: the local model no longer predicts its game (with
 ``regularization="adaptive"`` it first retries under a larger mu_u, `torch_gtddp.solver.damping`).
+
+From ``gamma = 1`` it takes the full step wherever the model agrees, and near the optimum
+it always does: the iteration then converges quadratically, as Newton's method does,
+where the fixed gamma = 0.8 leaves 20 % of the correction each time (linear convergence).
+With ``tol_expected`` (`SolverOptions`) the pendulum reaches the fixed rule's optimum to
+1e-8 in 4-5 iterations instead of 14 (tests/test_step_and_stop.py).
 """
 
 from __future__ import annotations
@@ -47,16 +53,19 @@ def take_step(
     eps = torch.finfo(cost.dtype).eps
     for attempt in range(options.backtracks + 1):
         gamma = options.gamma * 0.5**attempt
-        sub = policy.select(pending)
+        # The first try is for every member: no copies of the nominal and the policy.
+        everyone = attempt == 0
         trial, trial_cost = method.forward(
-            problem, nominal.select(pending), sub, None if params is None else params[pending],
-            dataclasses.replace(options, gamma=gamma),
+            problem, nominal if everyone else nominal.select(pending), policy if everyone else policy.select(pending),
+            params if everyone or params is None else params[pending], dataclasses.replace(options, gamma=gamma),
         )
         predicted = gamma * (2 - gamma) * E[pending]
         size = gamma * (2 + gamma) * E[pending].abs()
         error = (trial_cost - cost[pending] - predicted).abs()
         sane = trial.is_sane(options.max_state) & torch.isfinite(trial_cost)
         accept = sane & (error <= options.model_agreement * size + 100 * eps * cost[pending].abs())
+        if everyone and bool(accept.all()):  # the usual case near the optimum: the full step for all
+            return trial, trial_cost, torch.full_like(cost, gamma)
         chosen = pending[accept]
         new = new.scatter(chosen, trial.select(accept))
         new_cost[chosen] = trial_cost[accept]

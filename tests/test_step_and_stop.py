@@ -1,0 +1,81 @@
+"""Full steps from gamma = 1 with the expected-change stop: the fixed rule's optimum in fewer iterations."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torch_gtddp import Problem, SolverOptions, Status, solve
+from torch_gtddp.models.pendulum import pendulum_problem
+from torch_gtddp.solver.state import expected_change_converged
+
+F64 = torch.float64
+FAST = SolverOptions(gamma=1.0, step_rule="backtracking", tol_expected=1e-10)
+MPC_ITERATIONS_AT_PI = 9  # mpc.pytorch's iLQR on the same DDP pendulum from x0 = [pi, 0] (benchmarks/)
+
+
+@pytest.mark.parametrize("adversary", [True, False])
+def test_pendulum_reaches_the_fixed_rules_optimum_in_fewer_iterations(adversary):
+    theta0 = math.pi + torch.tensor([0.0, -0.25, 0.25], dtype=F64)
+    problem = pendulum_problem(dt=0.01, theta0=theta0, adversary=adversary)
+    # The paper's fixed gamma = 0.8, run far past its own tolerances: the reference optimum.
+    paper = solve(problem, options=SolverOptions(gamma=0.8, max_iter=200, tol_cost=1e-15, tol_control=1e-12))
+    fast = solve(problem, options=FAST)
+    assert all(s is Status.CONVERGED for s in fast.status), fast.messages
+    torch.testing.assert_close(fast.cost, paper.cost, rtol=1e-8, atol=0)
+    torch.testing.assert_close(fast.u, paper.u, rtol=0, atol=1e-5)
+    assert int(fast.iterations.max()) <= MPC_ITERATIONS_AT_PI < int(paper.iterations.min())
+    assert fast.stats["gamma_mean"] == [1.0] * len(fast.stats["gamma_mean"])  # the model agreed: full steps
+    # Without the expected-change stop the same steps go on until the control step is 1e-7.
+    slower = solve(problem, options=SolverOptions(gamma=1.0, step_rule="backtracking"))
+    assert (fast.iterations < slower.iterations).all()
+
+
+def test_the_expected_change_stop_also_applies_to_the_fixed_rule():
+    problem = pendulum_problem(dt=0.05)
+    paper = solve(problem, options=SolverOptions(gamma=0.8, max_iter=200, tol_cost=1e-15, tol_control=1e-12))
+    stopped = solve(problem, options=SolverOptions(gamma=0.8, tol_expected=1e-10))
+    assert stopped.status == (Status.CONVERGED,)
+    torch.testing.assert_close(stopped.cost, paper.cost, rtol=1e-8, atol=0)
+
+
+def test_lq_game_reaches_the_riccati_saddle_point_and_stops():
+    # The LQ game of test_lq_game.py (its Riccati recursion is the independent reference),
+    # here from non-zero initial controls so that the first step has work to do.
+    from tests.test_lq_game import N, _game, _riccati_reference, dt, m_u, m_v, n
+
+    A_c, B_u, B_v, Q, Q_f, R_u, R_v, S, C = (torch.tensor(a, dtype=F64) for a in _game())
+    x0 = torch.randn(3, n, dtype=F64)
+    u_init = torch.randn(3, N, m_u, dtype=F64)
+    v_init = torch.randn(3, N, m_v, dtype=F64)
+    problem = Problem(
+        lambda x, u, v, t: A_c @ x + B_u @ u + B_v @ v,
+        lambda x, u, v, t: x @ Q @ x + u @ R_u @ u - v @ R_v @ v + 2 * x @ S @ u + 2 * u @ C @ v,
+        lambda x: x @ Q_f @ x,
+        n=n, m_u=m_u, m_v=m_v, t_f=N * dt, dt=dt, x0=x0, u_init=u_init, v_init=v_init,
+    )
+    P0, _ = _riccati_reference(*_game())
+    value = 0.5 * torch.einsum("bi,ij,bj->b", x0, torch.tensor(np.asarray(P0)), x0)
+    fixed = solve(problem, options=SolverOptions(gamma=0.8, max_iter=200, tol_cost=1e-15, tol_control=1e-12))
+    fast = solve(problem, options=FAST)
+    assert all(s is Status.CONVERGED for s in fast.status), fast.messages
+    torch.testing.assert_close(fast.cost, value, rtol=1e-8, atol=0)
+    torch.testing.assert_close(fast.cost, fixed.cost, rtol=1e-8, atol=0)
+    # One full step is exact; the second backward pass predicts no change and the solve stops.
+    assert fast.iterations.tolist() == [2, 2, 2]
+
+
+def test_a_small_prediction_alone_does_not_stop_a_member():
+    cost = torch.tensor([10.0, 10.0, 10.0], dtype=F64)
+    expected = torch.tensor([1e-12, 1e-12, 1e-3], dtype=F64)
+    change = torch.tensor([1e-12, 1e-4, 1e-12], dtype=F64)  # member 1: the cost still moved
+    assert expected_change_converged(expected, cost, change, 1e-10).tolist() == [True, False, False]
+
+
+@pytest.mark.parametrize("value", [-1e-3, 1.0, "1e-10"])
+def test_tol_expected_is_checked(value):
+    with pytest.raises(ValueError, match="^tol_expected:"):
+        SolverOptions(tol_expected=value)
