@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 from torch_gtddp.core.problem import Problem
+from torch_gtddp.models.figure8 import figure8_problem
 from torch_gtddp.models.pendulum import pendulum_problem
 from torch_gtddp.models.quadrotor_flip import STATE_NAMES as QUADROTOR_STATE_NAMES
 from torch_gtddp.models.quadrotor_flip import quadrotor_flip_problem
 from torch_gtddp.models.vehicles import vehicle_params
+
+RV_FIGURE8 = 20.0  # the figure-eight maximiser's weight, in units of the minimiser's (see figure8_problem)
 
 
 @dataclass(frozen=True)
@@ -51,6 +55,16 @@ def _quadrotor_integrator(settings: dict) -> dict:
     return {"integrator": vehicle.stable_integrator(settings["dt"])}
 
 
+def _figure8_member(problem: Problem, b: int) -> str:
+    return _quadrotor_member(problem, b)
+
+
+def _figure8_integrator(settings: dict) -> dict:
+    """As `_quadrotor_integrator`, for the figure-eight's default vehicle, rotorpy's hummingbird."""
+    vehicle = vehicle_params(settings.get("vehicle", "rotorpy-hummingbird"))
+    return {"integrator": vehicle.stable_integrator(settings["dt"])}
+
+
 PROBLEMS: dict[str, ProblemSpec] = {
     "pendulum": ProblemSpec(
         factory=pendulum_problem,
@@ -69,6 +83,30 @@ PROBLEMS: dict[str, ProblemSpec] = {
                       ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6),
         describe_member=_quadrotor_member,
         derived_defaults=_quadrotor_integrator,
+    ),
+    "figure8": ProblemSpec(
+        factory=figure8_problem,
+        state_names=QUADROTOR_STATE_NAMES,
+        # One period of the paper's eight (4 pi / 1.256 = 10.005 s) to the nearest 10 ms below.
+        # It starts on the target, flown exactly by the flatness feedforward (u_init), so the
+        # work is in the batch's start errors and in the adversary. With the fixed gamma the
+        # discrete iteration creeps away from the optimum after ~8 iterations (measured at
+        # t_f = 1 s); backtracking with adaptive regularisation does not.
+        defaults=dict(dt=0.01, t_f=10.0, R_v=RV_FIGURE8, spread=0.2, gamma=1.0, max_iter=30,
+                      step_rule="backtracking", regularization="adaptive",
+                      ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6),
+        describe_member=_figure8_member,
+        derived_defaults=_figure8_integrator,
+    ),
+    "inclined_circle": ProblemSpec(
+        factory=functools.partial(figure8_problem, path="inclined_circle"),
+        state_names=QUADROTOR_STATE_NAMES,
+        # One period of the paper's inclined circle (2 pi / 0.98 = 6.41 s), as the eight otherwise.
+        defaults=dict(dt=0.01, t_f=6.4, R_v=RV_FIGURE8, spread=0.2, gamma=1.0, max_iter=30,
+                      step_rule="backtracking", regularization="adaptive",
+                      ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6),
+        describe_member=_figure8_member,
+        derived_defaults=_figure8_integrator,
     ),
 }
 

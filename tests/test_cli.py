@@ -79,3 +79,17 @@ def test_continuous_integrator_flags_and_problem_defaults_reach_the_solver(monke
     assert (pendulum.ode_solver, pendulum.rtol, pendulum.atol) == ("rosenbrock23", 1e-6, 1e-10)
     assert main(["solve", "pendulum", "--method", "continuous", "--rtol", "-1", "--quiet"]) == 2
     assert "rtol: expected a finite number > 0" in capsys.readouterr().err
+
+
+def test_control_bounds_from_the_command_line(tmp_path, capsys):
+    from torch_gtddp import SolveResult
+
+    path = tmp_path / "bounded.pt"
+    assert main(["solve", "pendulum", "--dt", "0.05", "--u-bounds", "-3", "3", "--v-bounds", "-1", "1",
+                 "--quiet", "--save", str(path)]) == 0
+    result = SolveResult.load(path)
+    assert float(result.u.abs().max()) <= 3.0 + 1e-12 and float(result.v.abs().max()) <= 1.0 + 1e-12
+    assert int(result.active_u[0]) > 0  # the swing-up wants more than 3 N m
+    assert main(["solve", "pendulum", "--u-bounds", "1", "2", "3", "--quiet"]) == 2
+    assert "u_bounds: expected LO HI" in capsys.readouterr().err
+    assert main(["solve", "pendulum", "--rotor-limits", "--quiet"]) == 2

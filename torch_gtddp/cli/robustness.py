@@ -9,10 +9,10 @@ import sys
 import time
 from pathlib import Path
 
-from torch_gtddp.robustness.pendulum import PendulumRobustnessSettings, format_table, run_pendulum_experiment
-from torch_gtddp.robustness.plots import plot_pendulum_report
+from torch_gtddp.robustness import pendulum, quadrotor
+from torch_gtddp.robustness.plots import plot_pendulum_report, plot_quadrotor_report
 
-OUTPUTS = {"pendulum": ("robustness.json", "noise.png", "bias.png")}
+OUTPUTS = {"pendulum": ("robustness.json", "noise.png", "bias.png"), "quadrotor": ("robustness.json", "rmse.png")}
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -23,6 +23,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     r.add_argument("--out", type=Path, required=True, help="folder for the JSON table and the PNGs")
     r.add_argument("--runs", type=int, default=None, help="runs per case (default: the experiment's)")
     r.add_argument("--seed", type=int, default=0, help="seed of the disturbance draws")
+    r.add_argument("--paths", nargs="+", default=None, help="quadrotor: figure8 and/or inclined_circle")
     r.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     r.set_defaults(run=run)
 
@@ -33,24 +34,31 @@ def run(args: argparse.Namespace) -> int:
     if clash and not args.overwrite:
         print(f"error: would overwrite {', '.join(map(str, clash))}; pass --overwrite", file=sys.stderr)
         return 2
-    settings = PendulumRobustnessSettings(seed=args.seed)
+    experiment = pendulum if args.experiment == "pendulum" else quadrotor
+    Settings = (pendulum.PendulumRobustnessSettings if args.experiment == "pendulum"
+                else quadrotor.QuadrotorRobustnessSettings)
     try:
+        settings = Settings(seed=args.seed)
         if args.runs is not None:
-            if args.runs < 2:
-                raise ValueError(f"runs: expected an integer >= 2, got {args.runs}")
             settings = dataclasses.replace(settings, runs=args.runs)
+        if args.experiment == "quadrotor" and args.paths is not None:
+            settings = dataclasses.replace(settings, paths=tuple(args.paths))
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     started = time.perf_counter()
-    report = run_pendulum_experiment(settings, progress=True)
+    if args.experiment == "pendulum":
+        report = pendulum.run_pendulum_experiment(settings, progress=True)
+        text = pendulum.format_table(report, "final_error") + "\n\n" + pendulum.format_table(report, "cost")
+    else:
+        report = quadrotor.run_quadrotor_experiment(settings)
+        text = quadrotor.format_table(report)
     report["wall_time_s"] = time.perf_counter() - started
-    print(format_table(report, "final_error"))
-    print()
-    print(format_table(report, "cost"))
+    print(text)
     print(f"\n{settings.runs} runs per case, {report['wall_time_s']:.1f} s")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "robustness.json").write_text(json.dumps(report, indent=2))
-    for path in [args.out / "robustness.json", *plot_pendulum_report(report, args.out)]:
+    plot = plot_pendulum_report if experiment is pendulum else plot_quadrotor_report
+    for path in [args.out / "robustness.json", *plot(report, args.out)]:
         print(f"wrote {path}")
     return 0

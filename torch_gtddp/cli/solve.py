@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import inspect
 import json
 import sys
@@ -59,6 +60,17 @@ def register(commands: argparse._SubParsersAction) -> None:
     s.add_argument("--spread", type=float, default=None, help="width of the spread of starts")
     s.add_argument("--vehicle", default=None, help="the quadrotor's vehicle preset (quadrotor problems)")
     s.add_argument("--no-adversary", action="store_true", help="drop the maximiser: standard DDP")
+    s.add_argument("--model", type=Path, default=None,
+                   help="solve on this learned model (a checkpoint of `train`) instead of the analytic one")
+    s.add_argument("--adversary", choices=("control", "wind"), default=None,
+                   help="where the maximiser acts: control (v adds to u, eq. 44) or wind (v is the wind "
+                        "velocity, m_v = 3; a --model trained with wind input); default: the problem's")
+    s.add_argument("--u-bounds", type=float, nargs="+", default=None, metavar="LO HI",
+                   help="box on the minimiser: LO HI for every component, or m_u LOs then m_u HIs (inf allowed)")
+    s.add_argument("--v-bounds", type=float, nargs="+", default=None, metavar="LO HI",
+                   help="box on the maximiser, as --u-bounds (the disturbance budget)")
+    s.add_argument("--rotor-limits", action="store_true",
+                   help="quadrotor: rotor-speed inputs, bounded to the vehicle's limits less a disturbance budget")
     s.add_argument("--compile", action="store_true", default=None,
                    help="torch.compile the discrete method's hot loops (one-off compile, faster large batches)")
     s.add_argument("--device", default="cpu")
@@ -76,21 +88,61 @@ def problem_settings(spec: ProblemSpec, args: argparse.Namespace) -> dict:
     """The factory keywords ``args`` ask for: the command's settings, else the problem's defaults."""
     settings = {name: spec.defaults[name] if getattr(args, name) is None else getattr(args, name)
                 for name in PROBLEM_SETTINGS}
+    parameters = inspect.signature(spec.factory).parameters
     if args.vehicle is not None:
-        if "vehicle" not in inspect.signature(spec.factory).parameters:
+        if "vehicle" not in parameters:
             raise ValueError(f"vehicle: the {args.problem} problem has no vehicle")
         settings["vehicle"] = args.vehicle
+    if getattr(args, "adversary", None) is not None:
+        if "adversary_kind" not in parameters:
+            raise ValueError(f"adversary: the {args.problem} problem has no choice of adversary channel")
+        settings["adversary_kind"] = args.adversary
+        if args.adversary == "wind" and args.R_v is None:
+            settings.pop("R_v")  # the problem's default for a wind in m/s, not the control channel's
+    if getattr(args, "model", None) is not None and "model" not in parameters:
+        raise ValueError(f"model: the {args.problem} problem takes no learned model")
+    if getattr(args, "rotor_limits", False):
+        if "rotor_limits" not in parameters:
+            raise ValueError(f"rotor_limits: the {args.problem} problem has no rotors to limit")
+        settings.update(input="rotor_speeds", rotor_limits=True)
     return settings
 
 
+def _bounds(name: str, values: list[float] | None, m: int) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """--u-bounds / --v-bounds as a (lo, hi) pair of (m,) tensors."""
+    if values is None:
+        return None
+    if len(values) == 2:
+        values = [values[0]] * m + [values[1]] * m
+    if len(values) != 2 * m:
+        raise ValueError(f"{name}: expected LO HI, or {m} LOs then {m} HIs, got {len(values)} numbers")
+    bounds = torch.tensor(values, dtype=torch.float64)
+    return bounds[:m], bounds[m:]
+
+
+def load_dynamics_model(path: Path):
+    """The learned model of a checkpoint (`training.checkpoint.load_model`), as a dynamics module."""
+    from torch_gtddp.training.checkpoint import load_model
+
+    return load_model(path)
+
+
 def build_problem(spec: ProblemSpec, args: argparse.Namespace) -> Problem:
-    return spec.factory(
+    extra = {}
+    if getattr(args, "model", None) is not None:
+        extra["model"] = load_dynamics_model(args.model)
+    problem = spec.factory(
         **problem_settings(spec, args),
+        **extra,
         adversary=not args.no_adversary,
         batch=args.batch,
         dtype=DTYPES[args.dtype],
         device=args.device,
     )
+    boxes = {name: _bounds(name, getattr(args, name, None), m)
+             for name, m in (("u_bounds", problem.m_u), ("v_bounds", problem.m_v))}
+    boxes = {name: box for name, box in boxes.items() if box is not None}
+    return dataclasses.replace(problem, **boxes) if boxes else problem
 
 
 def build_options(spec: ProblemSpec, args: argparse.Namespace) -> SolverOptions:

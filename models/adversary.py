@@ -1,0 +1,103 @@
+"""Where a quadrotor model's maximiser acts, and the same model without one (for DDP).
+
+A learned model (`torch_gtddp.training.model.LearnedQuadrotorDynamics`) can take the
+maximiser in the control channel (v (4,) adds to u, the paper's eq. 44) or as the wind
+(v (3,) is the wind velocity [m/s, world], for a model trained with wind input); the
+analytic model only in the control channel.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+
+import torch
+from torch import Tensor, nn
+
+from torch_gtddp.models.quadrotor import CONTROL_DIM, QuadrotorDynamics
+from torch_gtddp.models.vehicles import vehicle_params
+
+ADVERSARY_KINDS = ("control", "wind")
+
+
+class WithoutAdversary(nn.Module):
+    """``F(x, u, 0_{m_v})``: the DDP problem's dynamics, given an empty v."""
+
+    def __init__(self, model: nn.Module, m_v: int) -> None:
+        super().__init__()
+        self.model = model
+        self.model_m_v = m_v
+
+    def forward(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor) -> Tensor:
+        zeros = torch.zeros(*u.shape[:-1], self.model_m_v, dtype=u.dtype, device=u.device)
+        return self.model(x, u, zeros, t)
+
+
+def with_adversary_kind(model: nn.Module, kind: str) -> nn.Module:
+    """``model`` with its maximiser in the channel ``kind`` ("control": v (4,) adds to u; "wind":
+    v (3,) is the wind velocity [m/s, world]).
+
+    A learned model (``training.model.LearnedQuadrotorDynamics``) carries the channel in its
+    frozen config; a copy with the config replaced is returned when the channel differs (its
+    ``forward`` reads ``config.adversary``). Any other model is taken as a control-channel one.
+
+    Raises:
+        ValueError: an unknown kind, or "wind" for a model without a wind input.
+    """
+    if kind not in ADVERSARY_KINDS:
+        raise ValueError(f"adversary_kind: expected one of {ADVERSARY_KINDS}, got {kind!r}")
+    config = getattr(model, "config", None)
+    if config is None or not hasattr(config, "adversary"):
+        if kind == "wind":
+            raise ValueError(
+                f"adversary_kind: 'wind' needs a model with a wind input (a learned model trained with "
+                f"wind_input=True), got {type(model).__name__}"
+            )
+        return model
+    if config.adversary == kind:
+        return model
+    if kind == "wind" and not getattr(config, "wind_input", False):
+        raise ValueError("adversary_kind: 'wind' needs a model trained with wind_input=True, got wind_input=False")
+    other = copy.deepcopy(model)
+    other.config = dataclasses.replace(config, adversary=kind)
+    return other
+
+
+def model_m_v(model: nn.Module) -> int:
+    """The maximiser size a dynamics module takes: its ``m_v`` attribute, else 4 (control channel)."""
+    return int(getattr(model, "m_v", CONTROL_DIM))
+
+
+def quadrotor_dynamics(
+    model: nn.Module | None,
+    vehicle: str,
+    adversary_kind: str,
+    *,
+    dtype: torch.dtype = torch.float64,
+    device: str | torch.device = "cpu",
+    **analytic_options,
+) -> nn.Module:
+    """The dynamics a quadrotor problem solves on: ``model`` (e.g. a learned one) with its
+    maximiser in the channel ``adversary_kind``, or the vehicle's analytic model.
+
+    Raises:
+        ValueError: an unknown kind, "wind" without a wind-input model, or a model built for
+            another vehicle.
+    """
+    if adversary_kind not in ADVERSARY_KINDS:
+        raise ValueError(f"adversary_kind: expected one of {ADVERSARY_KINDS}, got {adversary_kind!r}")
+    if model is None:
+        if adversary_kind == "wind":
+            raise ValueError("adversary_kind: 'wind' needs a model with a wind input (pass model=), "
+                             "the analytic model has none")
+        return QuadrotorDynamics(vehicle_params(vehicle), **analytic_options)
+    if not callable(model):
+        raise ValueError(f"model: expected a dynamics module F(x, u, v, t), got {type(model).__name__}")
+    if analytic_options:
+        raise ValueError(f"model: a given model takes none of {sorted(analytic_options)}")
+    model_vehicle = getattr(getattr(model, "config", None), "vehicle", vehicle)
+    if model_vehicle != vehicle:
+        raise ValueError(f"model: it was built for vehicle {model_vehicle!r}, the problem is on {vehicle!r} "
+                         f"(pass vehicle={model_vehicle!r})")
+    model = with_adversary_kind(model, adversary_kind)
+    return model.to(dtype=dtype, device=device) if isinstance(model, nn.Module) else model

@@ -1,0 +1,149 @@
+"""The closed-loop runner: against rotorpy's own behaviour, determinism per seed, chunking, and feedback."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torch_gtddp import SolverOptions, solve
+from torch_gtddp.closed_loop import (
+    ModelTruth,
+    Policy,
+    Wind,
+    concatenate,
+    fly_policy,
+    policy_from_result,
+    policy_input,
+    realized_cost,
+    wrap_angles,
+)
+from torch_gtddp.core.result import SolveResult
+from torch_gtddp.models.figure8 import figure8_position, figure8_problem
+from torch_gtddp.models.quadrotor import QuadrotorDynamics
+from torch_gtddp.models.vehicles import vehicle_params
+
+
+@pytest.fixture(scope="module")
+def solved():
+    """DDP on one second of the figure-eight, analytic rotorpy-hummingbird, rk4 at dt = 0.01."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        problem = figure8_problem(t_f=1.0, adversary=False)
+        options = SolverOptions(integrator="rk4", max_iter=5, gamma=1.0, step_rule="backtracking",
+                                regularization="adaptive")
+        yield problem, solve(problem, options=options)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def reference(t):
+    return figure8_position(torch.as_tensor(t, dtype=torch.float64)).numpy()
+
+
+# ----------------------------------------------------------------- policy, pure functions
+def test_policy_input_holds_discrete_knots_and_interpolates_continuous_ones():
+    times = np.array([0.0, 0.1, 0.2])
+    x = np.zeros((3, 16))
+    x[:, 0] = [0.0, 1.0, 3.0]
+    K = np.zeros((2, 4, 16))
+    K[:, 0, 0] = [-1.0, -2.0]
+    held = Policy(times=times, x=x, u=np.array([[1.0, 0, 0, 0], [2.0, 0, 0, 0]]), K_u=K, hold=True)
+    state = np.zeros(16)
+    # t = 0.15: u_1 = 2 held, x*(0.15) = 2 (linear), K_1 = -2: u = 2 + (-2)(0 - 2) = 6.
+    assert policy_input(held, 0.15, state)[0] == pytest.approx(6.0)
+    # On a knot (with rounding just below it) the knot's own interval applies.
+    assert policy_input(held, 0.1 - 1e-12, state)[0] == pytest.approx(2.0 + 2.0 * 1.0)
+    linear = Policy(times=times, x=x, u=np.array([[1.0, 0, 0, 0], [2.0, 0, 0, 0], [4.0, 0, 0, 0]]),
+                    K_u=np.zeros((3, 4, 16)), hold=False)
+    assert policy_input(linear, 0.15, state)[0] == pytest.approx(3.0)
+    assert policy_input(linear, 5.0, state)[0] == pytest.approx(4.0)  # held past t_f
+
+
+def test_wrap_angles_only_wraps_the_euler_entries():
+    dx = np.zeros(16)
+    dx[4] = -2 * math.pi + 0.1  # a measured pitch of 0.1 against a nominal 2 pi (the flip)
+    dx[0] = 7.0
+    out = wrap_angles(dx)
+    assert out[4] == pytest.approx(0.1) and out[0] == 7.0
+
+
+def test_bad_inputs_name_the_argument(solved):
+    _, result = solved
+    with pytest.raises(ValueError, match="kind"):
+        Wind(kind="gale")
+    with pytest.raises(ValueError, match="member"):
+        policy_from_result(result, 3)
+    with pytest.raises(ValueError, match="seeds"):
+        fly_policy(result, truth="rotorpy-no-aero", seeds=[-1])
+    with pytest.raises(ValueError, match="initial_errors"):
+        fly_policy(result, truth="rotorpy-no-aero", seeds=[0, 1], initial_errors=np.zeros((1, 3)))
+
+
+# ------------------------------------------------------------------------- truths
+def test_own_model_as_truth_reproduces_the_discrete_rollout(solved):
+    # One rk4 step per 10 ms with the command held is the solver's own step map (eq. 25 with
+    # rk4): the runner's loop, mixer and its inverse reproduce the nominal to rounding.
+    _, result = solved
+    truth = ModelTruth(QuadrotorDynamics(vehicle_params("rotorpy-hummingbird")), substeps=1)
+    flight = fly_policy(result, truth=truth, duration=0.3)
+    assert torch.allclose(flight.x[0], result.x[0, :31], atol=1e-9, rtol=0)
+
+
+def test_rotorpy_without_aero_reproduces_the_nominal(solved, tmp_path):
+    pytest.importorskip("rotorpy")
+    problem, result = solved
+    flight = fly_policy(result, truth="rotorpy-no-aero", reference=reference)
+    # rotorpy integrates the same rigid body and motors (RK45) with the same command held
+    # over each 10 ms step as the discrete model does; what is left is rk4's error on the
+    # 5 ms motors (k_m dt = 2) times the command's change per step, and RK45's tolerance.
+    # 0.1 mm is 1 % of the 1 cm an unmodelled hold (0.5 |a_dot| dt^2-level per step over
+    # 100 steps) would leave, and 1e-3 of the tracking errors of interest.
+    error = (flight.x[0, :, :3] - result.x[0, :, :3]).norm(dim=-1)
+    assert error.max() < 1e-4
+    assert float(flight.rmse_reference[0]) < 1e-4
+    assert not bool(flight.crashed[0])
+    # Its realised cost is the solve's own cost (same trajectory and inputs, v = 0).
+    assert float(realized_cost(problem, flight)[0]) == pytest.approx(float(result.cost[0]), rel=1e-2, abs=1e-8)
+    # A saved result flies exactly as the one in memory.
+    path = result.save(tmp_path / "figure8.pt")
+    again = fly_policy(path, truth="rotorpy-no-aero", reference=reference)
+    assert torch.equal(again.x, flight.x) and torch.equal(again.motor_command, flight.motor_command)
+    assert torch.equal(fly_policy(SolveResult.load(path), truth="rotorpy-no-aero").x, flight.x)
+
+
+def test_runs_are_deterministic_per_seed_and_chunkable(solved):
+    pytest.importorskip("rotorpy")
+    _, result = solved
+    gusts = Wind.dryden((1.0, 0.0, 0.0), (1.0, 1.0, 0.3), pre_run_s=1.0)
+    errors = np.array([[0.0, 0.05, 0.0], [0.03, 0.0, 0.0], [0.0, 0.0, 0.02]])
+    before = np.random.get_state()[1].copy()
+    kwargs = dict(wind=gusts, duration=0.2, reference=reference)
+    whole = fly_policy(result, seeds=[3, 4, 3], initial_errors=errors, **kwargs)
+    assert np.array_equal(np.random.get_state()[1], before)  # numpy's global generator is restored
+    parts = concatenate([fly_policy(result, seeds=[3], initial_errors=errors[:1], **kwargs),
+                         fly_policy(result, seeds=[4, 3], initial_errors=errors[1:], **kwargs)])
+    for name in ("x", "u", "motor_command", "wind", "rmse_nominal", "rmse_reference"):
+        assert torch.equal(getattr(whole, name), getattr(parts, name)), name
+    assert parts.seeds == (3, 4, 3)
+    # Seeds 3 and 4 draw different gusts; the same seed the same ones.
+    assert not torch.equal(whole.wind[0], whole.wind[1])
+    assert torch.equal(whole.wind[0], whole.wind[2])
+
+
+def test_feedback_reduces_an_initial_position_error(solved):
+    pytest.importorskip("rotorpy")
+    _, result = solved
+    offset = np.array([[0.0, 0.1, 0.0]])
+    closed = fly_policy(result, truth="rotorpy-no-aero", initial_errors=offset)
+    opened = fly_policy(result, truth="rotorpy-no-aero", initial_errors=offset, feedback=False)
+    final_closed = float((closed.x[0, -1, :3] - result.x[0, -1, :3]).norm())
+    final_open = float((opened.x[0, -1, :3] - result.x[0, -1, :3]).norm())
+    # Open loop, nothing removes the offset (the dynamics are translation-invariant): it stays
+    # 0.1 m. The policy's K_u halves it within the second (measured: ~0.04 m).
+    assert final_open == pytest.approx(0.1, abs=0.01)
+    assert final_closed < 0.6 * final_open
+    assert float(closed.rmse_nominal[0]) < float(opened.rmse_nominal[0])
