@@ -102,3 +102,21 @@ def test_the_experiment_is_deterministic_for_a_seed():
     # Undisturbed, every run is the same run: a zero-width interval.
     none = first["table"]["none"]["DDP"]["final_error"]
     assert none["ci_low"] == pytest.approx(none["ci_high"], abs=1e-12)
+
+
+def test_the_quadrotor_experiment_runs_both_policies_and_is_deterministic():
+    pytest.importorskip("rotorpy")
+    from torch_gtddp.robustness.quadrotor import QuadrotorRobustnessSettings, run_quadrotor_experiment
+
+    settings = QuadrotorRobustnessSettings(paths=("figure8",), cases=("wind 4.4 m/s", "sling load"), runs=2,
+                                           horizon=0.3, max_iter=2)
+    first, again = run_quadrotor_experiment(settings), run_quadrotor_experiment(settings)
+    assert first["table"] == again["table"]
+    for case in settings.cases:
+        row = first["table"]["figure8"][case]
+        for policy in ("DDP", "GT-DDP"):
+            assert row[policy]["crashed"] == 0 and row[policy]["rmse"]["n"] == 2
+            # Started 5 cm off on average and flown for 0.3 s: the error stays that size.
+            assert 0.0 < row[policy]["rmse"]["mean"] < 0.3
+    with pytest.raises(ValueError, match="^paths:"):
+        QuadrotorRobustnessSettings(paths=("square",))

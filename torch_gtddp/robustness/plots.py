@@ -47,6 +47,28 @@ def plot_pendulum_report(report: dict, out_dir: Path) -> list[Path]:
     return paths
 
 
+def plot_quadrotor_report(report: dict, out_dir: Path) -> list[Path]:
+    """``rmse.png``: each path's position RMSE per case, DDP beside GT-DDP, with 95 % CIs."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    table = report["table"]
+    fig = Figure(figsize=(6 * len(table), 4))
+    axes = fig.subplots(1, len(table), squeeze=False)[0]
+    for ax, (path, cases) in zip(axes, table.items()):
+        names = list(cases)
+        for i, policy in enumerate(("DDP", "GT-DDP")):
+            cells = [cases[c][policy]["rmse"] for c in names]
+            means = [float("nan") if c is None else c["mean"] for c in cells]
+            half = [[0 if c is None else c["mean"] - c["ci_low"] for c in cells],
+                    [0 if c is None else c["ci_high"] - c["mean"] for c in cells]]
+            ax.bar([j + 0.4 * i for j in range(len(names))], means, 0.4, yerr=half, capsize=3, label=policy)
+        ax.set_xticks([j + 0.2 for j in range(len(names))], names, fontsize=8)
+        ax.set_ylabel("position RMSE [m]")
+        ax.set_title(f"{path}: mean and 95 % CI")
+    axes[0].legend()
+    fig.tight_layout()
+    return [_save(fig, out_dir / "rmse.png")]
+
+
 def _save(fig: Figure, path: Path) -> Path:
     fig.savefig(path, dpi=120)
     return path

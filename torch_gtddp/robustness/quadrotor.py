@@ -1,0 +1,184 @@
+"""GT-DDP against DDP on the paper's two tracking paths, flown in rotorpy and with a sling load.
+
+Settings are fixed here, before any outcome was looked at (README). Each path (the
+figure-eight and the inclined circle, `torch_gtddp.models.figure8`) is solved once with DDP
+and once with GT-DDP (the control-channel game at the problem's default R_v) on the analytic
+model of rotorpy's hummingbird, by the discrete method (RK4, dt = 0.01, the registry's
+defaults). Both policies then fly every case, the same seeds and initial errors for both
+(common random numbers):
+
+- "wind 4.4 m/s": a constant lateral wind of 4.4 m/s (the paper's 9.8 mph) along +y, rotorpy;
+- "dryden": Dryden gusts, mean 2 m/s along +y, realised intensity (1, 1, 0.3) m/s, rotorpy;
+- "payload +21 %": the vehicle 21 % heavier than modelled, rotorpy;
+- "sling load": 21 % of the vehicle's mass on a 0.57 m cable, our own 16-state model with
+  the cable-suspended mass (`torch_gtddp.models.payload.SlingLoad`: rotorpy has none), so
+  without rotorpy's aerodynamics.
+
+A run starts off the path by an initial position error drawn N(0, sigma^2) per axis and is
+scored by its position RMSE against the path over one period. rotorpy runs are flown by
+`torch_gtddp.closed_loop.fly_policy` (aero on, 100 Hz); the sling-load runs by the batched
+`torch_gtddp.robustness.rollout.fly` (RK4, 5 substeps a knot).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+from tqdm import tqdm
+
+from torch_gtddp.closed_loop import RotorpyTruth, Wind, fly_policy
+from torch_gtddp.core.options import SolverOptions
+from torch_gtddp.core.result import SolveResult
+from torch_gtddp.models.figure8 import PATHS, figure8_problem
+from torch_gtddp.models.payload import SlingLoad
+from torch_gtddp.models.quadrotor import QuadrotorDynamics
+from torch_gtddp.models.registry import PROBLEMS
+from torch_gtddp.models.vehicles import vehicle_params
+from torch_gtddp.robustness.rollout import FeedbackPolicy, fly
+from torch_gtddp.robustness.statistics import mean_confidence_interval
+from torch_gtddp.solver.solve import solve
+
+VEHICLE = "rotorpy-hummingbird"
+POLICIES = ("DDP", "GT-DDP")
+CASES = ("wind 4.4 m/s", "dryden", "payload +21 %", "sling load")
+
+
+@dataclass(frozen=True)
+class QuadrotorRobustnessSettings:
+    """The experiment."""
+
+    paths: tuple[str, ...] = ("figure8", "inclined_circle")
+    cases: tuple[str, ...] = CASES
+    runs: int = 100
+    seed: int = 0
+    initial_error_std: float = 0.05  # m, per axis
+    wind_speed: float = 4.4  # m/s, along +y
+    dryden_mean: tuple[float, float, float] = (0.0, 2.0, 0.0)
+    dryden_intensity: tuple[float, float, float] = (1.0, 1.0, 0.3)
+    payload_ratio: float = 0.21
+    sling_length: float = 0.57
+    max_iter: int | None = None  # None: the registry's default for the path
+    horizon: float | None = None  # s; None: one period of each path (short ones are for tests)
+
+    def __post_init__(self) -> None:
+        for path in self.paths:
+            if path not in PATHS:
+                raise ValueError(f"paths: expected names from {tuple(PATHS)}, got {path!r}")
+        for case in self.cases:
+            if case not in CASES:
+                raise ValueError(f"cases: expected names from {CASES}, got {case!r}")
+        if not isinstance(self.runs, int) or self.runs < 2:
+            raise ValueError(f"runs: expected an integer >= 2, got {self.runs!r}")
+
+
+def solve_path(path: str, adversary: bool, settings: QuadrotorRobustnessSettings) -> SolveResult:
+    """The path's DDP or GT-DDP solution from on the path, with the registry's defaults."""
+    spec = PROBLEMS[path]
+    defaults = spec.defaults
+    problem = figure8_problem(path=path, dt=defaults["dt"], t_f=settings.horizon, adversary=adversary,
+                              vehicle=VEHICLE)
+    fields = {f.name for f in dataclasses.fields(SolverOptions)}
+    options = {k: v for k, v in defaults.items() if k in fields}
+    options.update(spec.derived_defaults({"dt": defaults["dt"], "vehicle": VEHICLE}))
+    if settings.max_iter is not None:
+        options["max_iter"] = settings.max_iter
+    return solve(problem, options=SolverOptions(**options))
+
+
+def initial_errors(settings: QuadrotorRobustnessSettings) -> np.ndarray:
+    """(R, 3) initial position errors [m], the same for every policy and case."""
+    rng = np.random.default_rng(settings.seed)
+    return settings.initial_error_std * rng.standard_normal((settings.runs, 3))
+
+
+def seeds(settings: QuadrotorRobustnessSettings) -> tuple[int, ...]:
+    """One seed per run (the Dryden gusts), derived from the experiment's seed."""
+    return tuple(int(s) for s in np.random.default_rng(settings.seed + 1).integers(0, 2**31, settings.runs))
+
+
+def fly_case(policy: SolveResult, path: str, case: str, settings: QuadrotorRobustnessSettings) -> Tensor:
+    """Position RMSE [m] (R,) of ``policy``'s runs in ``case``; NaN for a run that crashed."""
+    position, _, omega = PATHS[path]
+    reference = lambda t: position(torch.as_tensor(t, dtype=torch.float64), omega=omega).numpy()  # noqa: E731
+    errors = initial_errors(settings)
+    if case == "sling load":
+        return _fly_sling(policy, path, errors, settings)
+    if case == "wind 4.4 m/s":
+        truth, wind = RotorpyTruth(VEHICLE), Wind.constant((0.0, settings.wind_speed, 0.0))
+    elif case == "dryden":
+        truth, wind = RotorpyTruth(VEHICLE), Wind.dryden(settings.dryden_mean, settings.dryden_intensity)
+    else:
+        truth, wind = RotorpyTruth(VEHICLE, mass_scale=1.0 + settings.payload_ratio), Wind()
+    flights = fly_policy(policy, truth=truth, vehicle=VEHICLE, wind=wind, seeds=seeds(settings),
+                         initial_errors=errors, reference=reference)
+    return flights.rmse_reference
+
+
+def _fly_sling(policy: SolveResult, path: str, errors: np.ndarray, settings: QuadrotorRobustnessSettings) -> Tensor:
+    sling = SlingLoad(QuadrotorDynamics(vehicle_params(VEHICLE)), settings.payload_ratio, settings.sling_length)
+    R = errors.shape[0]
+    x0 = policy.x[:1, 0].expand(R, 16).clone()
+    x0[:, :3] += torch.as_tensor(errors, dtype=x0.dtype)
+    d = torch.zeros(R, policy.u.shape[1], 4, dtype=x0.dtype)
+    runs = fly(sling, FeedbackPolicy.from_result(policy), sling.hanging(x0), d, substeps=5)
+    position, _, omega = PATHS[path]
+    target = position(runs.times, omega=omega)
+    rmse = ((runs.x[..., :3] - target) ** 2).sum(-1).mean(-1).sqrt()
+    return torch.where(torch.isfinite(rmse), rmse, torch.nan)
+
+
+def run_quadrotor_experiment(settings: QuadrotorRobustnessSettings = QuadrotorRobustnessSettings()) -> dict:
+    """Solve both policies per path, fly every case, summarise (a JSON-ready dict).
+
+    ``table[path][case][policy]``: the position RMSE's mean and 95 % CI over the runs that did
+    not crash, their count, and ``vs_ddp``: the paired difference GT-DDP - DDP.
+    """
+    report: dict = {"settings": dataclasses.asdict(settings), "solves": {}, "table": {}}
+    steps = [(path, case) for path in settings.paths for case in settings.cases]
+    bar = tqdm(total=len(steps) * len(POLICIES), desc="robustness quadrotor", unit="case")
+    for path in settings.paths:
+        solved = {name: solve_path(path, name == "GT-DDP", settings) for name in POLICIES}
+        report["solves"][path] = {name: {"status": r.status[0].value, "iterations": int(r.iterations[0]),
+                                         "cost": float(r.cost[0]), "wall_time_s": r.wall_time_s}
+                                  for name, r in solved.items()}
+        report["table"][path] = {}
+        for case in settings.cases:
+            rmse = {}
+            for name, result in solved.items():
+                rmse[name] = fly_case(result, path, case, settings)
+                bar.update()
+            report["table"][path][case] = _summarise(rmse)
+    bar.close()
+    return report
+
+
+def _summarise(rmse: dict[str, Tensor]) -> dict:
+    row = {}
+    both = torch.isfinite(rmse["DDP"]) & torch.isfinite(rmse["GT-DDP"])
+    for name, values in rmse.items():
+        flown = values[torch.isfinite(values)]
+        row[name] = {"rmse": mean_confidence_interval(flown).as_dict() if flown.numel() >= 2 else None,
+                     "crashed": int((~torch.isfinite(values)).sum())}
+    if int(both.sum()) >= 2:
+        row["GT-DDP"]["vs_ddp"] = mean_confidence_interval(rmse["GT-DDP"][both] - rmse["DDP"][both]).as_dict()
+    return row
+
+
+def format_table(report: dict) -> str:
+    """Position RMSE mean [95 % CI] per path, case and policy, with GT-DDP - DDP."""
+    lines = [f"position RMSE [m], mean [95 % CI] over {report['settings']['runs']} runs",
+             f"{'path':<16}{'case':<16}{'DDP':>28}{'GT-DDP':>28}{'GT-DDP - DDP':>28}"]
+    for path, cases in report["table"].items():
+        for case, row in cases.items():
+            picked = (row["DDP"].get("rmse"), row["GT-DDP"].get("rmse"), row["GT-DDP"].get("vs_ddp"))
+            cells = ["-" if c is None else f"{c['mean']:.4f} [{c['ci_low']:.4f}, {c['ci_high']:.4f}]" for c in picked]
+            crashed = row["DDP"]["crashed"] + row["GT-DDP"]["crashed"]
+            lines.append(f"{path:<16}{case:<16}" + "".join(f"{c:>28}" for c in cells)
+                         + (f"  ({crashed} crashed)" if crashed else ""))
+    return "\n".join(lines)
+
+
