@@ -48,21 +48,16 @@ def _quadrotor_member(problem: Problem, b: int) -> str:
     return f"r0=({x:.3f},{y:.3f},{z:.3f})"
 
 
-def _quadrotor_integrator(settings: dict) -> dict:
-    """Explicit Euler for GRASP's 50 ms motors; RK4 where Euler is unstable on the motor
-    rows (rotorpy's 5 ms motors at dt = 0.01: k_m dt = 2)."""
-    vehicle = vehicle_params(settings.get("vehicle", "grasp"))
-    return {"integrator": vehicle.stable_integrator(settings["dt"])}
+def _stable_integrator(default_vehicle: str) -> Callable[[dict], dict]:
+    """The step rule a quadrotor problem's vehicle needs at its dt: explicit Euler for GRASP's
+    50 ms motors, RK4 where Euler is unstable on the motor rows (rotorpy's 5 ms motors at
+    dt = 0.01: k_m dt = 2)."""
 
+    def integrator(settings: dict) -> dict:
+        vehicle = vehicle_params(settings.get("vehicle", default_vehicle))
+        return {"integrator": vehicle.stable_integrator(settings["dt"])}
 
-def _figure8_member(problem: Problem, b: int) -> str:
-    return _quadrotor_member(problem, b)
-
-
-def _figure8_integrator(settings: dict) -> dict:
-    """As `_quadrotor_integrator`, for the figure-eight's default vehicle, rotorpy's hummingbird."""
-    vehicle = vehicle_params(settings.get("vehicle", "rotorpy-hummingbird"))
-    return {"integrator": vehicle.stable_integrator(settings["dt"])}
+    return integrator
 
 
 PROBLEMS: dict[str, ProblemSpec] = {
@@ -82,7 +77,7 @@ PROBLEMS: dict[str, ProblemSpec] = {
                       step_rule="backtracking", regularization="adaptive",
                       ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6),
         describe_member=_quadrotor_member,
-        derived_defaults=_quadrotor_integrator,
+        derived_defaults=_stable_integrator("grasp"),
     ),
     "figure8": ProblemSpec(
         factory=figure8_problem,
@@ -95,8 +90,8 @@ PROBLEMS: dict[str, ProblemSpec] = {
         defaults=dict(dt=0.01, t_f=10.0, R_v=RV_FIGURE8, spread=0.2, gamma=1.0, max_iter=30,
                       step_rule="backtracking", regularization="adaptive",
                       ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6),
-        describe_member=_figure8_member,
-        derived_defaults=_figure8_integrator,
+        describe_member=_quadrotor_member,
+        derived_defaults=_stable_integrator("rotorpy-hummingbird"),
     ),
     "inclined_circle": ProblemSpec(
         factory=functools.partial(figure8_problem, path="inclined_circle"),
@@ -105,8 +100,8 @@ PROBLEMS: dict[str, ProblemSpec] = {
         defaults=dict(dt=0.01, t_f=6.4, R_v=RV_FIGURE8, spread=0.2, gamma=1.0, max_iter=30,
                       step_rule="backtracking", regularization="adaptive",
                       ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6),
-        describe_member=_figure8_member,
-        derived_defaults=_figure8_integrator,
+        describe_member=_quadrotor_member,
+        derived_defaults=_stable_integrator("rotorpy-hummingbird"),
     ),
 }
 
