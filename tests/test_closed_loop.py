@@ -147,3 +147,36 @@ def test_feedback_reduces_an_initial_position_error(solved):
     assert final_open == pytest.approx(0.1, abs=0.01)
     assert final_closed < 0.6 * final_open
     assert float(closed.rmse_nominal[0]) < float(opened.rmse_nominal[0])
+
+
+def test_the_wind_model_adds_no_force_in_still_air_at_rest():
+    pytest.importorskip("rotorpy")
+    from rotorpy.vehicles.multirotor import Multirotor
+    from scipy.spatial.transform import Rotation
+
+    from torch_gtddp.training.simulate import rotorpy_quad_params
+
+    params = rotorpy_quad_params("rotorpy-hummingbird")
+    with_aero = Multirotor(params, aero=True, control_abstraction="cmd_motor_speeds")
+    without = Multirotor(params, aero=False, control_abstraction="cmd_motor_speeds")
+    rng = np.random.default_rng(6)
+    command = rng.uniform(300.0, 800.0, size=4)
+
+    def rates(vehicle, velocity, wind):
+        state = {"x": np.zeros(3), "v": velocity, "q": Rotation.random(random_state=rng).as_quat(),
+                 "w": np.zeros(3), "wind": wind, "rotor_speeds": command.copy()}
+        return vehicle._s_dot_fn(0.0, vehicle._pack_state(state), command)
+
+    rng = np.random.default_rng(6)
+    still = rates(with_aero, np.zeros(3), np.zeros(3))
+    rng = np.random.default_rng(6)
+    assert np.allclose(still, rates(without, np.zeros(3), np.zeros(3)), rtol=0, atol=1e-12)
+    # Moving with the air is at rest in it: a wind equal to the velocity adds no force either.
+    drift = np.array([1.0, -2.0, 0.5])
+    rng = np.random.default_rng(7)
+    carried = rates(with_aero, drift, drift)
+    rng = np.random.default_rng(7)
+    assert np.allclose(carried[3:6], rates(without, drift, drift)[3:6], rtol=0, atol=1e-12)
+    # And a headwind does (the check is not blind).
+    rng = np.random.default_rng(7)
+    assert not np.allclose(rates(with_aero, drift, np.zeros(3))[3:6], carried[3:6], atol=1e-6)
