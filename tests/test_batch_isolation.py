@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import pytest
 import torch
 
 from torch_gtddp import SolverOptions, Status, solve
@@ -19,16 +18,6 @@ from torch_gtddp.continuous.method import _LocalGame
 from torch_gtddp.models.pendulum import pendulum_problem
 
 F64 = torch.float64
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    # As in test_continuous.py: MKL's batched LU solve is slow on the pendulum's exactly
-    # diagonal L_cc when it may use two threads.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def test_remark2_is_switched_per_member():

@@ -29,15 +29,10 @@ from torch_gtddp.models.vehicles import vehicle_params
 @pytest.fixture(scope="module")
 def solved():
     """DDP on one second of the figure-eight, analytic rotorpy-hummingbird, rk4 at dt = 0.01."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        problem = figure8_problem(t_f=1.0, adversary=False)
-        options = SolverOptions(integrator="rk4", max_iter=5, gamma=1.0, step_rule="backtracking",
-                                regularization="adaptive")
-        yield problem, solve(problem, options=options)
-    finally:
-        torch.set_num_threads(previous)
+    problem = figure8_problem(t_f=1.0, adversary=False)
+    options = SolverOptions(integrator="rk4", max_iter=5, gamma=1.0, step_rule="backtracking",
+                            regularization="adaptive")
+    return problem, solve(problem, options=options)
 
 
 def reference(t):

@@ -19,16 +19,6 @@ from torch_gtddp.models.pendulum import pendulum_problem
 DT = torch.float64
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    # MKL's batched LU solve takes milliseconds instead of microseconds on exactly diagonal
-    # matrices (the L_cc of these LQ games and of the pendulum) when it may use two threads.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 # ---------------------------------------------------------------------------------------
 # A continuous LQ zero-sum game against the game Riccati differential equation.
 #

@@ -23,15 +23,6 @@ VEHICLE = "rotorpy-hummingbird"
 BODY_ACCEL = torch.tensor([0.4, -0.3, 0.5], dtype=torch.float64)  # the "drag" the analytic model lacks
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # Batch-of-a-few ops: one thread is several times faster on a shared 2-core machine.
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 @pytest.fixture(scope="module")
 def synthetic_logs() -> list[FlightLog]:
     """Two flights of `make_synthetic_logs`, made once for the module (the fine rk4 is slow)."""

@@ -27,15 +27,6 @@ HUMMINGBIRD = vehicle_params("rotorpy-hummingbird")
 OPTIONS = SolverOptions(integrator="rk4", max_iter=6, gamma=1.0, step_rule="backtracking", regularization="adaptive")
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # Small matmuls on two shared cores: one thread is several times faster.
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def test_flat_reference_is_a_trajectory_of_the_analytic_model():
     times = torch.linspace(0.0, 2.0, 401, dtype=torch.float64)
     x, u = flat_reference(figure8_position, times, HUMMINGBIRD)
