@@ -11,16 +11,14 @@ import torch
 from torch_gtddp import SolverOptions, solve
 from torch_gtddp.closed_loop import (
     ModelTruth,
-    Policy,
     Wind,
     concatenate,
     fly_policy,
-    policy_from_result,
-    policy_input,
     realized_cost,
     wrap_angles,
 )
 from torch_gtddp.core.result import SolveResult
+from torch_gtddp.feedback_policy import FeedbackPolicy
 from torch_gtddp.models.figure8 import figure8_position, figure8_problem
 from torch_gtddp.models.quadrotor import QuadrotorDynamics
 from torch_gtddp.models.vehicles import vehicle_params
@@ -40,30 +38,35 @@ def reference(t):
 
 
 # ----------------------------------------------------------------- policy, pure functions
-def test_policy_input_holds_discrete_knots_and_interpolates_continuous_ones():
-    times = np.array([0.0, 0.1, 0.2])
-    x = np.zeros((3, 16))
-    x[:, 0] = [0.0, 1.0, 3.0]
-    K = np.zeros((2, 4, 16))
-    K[:, 0, 0] = [-1.0, -2.0]
-    held = Policy(times=times, x=x, u=np.array([[1.0, 0, 0, 0], [2.0, 0, 0, 0]]), K_u=K, hold=True)
-    state = np.zeros(16)
+def test_the_policy_holds_discrete_knots_and_interpolates_continuous_ones():
+    times = torch.tensor([0.0, 0.1, 0.2], dtype=torch.float64)
+    x = torch.zeros(1, 3, 16, dtype=torch.float64)
+    x[0, :, 0] = torch.tensor([0.0, 1.0, 3.0])
+    K = torch.zeros(1, 2, 4, 16, dtype=torch.float64)
+    K[0, :, 0, 0] = torch.tensor([-1.0, -2.0])
+    u = torch.zeros(1, 2, 4, dtype=torch.float64)
+    u[0, :, 0] = torch.tensor([1.0, 2.0])
+    held = FeedbackPolicy(times, x, u, K)
+    state = torch.zeros(1, 16, dtype=torch.float64)
     # t = 0.15: u_1 = 2 held, x*(0.15) = 2 (linear), K_1 = -2: u = 2 + (-2)(0 - 2) = 6.
-    assert policy_input(held, 0.15, state)[0] == pytest.approx(6.0)
+    assert float(held.control(0.15, state)[0, 0]) == pytest.approx(6.0)
     # On a knot (with rounding just below it) the knot's own interval applies.
-    assert policy_input(held, 0.1 - 1e-12, state)[0] == pytest.approx(2.0 + 2.0 * 1.0)
-    linear = Policy(times=times, x=x, u=np.array([[1.0, 0, 0, 0], [2.0, 0, 0, 0], [4.0, 0, 0, 0]]),
-                    K_u=np.zeros((3, 4, 16)), hold=False)
-    assert policy_input(linear, 0.15, state)[0] == pytest.approx(3.0)
-    assert policy_input(linear, 5.0, state)[0] == pytest.approx(4.0)  # held past t_f
+    assert float(held.control(0.1 - 1e-12, state)[0, 0]) == pytest.approx(2.0 + 2.0 * 1.0)
+    # An integrator's stage at t_k+1 that still belongs to interval k reads interval k's control.
+    assert float(held.feedforward(0.1, 0)[0, 0]) == 1.0
+    u_linear = torch.zeros(1, 3, 4, dtype=torch.float64)
+    u_linear[0, :, 0] = torch.tensor([1.0, 2.0, 4.0])
+    linear = FeedbackPolicy(times, x, u_linear, torch.zeros(1, 3, 4, 16, dtype=torch.float64))
+    assert float(linear.control(0.15, state)[0, 0]) == pytest.approx(3.0)
+    assert float(linear.control(5.0, state)[0, 0]) == pytest.approx(4.0)  # held past t_f
 
 
 def test_wrap_angles_only_wraps_the_euler_entries():
-    dx = np.zeros(16)
+    dx = torch.zeros(16, dtype=torch.float64)
     dx[4] = -2 * math.pi + 0.1  # a measured pitch of 0.1 against a nominal 2 pi (the flip)
     dx[0] = 7.0
     out = wrap_angles(dx)
-    assert out[4] == pytest.approx(0.1) and out[0] == 7.0
+    assert float(out[4]) == pytest.approx(0.1) and float(out[0]) == 7.0
 
 
 def test_bad_inputs_name_the_argument(solved):
@@ -71,7 +74,7 @@ def test_bad_inputs_name_the_argument(solved):
     with pytest.raises(ValueError, match="kind"):
         Wind(kind="gale")
     with pytest.raises(ValueError, match="member"):
-        policy_from_result(result, 3)
+        FeedbackPolicy.from_result(result, 3)
     with pytest.raises(ValueError, match="seeds"):
         fly_policy(result, truth="rotorpy-no-aero", seeds=[-1])
     with pytest.raises(ValueError, match="initial_errors"):

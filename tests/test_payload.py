@@ -7,10 +7,11 @@ import math
 import pytest
 import torch
 
+from torch_gtddp.feedback_policy import FeedbackPolicy
 from torch_gtddp.models.payload import RigidPayload, SlingLoad
 from torch_gtddp.models.quadrotor import QuadrotorDynamics
 from torch_gtddp.models.vehicles import vehicle_params
-from torch_gtddp.robustness.rollout import FeedbackPolicy, fly
+from torch_gtddp.robustness.rollout import fly
 
 F64 = torch.float64
 MODEL = QuadrotorDynamics(vehicle_params("rotorpy-hummingbird"))

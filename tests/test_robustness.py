@@ -8,9 +8,10 @@ import pytest
 import torch
 
 from torch_gtddp import SolverOptions, solve
+from torch_gtddp.feedback_policy import FeedbackPolicy
 from torch_gtddp.models.pendulum import PendulumDynamics, pendulum_problem
 from torch_gtddp.robustness.pendulum import PendulumRobustnessSettings, run_pendulum_experiment
-from torch_gtddp.robustness.rollout import DynamicsTruth, FeedbackPolicy, fly
+from torch_gtddp.robustness.rollout import DynamicsTruth, fly
 from torch_gtddp.robustness.statistics import mean_confidence_interval, student_t_quantile
 
 F64 = torch.float64
@@ -109,9 +110,17 @@ def test_the_quadrotor_experiment_runs_both_policies_and_is_deterministic():
     from torch_gtddp.robustness.quadrotor import QuadrotorRobustnessSettings, run_quadrotor_experiment
 
     settings = QuadrotorRobustnessSettings(paths=("figure8",), cases=("wind 4.4 m/s", "sling load"), runs=2,
-                                           horizon=0.3, max_iter=2)
+                                           horizon=0.3, max_iter=2, rv_sweep=(1e6,))
     first, again = run_quadrotor_experiment(settings), run_quadrotor_experiment(settings)
     assert first["table"] == again["table"]
+    flights = lambda report: [{k: v for k, v in p.items() if k != "solve"} for p in report["rv_sweep"]["points"]]  # noqa: E731
+    assert flights(first) == flights(again)
+    # At R_v = 1e6 R_u the maximiser can do nothing: the sweep's end meets DDP (R_v -> infinity),
+    # run by run, to 1e-6 of the RMSE.
+    (far,) = first["rv_sweep"]["points"]
+    assert abs(far["vs_ddp"]["mean"]) < 1e-6 * first["rv_sweep"]["DDP"]["rmse"]["mean"]
+    assert first["rv_sweep"]["DDP"] == first["table"]["figure8"]["wind 4.4 m/s"]["DDP"]
+    assert len(first["flown"]["figure8"]["sling load"]["GT-DDP"]) == 7  # 31 samples, every fifth
     for case in settings.cases:
         row = first["table"]["figure8"][case]
         for policy in ("DDP", "GT-DDP"):

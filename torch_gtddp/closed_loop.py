@@ -9,18 +9,15 @@ The loop, per run, at t_k = k / rate:
 1. measure the state in our 16-state form (`TruthSimulator.observe`);
 2. the wind at t_k from a rotorpy wind object (`Wind`), held over the step, as rotorpy's
    ``Environment`` holds it;
-3. the policy's wrench u_k (`policy_input`), mapped to rotor-speed commands by the vehicle's
-   mixer, the same linearised map the analytic model uses
+3. the policy's wrench u_k (`FeedbackPolicy.control`, Euler errors wrapped), mapped to
+   rotor-speed commands by the vehicle's mixer, the same linearised map the analytic model uses
    (``QuadrotorDynamics.motor_command_for_input``: ``w_cmd = w_h + A^-1 u / (2 w_h)``), then
    clipped to the vehicle's rotor limits (rotorpy's ``Multirotor.step`` clips the same way);
 4. one step of the truth with command and wind held.
 
-How the stored trajectories are read between knots (`policy_input`): x*(t) is interpolated
-linearly. The discrete method's u*_k and K_u,k act over [t_k, t_k+1) (its dynamics hold u over
-the step), so they are held, zero-order, per knot; the continuous method stores u*, K_u at all
-N+1 knots as piecewise-linear functions of t, and they are interpolated linearly. Past t_f
-the last values are held. At a flight rate equal to 1 / dt the samples fall on the knots and
-the discrete policy is exactly the solver's ``u_k + K_u,k (x_k - x*_k)``.
+How the policy is read between knots: `torch_gtddp.feedback_policy`. At a flight rate equal
+to 1 / dt the samples fall on the knots and the discrete policy is exactly the solver's
+``u_k + K_u,k (x_k - x*_k)``.
 
 Determinism: each run's only randomness is rotorpy's, which draws from numpy's global
 generator (the Dryden filter; ``Multirotor.step``'s motor noise draw). It is seeded with the
@@ -41,6 +38,7 @@ import torch
 from torch import Tensor
 
 from torch_gtddp.core.result import SolveResult
+from torch_gtddp.feedback_policy import FeedbackPolicy
 from torch_gtddp.models.quadrotor import QuadrotorDynamics
 from torch_gtddp.models.vehicles import vehicle_params
 
@@ -52,98 +50,29 @@ SPIN_LIMIT = 100.0  # rad/s per axis, rotorpy's safety_exit
 
 
 # --------------------------------------------------------------------------- policy
-@dataclass(frozen=True)
-class Policy:
-    """One member's feedback policy, as numpy arrays for the flight loop.
-
-    Attributes:
-        times: (N+1,) knot times [s], from 0.
-        x: (N+1, 16) nominal states x*.
-        u: (N, 4) held (discrete) or (N+1, 4) interpolated (continuous) nominal inputs u*.
-        K_u: same rows as u, (., 4, 16) feedback gains.
-        hold: True: u and K_u are zero-order held per knot interval (discrete method).
-    """
-
-    times: np.ndarray
-    x: np.ndarray
-    u: np.ndarray
-    K_u: np.ndarray
-    hold: bool
-
-    @property
-    def t_f(self) -> float:
-        return float(self.times[-1])
+def wrap_angles(dx: Tensor) -> Tensor:
+    """A state difference (..., 16) with its Euler entries wrapped to [-pi, pi): a measured
+    angle is only known modulo 2 pi (the flip's nominal pitch runs to 2 pi)."""
+    return torch.cat((dx[..., :3], torch.remainder(dx[..., 3:6] + math.pi, 2.0 * math.pi) - math.pi, dx[..., 6:]),
+                     dim=-1)
 
 
-def policy_from_result(result: SolveResult | str | Path, member: int = 0, *, feedback: bool = True) -> Policy:
-    """The policy of member ``member`` of a solve (or of a file written by ``SolveResult.save``).
-
-    Args:
-        result: the solve, or the path of its saved file.
-        member: which batch member.
-        feedback: False zeroes K_u: the open-loop policy u*(t).
+def quadrotor_policy(policy: FeedbackPolicy | SolveResult | str | Path, member: int = 0, *,
+                     feedback: bool = True) -> FeedbackPolicy:
+    """One member's policy of a quadrotor solve (or of its saved file), float64 on the CPU.
 
     Raises:
-        ValueError: a member out of range, or not a quadrotor solve (n = 16, m_u = 4).
+        ValueError: a member out of range, more than one row, or not a quadrotor solve (n = 16, m_u = 4).
     """
-    if isinstance(result, (str, Path)):
-        result = SolveResult.load(result)
-    B = result.x.shape[0]
-    if not isinstance(member, int) or isinstance(member, bool) or not 0 <= member < B:
-        raise ValueError(f"member: expected an int in [0, {B}), got {member!r}")
-    if result.x.shape[-1] != STATE_DIM or result.u.shape[-1] != INPUT_DIM:
-        raise ValueError(f"result: expected a quadrotor solve (n = 16, m_u = 4), got x {tuple(result.x.shape)}, "
-                         f"u {tuple(result.u.shape)}")
-    times = result.times.detach().cpu().double().numpy()
-    x = result.x[member].detach().cpu().double().numpy()
-    u = result.u[member].detach().cpu().double().numpy()
-    K = result.K_u[member].detach().cpu().double().numpy()
-    if not feedback:
-        K = np.zeros_like(K)
-    hold = u.shape[0] == x.shape[0] - 1
-    return Policy(times=times, x=x, u=u, K_u=K, hold=hold)
-
-
-def _interval(times: np.ndarray, t: float) -> tuple[int, float]:
-    """(k, w): t lies in [times[k], times[k+1]] at fraction w, clamped to the grid's ends."""
-    last = len(times) - 1
-    k = int(np.searchsorted(times, t, side="right")) - 1
-    k = min(max(k, 0), last - 1)
-    w = (t - times[k]) / (times[k + 1] - times[k])
-    return k, float(min(max(w, 0.0), 1.0))
-
-
-def nominal_state(policy: Policy, t: float) -> np.ndarray:
-    """x*(t) (16,), piecewise linear between knots, held beyond them."""
-    k, w = _interval(policy.times, t)
-    return (1.0 - w) * policy.x[k] + w * policy.x[k + 1]
-
-
-def wrap_angles(dx: np.ndarray) -> np.ndarray:
-    """A state difference (..., 16) with its Euler entries wrapped to (-pi, pi]: a measured
-    angle is only known modulo 2 pi (the flip's nominal pitch runs to 2 pi)."""
-    out = np.array(dx, dtype=float, copy=True)
-    out[..., 3:6] = (out[..., 3:6] + math.pi) % (2.0 * math.pi) - math.pi
-    return out
-
-
-def policy_input(policy: Policy, t: float, x: np.ndarray) -> np.ndarray:
-    """u = u*(t) + K_u(t) (x - x*(t)) (4,) at time t for the measured state x (16,).
-
-    See the module docstring for how u*, K_u and x* are read between knots.
-    """
-    dx = wrap_angles(x - nominal_state(policy, t))
-    if policy.hold:
-        # The knot interval [t_k, t_k+1) holding t; the 1e-9 s keeps a sample that rounding
-        # puts a hair before its knot in that knot's interval.
-        k = int(np.searchsorted(policy.times, t + 1e-9, side="right")) - 1
-        k = min(max(k, 0), len(policy.u) - 1)
-        u, K = policy.u[k], policy.K_u[k]
-    else:
-        k, w = _interval(policy.times, t)
-        u = (1.0 - w) * policy.u[k] + w * policy.u[k + 1]
-        K = (1.0 - w) * policy.K_u[k] + w * policy.K_u[k + 1]
-    return u + K @ dx
+    if not isinstance(policy, FeedbackPolicy):
+        policy = FeedbackPolicy.from_result(policy, member, feedback=feedback)
+    if policy.x.shape[0] != 1:
+        raise ValueError(f"policy: expected one member's policy, got {policy.x.shape[0]}")
+    if policy.x.shape[-1] != STATE_DIM or policy.u.shape[-1] != INPUT_DIM:
+        raise ValueError(f"result: expected a quadrotor solve (n = 16, m_u = 4), got x {tuple(policy.x.shape[1:])}, "
+                         f"u {tuple(policy.u.shape[1:])}")
+    as64 = lambda a: a.detach().to(device="cpu", dtype=torch.float64)  # noqa: E731
+    return FeedbackPolicy(as64(policy.times), as64(policy.x), as64(policy.u), as64(policy.K))
 
 
 # ----------------------------------------------------------------------------- wind
@@ -425,8 +354,14 @@ def _sane(x: np.ndarray) -> bool:
     )
 
 
+def _position_rmse(positions: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(R,) RMSE of positions (R, T, 3) against target (T, 3), run by run, so that a run's figure
+    does not depend on how many runs share the call (numpy's reductions round by shape)."""
+    return np.array([np.sqrt(np.mean(np.sum((run - target) ** 2, axis=-1))) for run in positions])
+
+
 def fly_policy(
-    policy: Policy | SolveResult | str | Path,
+    policy: FeedbackPolicy | SolveResult | str | Path,
     *,
     member: int = 0,
     truth: TruthSimulator | str = "rotorpy",
@@ -443,7 +378,8 @@ def fly_policy(
     """Fly a policy R times (one per seed) in a truth simulator; see the module docstring.
 
     Args:
-        policy: a `Policy`, or a solve / saved solve file (then ``member`` and ``feedback`` pick it).
+        policy: one member's `FeedbackPolicy`, or a solve / saved solve file (then ``member``
+            and ``feedback`` pick it).
         member: the solve's member, when ``policy`` is a solve.
         truth: a `TruthSimulator`, or "rotorpy" (`RotorpyTruth` of the vehicle, aero on) or
             "rotorpy-no-aero".
@@ -462,8 +398,7 @@ def fly_policy(
         a `ClosedLoopResult` with R runs.
     """
     start_time = time.perf_counter()
-    if not isinstance(policy, Policy):
-        policy = policy_from_result(policy, member, feedback=feedback)
+    policy = quadrotor_policy(policy, member, feedback=feedback)
     seeds = tuple(seeds)
     if not seeds or not all(isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s >= 0 for s in seeds):
         raise ValueError(f"seeds: expected a non-empty sequence of ints >= 0, got {seeds!r}")
@@ -500,7 +435,7 @@ def fly_policy(
         for r, seed in enumerate(seeds):
             np.random.seed(seed)  # rotorpy draws its gusts (and motor noise) from the global generator
             profile = build_wind_profile(wind, dt)
-            state = truth.start(policy.x[0] + errors[r])
+            state = truth.start(policy.x[0, 0].numpy() + errors[r])
             for k in range(count):
                 x = truth.observe(state)
                 xs[r, k] = x
@@ -511,7 +446,7 @@ def fly_policy(
                     break
                 if k + 1 == count:
                     break
-                u = policy_input(policy, times[k], x)
+                u = policy.control(float(times[k]), torch.from_numpy(x)[None], wrap=wrap_angles)[0].numpy()
                 command = truth.clip(w_h + u @ mixer_inverse)  # row-vector form of A^-1 u / (2 w_h)
                 us[r, k], commands[r, k] = u, command
                 state = truth.step(state, command, winds[r, k], dt)
@@ -519,15 +454,15 @@ def fly_policy(
         np.random.set_state(saved)
 
     inside = times <= policy.t_f + 1e-9
-    nominal = np.stack([nominal_state(policy, t)[0:3] for t in times[inside]])
-    rmse_nominal = np.sqrt(np.mean(np.sum((xs[:, inside, 0:3] - nominal) ** 2, axis=-1), axis=-1))
+    nominal = np.stack([policy.nominal(float(t))[0, 0:3].numpy() for t in times[inside]])
+    rmse_nominal = _position_rmse(xs[:, inside, 0:3], nominal)
     if reference is None:
         rmse_reference = np.full(R, np.nan)
     else:
         path = np.asarray(reference(times[inside]), dtype=float)
         if path.shape != (int(inside.sum()), 3):
             raise ValueError(f"reference: expected positions ({int(inside.sum())}, 3), got {path.shape}")
-        rmse_reference = np.sqrt(np.mean(np.sum((xs[:, inside, 0:3] - path) ** 2, axis=-1), axis=-1))
+        rmse_reference = _position_rmse(xs[:, inside, 0:3], path)
     as_tensor = lambda a: torch.as_tensor(a, dtype=torch.float64)  # noqa: E731
     return ClosedLoopResult(
         t=as_tensor(times), x=as_tensor(xs), u=as_tensor(us), motor_command=as_tensor(commands), wind=as_tensor(winds),

@@ -12,7 +12,8 @@ from pathlib import Path
 from torch_gtddp.robustness import pendulum, quadrotor
 from torch_gtddp.robustness.plots import plot_pendulum_report, plot_quadrotor_report
 
-OUTPUTS = {"pendulum": ("robustness.json", "noise.png", "bias.png"), "quadrotor": ("robustness.json", "rmse.png")}
+OUTPUTS = {"pendulum": ("robustness.json", "noise.png", "bias.png"),
+           "quadrotor": ("robustness.json", "rmse.png", "paths.png", "rv_sweep.png")}
 
 
 def register(commands: argparse._SubParsersAction) -> None:

@@ -23,8 +23,9 @@ from torch import Tensor
 
 from torch_gtddp.core.options import SolverOptions
 from torch_gtddp.core.result import SolveResult
+from torch_gtddp.feedback_policy import FeedbackPolicy
 from torch_gtddp.models.pendulum import PendulumDynamics, pendulum_problem
-from torch_gtddp.robustness.rollout import DynamicsTruth, FeedbackPolicy, fly
+from torch_gtddp.robustness.rollout import DynamicsTruth, fly
 from torch_gtddp.robustness.statistics import mean_confidence_interval
 from torch_gtddp.solver.solve import solve
 

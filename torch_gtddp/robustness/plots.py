@@ -4,7 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import torch
 from matplotlib.figure import Figure
+
+from torch_gtddp.models.figure8 import PATHS
 
 
 def plot_pendulum_report(report: dict, out_dir: Path) -> list[Path]:
@@ -48,7 +51,8 @@ def plot_pendulum_report(report: dict, out_dir: Path) -> list[Path]:
 
 
 def plot_quadrotor_report(report: dict, out_dir: Path) -> list[Path]:
-    """``rmse.png``: each path's position RMSE per case, DDP beside GT-DDP, with 95 % CIs."""
+    """``rmse.png``: each path's position RMSE per case, DDP beside GT-DDP, with 95 % CIs;
+    ``paths.png`` (flown paths against the target) and ``rv_sweep.png`` (when swept)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     table = report["table"]
     fig = Figure(figsize=(6 * len(table), 4))
@@ -66,7 +70,60 @@ def plot_quadrotor_report(report: dict, out_dir: Path) -> list[Path]:
         ax.set_title(f"{path}: mean and 95 % CI")
     axes[0].legend()
     fig.tight_layout()
-    return [_save(fig, out_dir / "rmse.png")]
+    written = [_save(fig, out_dir / "rmse.png"), _plot_flown(report, out_dir / "paths.png")]
+    if report.get("rv_sweep"):
+        written.append(_plot_rv_sweep(report["rv_sweep"], out_dir / "rv_sweep.png"))
+    return written
+
+
+def _plot_flown(report: dict, path_png: Path) -> Path:
+    """``paths.png``: run 0 of each case flown by DDP and GT-DDP against the target path (the
+    paper's Figs. 9-10), one row per path, one column per case, seen from above."""
+    flown = report["flown"]
+    cases = list(next(iter(flown.values())))
+    fig = Figure(figsize=(3.6 * len(cases), 3.4 * len(flown)))
+    axes = fig.subplots(len(flown), len(cases), squeeze=False)
+    for row, (name, by_case) in zip(axes, flown.items()):
+        position, period, omega = PATHS[name]
+        times = torch.linspace(0.0, period(omega), 400, dtype=torch.float64)
+        target = position(times, omega=omega).numpy()
+        for ax, case in zip(row, cases):
+            ax.plot(target[:, 0], target[:, 1], "k--", lw=1, label="target")
+            for policy, style in (("DDP", "C0"), ("GT-DDP", "C1")):
+                xy = by_case[case][policy]
+                ax.plot([p[0] for p in xy], [p[1] for p in xy], style, lw=1, label=policy)
+            ax.set_title(f"{name}: {case}", fontsize=8)
+            ax.set_aspect("equal", adjustable="datalim")
+            ax.set_xlabel("x [m]", fontsize=7)
+            ax.set_ylabel("y [m]", fontsize=7)
+    axes[0][0].legend(fontsize=6)
+    fig.tight_layout()
+    return _save(fig, path_png)
+
+
+def _plot_rv_sweep(sweep: dict, path_png: Path) -> Path:
+    """``rv_sweep.png``: GT-DDP's position RMSE against R_v, with DDP (R_v -> infinity) as a line."""
+    fig = Figure(figsize=(6, 4))
+    ax = fig.subplots()
+    points = [p for p in sweep["points"] if p.get("rmse")]
+    weights = [p["R_v"] for p in points]
+    means = [p["rmse"]["mean"] for p in points]
+    half = [[p["rmse"]["mean"] - p["rmse"]["ci_low"] for p in points],
+            [p["rmse"]["ci_high"] - p["rmse"]["mean"] for p in points]]
+    ax.errorbar(weights, means, yerr=half, marker="o", capsize=3, label="GT-DDP")
+    for p in points:
+        if p["solve"]["status"] != "converged":
+            ax.annotate(p["solve"]["status"], (p["R_v"], p["rmse"]["mean"]), fontsize=6)
+    ddp = sweep["DDP"]["rmse"]
+    ax.axhline(ddp["mean"], color="k", ls="--", lw=1, label="DDP (R_v -> infinity)")
+    ax.axhspan(ddp["ci_low"], ddp["ci_high"], color="k", alpha=0.1)
+    ax.set_xscale("log")
+    ax.set_xlabel("R_v / R_u")
+    ax.set_ylabel("position RMSE [m]")
+    ax.set_title(f"{sweep['path']}, {sweep['case']}: mean and 95 % CI")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return _save(fig, path_png)
 
 
 def _save(fig: Figure, path: Path) -> Path:

@@ -15,7 +15,14 @@ defaults). Both policies then fly every case, the same seeds and initial errors 
   without rotorpy's aerodynamics.
 
 A run starts off the path by an initial position error drawn N(0, sigma^2) per axis and is
-scored by its position RMSE against the path over one period. rotorpy runs are flown by
+scored by its position RMSE against the path over one period. Run 0's path is kept, every
+fifth sample, for the figures.
+
+The R_v sweep (`run_rv_sweep`) solves GT-DDP at each ``rv_sweep`` value for one path and
+case (fixed here: the figure-eight in the 4.4 m/s wind, the paper's fan) and flies it with
+the same runs, DDP being the R_v -> infinity limit. A solve that does not converge is flown
+all the same (its last accepted iterate is a feasible trajectory with gains) and its
+status is reported beside it. rotorpy runs are flown by
 `torch_gtddp.closed_loop.fly_policy` (aero on, 100 Hz); the sling-load runs by the batched
 `torch_gtddp.robustness.rollout.fly` (RK4, 5 substeps a knot).
 """
@@ -23,6 +30,7 @@ scored by its position RMSE against the path over one period. rotorpy runs are f
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,12 +41,13 @@ from tqdm import tqdm
 from torch_gtddp.closed_loop import RotorpyTruth, Wind, fly_policy
 from torch_gtddp.core.options import SolverOptions
 from torch_gtddp.core.result import SolveResult
+from torch_gtddp.feedback_policy import FeedbackPolicy
 from torch_gtddp.models.figure8 import PATHS, figure8_problem
 from torch_gtddp.models.payload import SlingLoad
 from torch_gtddp.models.quadrotor import QuadrotorDynamics
 from torch_gtddp.models.registry import PROBLEMS
 from torch_gtddp.models.vehicles import vehicle_params
-from torch_gtddp.robustness.rollout import FeedbackPolicy, fly
+from torch_gtddp.robustness.rollout import fly
 from torch_gtddp.robustness.statistics import mean_confidence_interval
 from torch_gtddp.solver.solve import solve
 
@@ -63,6 +72,9 @@ class QuadrotorRobustnessSettings:
     sling_length: float = 0.57
     max_iter: int | None = None  # None: the registry's default for the path
     horizon: float | None = None  # s; None: one period of each path (short ones are for tests)
+    rv_sweep: tuple[float, ...] = (5.0, 10.0, 20.0, 50.0, 200.0, 1000.0)  # R_v / R_u; () skips the sweep
+    rv_sweep_path: str = "figure8"
+    rv_sweep_case: str = "wind 4.4 m/s"
 
     def __post_init__(self) -> None:
         for path in self.paths:
@@ -71,16 +83,24 @@ class QuadrotorRobustnessSettings:
         for case in self.cases:
             if case not in CASES:
                 raise ValueError(f"cases: expected names from {CASES}, got {case!r}")
+        if self.rv_sweep_path not in PATHS:
+            raise ValueError(f"rv_sweep_path: expected one of {tuple(PATHS)}, got {self.rv_sweep_path!r}")
+        if self.rv_sweep_case not in CASES:
+            raise ValueError(f"rv_sweep_case: expected one of {CASES}, got {self.rv_sweep_case!r}")
+        if not all(isinstance(r, (int, float)) and 0 < r < float("inf") for r in self.rv_sweep):
+            raise ValueError(f"rv_sweep: expected positive finite weights, got {self.rv_sweep!r}")
         if not isinstance(self.runs, int) or self.runs < 2:
             raise ValueError(f"runs: expected an integer >= 2, got {self.runs!r}")
 
 
-def solve_path(path: str, adversary: bool, settings: QuadrotorRobustnessSettings) -> SolveResult:
-    """The path's DDP or GT-DDP solution from on the path, with the registry's defaults."""
+def solve_path(path: str, adversary: bool, settings: QuadrotorRobustnessSettings,
+               R_v: float | None = None) -> SolveResult:
+    """The path's DDP or GT-DDP solution from on the path, with the registry's defaults
+    (``R_v``: the game's weight over R_u; None: the problem's default)."""
     spec = PROBLEMS[path]
     defaults = spec.defaults
     problem = figure8_problem(path=path, dt=defaults["dt"], t_f=settings.horizon, adversary=adversary,
-                              vehicle=VEHICLE)
+                              vehicle=VEHICLE, R_v=R_v)
     fields = {f.name for f in dataclasses.fields(SolverOptions)}
     options = {k: v for k, v in defaults.items() if k in fields}
     options.update(spec.derived_defaults({"dt": defaults["dt"], "vehicle": VEHICLE}))
@@ -100,8 +120,10 @@ def seeds(settings: QuadrotorRobustnessSettings) -> tuple[int, ...]:
     return tuple(int(s) for s in np.random.default_rng(settings.seed + 1).integers(0, 2**31, settings.runs))
 
 
-def fly_case(policy: SolveResult, path: str, case: str, settings: QuadrotorRobustnessSettings) -> Tensor:
-    """Position RMSE [m] (R,) of ``policy``'s runs in ``case``; NaN for a run that crashed."""
+def fly_case(policy: SolveResult, path: str, case: str,
+             settings: QuadrotorRobustnessSettings) -> tuple[Tensor, Tensor]:
+    """Position RMSE [m] (R,) of ``policy``'s runs in ``case`` (NaN for a run that crashed),
+    and run 0's flown positions (T, 3)."""
     position, _, omega = PATHS[path]
     reference = lambda t: position(torch.as_tensor(t, dtype=torch.float64), omega=omega).numpy()  # noqa: E731
     errors = initial_errors(settings)
@@ -115,10 +137,11 @@ def fly_case(policy: SolveResult, path: str, case: str, settings: QuadrotorRobus
         truth, wind = RotorpyTruth(VEHICLE, mass_scale=1.0 + settings.payload_ratio), Wind()
     flights = fly_policy(policy, truth=truth, vehicle=VEHICLE, wind=wind, seeds=seeds(settings),
                          initial_errors=errors, reference=reference)
-    return flights.rmse_reference
+    return flights.rmse_reference, flights.x[0, :, :3]
 
 
-def _fly_sling(policy: SolveResult, path: str, errors: np.ndarray, settings: QuadrotorRobustnessSettings) -> Tensor:
+def _fly_sling(policy: SolveResult, path: str, errors: np.ndarray,
+               settings: QuadrotorRobustnessSettings) -> tuple[Tensor, Tensor]:
     sling = SlingLoad(QuadrotorDynamics(vehicle_params(VEHICLE)), settings.payload_ratio, settings.sling_length)
     R = errors.shape[0]
     x0 = policy.x[:1, 0].expand(R, 16).clone()
@@ -128,7 +151,17 @@ def _fly_sling(policy: SolveResult, path: str, errors: np.ndarray, settings: Qua
     position, _, omega = PATHS[path]
     target = position(runs.times, omega=omega)
     rmse = ((runs.x[..., :3] - target) ** 2).sum(-1).mean(-1).sqrt()
-    return torch.where(torch.isfinite(rmse), rmse, torch.nan)
+    return torch.where(torch.isfinite(rmse), rmse, torch.nan), runs.x[0, :, :3]
+
+
+def _solve_summary(result: SolveResult) -> dict:
+    return {"status": result.status[0].value, "iterations": int(result.iterations[0]), "cost": float(result.cost[0]),
+            "wall_time_s": result.wall_time_s}
+
+
+def _positions(run: Tensor) -> list:
+    """Every fifth sample of a flown path (T, 3), JSON-ready."""
+    return run[::5].tolist()
 
 
 def run_quadrotor_experiment(settings: QuadrotorRobustnessSettings = QuadrotorRobustnessSettings()) -> dict:
@@ -136,24 +169,69 @@ def run_quadrotor_experiment(settings: QuadrotorRobustnessSettings = QuadrotorRo
 
     ``table[path][case][policy]``: the position RMSE's mean and 95 % CI over the runs that did
     not crash, their count, and ``vs_ddp``: the paired difference GT-DDP - DDP.
+    ``flown[path][case][policy]``: run 0's positions, every fifth sample. ``rv_sweep``: see
+    `run_rv_sweep` (absent when ``settings.rv_sweep`` is empty). ``timing``: seconds spent
+    solving and flying.
     """
-    report: dict = {"settings": dataclasses.asdict(settings), "solves": {}, "table": {}}
-    steps = [(path, case) for path in settings.paths for case in settings.cases]
-    bar = tqdm(total=len(steps) * len(POLICIES), desc="robustness quadrotor", unit="case")
+    report: dict = {"settings": dataclasses.asdict(settings), "solves": {}, "table": {}, "flown": {},
+                    "timing": {"solve_s": 0.0, "fly_s": 0.0}}
+    steps = len(settings.paths) * len(settings.cases) * len(POLICIES) + len(settings.rv_sweep)
+    bar = tqdm(total=steps, desc="robustness quadrotor", unit="flight set")
+    ddp_rmse = {}
     for path in settings.paths:
+        started = time.perf_counter()
         solved = {name: solve_path(path, name == "GT-DDP", settings) for name in POLICIES}
-        report["solves"][path] = {name: {"status": r.status[0].value, "iterations": int(r.iterations[0]),
-                                         "cost": float(r.cost[0]), "wall_time_s": r.wall_time_s}
-                                  for name, r in solved.items()}
-        report["table"][path] = {}
+        report["timing"]["solve_s"] += time.perf_counter() - started
+        report["solves"][path] = {name: _solve_summary(r) for name, r in solved.items()}
+        report["table"][path], report["flown"][path] = {}, {}
         for case in settings.cases:
-            rmse = {}
+            rmse, flown = {}, {}
             for name, result in solved.items():
-                rmse[name] = fly_case(result, path, case, settings)
+                started = time.perf_counter()
+                rmse[name], run = fly_case(result, path, case, settings)
+                report["timing"]["fly_s"] += time.perf_counter() - started
+                flown[name] = _positions(run)
                 bar.update()
             report["table"][path][case] = _summarise(rmse)
+            report["flown"][path][case] = flown
+            ddp_rmse[path, case] = rmse["DDP"]
+    if settings.rv_sweep:
+        report["rv_sweep"] = run_rv_sweep(settings, ddp_rmse, bar, report["timing"])
     bar.close()
     return report
+
+
+def run_rv_sweep(settings: QuadrotorRobustnessSettings, ddp_rmse: dict | None = None, bar=None,
+                 timing: dict | None = None) -> dict:
+    """GT-DDP at each ``settings.rv_sweep`` weight on one path and case, against DDP.
+
+    Returns ``{"path", "case", "DDP": cell, "points": [{"R_v", "solve", "rmse", "vs_ddp", "crashed"}]}``
+    with cells as in the main table (``vs_ddp``: paired GT-DDP - DDP over the same runs).
+    ``ddp_rmse[(path, case)]`` reuses DDP's runs from the main table when given.
+    """
+    path, case = settings.rv_sweep_path, settings.rv_sweep_case
+    timing = {"solve_s": 0.0, "fly_s": 0.0} if timing is None else timing
+    ddp = (ddp_rmse or {}).get((path, case))
+    if ddp is None:
+        started = time.perf_counter()
+        result = solve_path(path, False, settings)
+        timing["solve_s"] += time.perf_counter() - started
+        started = time.perf_counter()
+        ddp, _ = fly_case(result, path, case, settings)
+        timing["fly_s"] += time.perf_counter() - started
+    sweep = {"path": path, "case": case, "DDP": _summarise({"DDP": ddp, "GT-DDP": ddp})["DDP"], "points": []}
+    for weight in settings.rv_sweep:
+        started = time.perf_counter()
+        result = solve_path(path, True, settings, R_v=float(weight))
+        timing["solve_s"] += time.perf_counter() - started
+        started = time.perf_counter()
+        rmse, _ = fly_case(result, path, case, settings)
+        timing["fly_s"] += time.perf_counter() - started
+        row = _summarise({"DDP": ddp, "GT-DDP": rmse})["GT-DDP"]
+        sweep["points"].append({"R_v": float(weight), "solve": _solve_summary(result), **row})
+        if bar is not None:
+            bar.update()
+    return sweep
 
 
 def _summarise(rmse: dict[str, Tensor]) -> dict:
@@ -168,17 +246,30 @@ def _summarise(rmse: dict[str, Tensor]) -> dict:
     return row
 
 
+def _cell(c: dict | None) -> str:
+    return "-" if c is None else f"{c['mean']:.4f} [{c['ci_low']:.4f}, {c['ci_high']:.4f}]"
+
+
 def format_table(report: dict) -> str:
-    """Position RMSE mean [95 % CI] per path, case and policy, with GT-DDP - DDP."""
+    """Position RMSE mean [95 % CI] per path, case and policy, with GT-DDP - DDP, and the R_v sweep."""
     lines = [f"position RMSE [m], mean [95 % CI] over {report['settings']['runs']} runs",
              f"{'path':<16}{'case':<16}{'DDP':>28}{'GT-DDP':>28}{'GT-DDP - DDP':>28}"]
     for path, cases in report["table"].items():
         for case, row in cases.items():
             picked = (row["DDP"].get("rmse"), row["GT-DDP"].get("rmse"), row["GT-DDP"].get("vs_ddp"))
-            cells = ["-" if c is None else f"{c['mean']:.4f} [{c['ci_low']:.4f}, {c['ci_high']:.4f}]" for c in picked]
             crashed = row["DDP"]["crashed"] + row["GT-DDP"]["crashed"]
-            lines.append(f"{path:<16}{case:<16}" + "".join(f"{c:>28}" for c in cells)
+            lines.append(f"{path:<16}{case:<16}" + "".join(f"{_cell(c):>28}" for c in picked)
                          + (f"  ({crashed} crashed)" if crashed else ""))
+    sweep = report.get("rv_sweep")
+    if sweep:
+        ddp = _cell(sweep["DDP"]["rmse"])
+        lines += ["", f"R_v sweep: {sweep['path']}, {sweep['case']} (R_v in units of R_u; DDP: {ddp})",
+                  f"{'R_v':>8}{'solve':>26}{'GT-DDP':>28}{'GT-DDP - DDP':>28}"]
+        for point in sweep["points"]:
+            solve_text = f"{point['solve']['status']} in {point['solve']['iterations']}"
+            crashed = f"  ({point['crashed']} crashed)" if point["crashed"] else ""
+            lines.append(f"{point['R_v']:>8g}{solve_text:>26}{_cell(point.get('rmse')):>28}"
+                         f"{_cell(point.get('vs_ddp')):>28}{crashed}")
     return "\n".join(lines)
 
 

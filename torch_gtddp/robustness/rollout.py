@@ -1,10 +1,11 @@
 """Fly a solved policy through a torch truth model, for many runs at once.
 
-The policy is a member's u(t) = u*(t) + K_u(t_k) (x(t_k) - x*(t_k)), the feedback sampled at
-the knots as a controller running at the knot rate would: a discrete solution's u* (N
-samples) is held over each knot interval, exactly as the discrete game assumed; a
-continuous one's (N+1 samples) is linear between them, as the continuous solver assumed.
-Along the solved trajectory either reproduces it, to integration accuracy.
+The policy (`torch_gtddp.feedback_policy.FeedbackPolicy`) is a member's
+u(t) = u*(t) + K_u(t_k) (x(t_k) - x*(t_k)), the feedback sampled at the knots as a controller
+running at the knot rate would: a discrete solution's u* (N samples) is held over each knot
+interval, exactly as the discrete game assumed; a continuous one's (N+1 samples) is linear
+between them, as the continuous solver assumed. Along the solved trajectory either
+reproduces it, to integration accuracy.
 
 The truth is any model with the `TruthModel` methods (our own dynamics with a disturbance
 input, or a richer one such as a sling load), integrated with fixed RK4 or Euler substeps so
@@ -22,71 +23,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from torch_gtddp.core.checks import require_choice, require_int
-from torch_gtddp.core.result import SolveResult
-
-
-@dataclass(frozen=True)
-class FeedbackPolicy:
-    """The feedback policies of B solved members (or B runs, each flying one of them).
-
-    Attributes:
-        times: (N+1,) grid times.
-        x: (B, N+1, n) the solved trajectories x*.
-        u: (B, S, m_u) their controls: S = N (held over each interval) or N+1 (linear in time).
-        K: (B, S, m_u, n) the feedback gains K_u.
-    """
-
-    times: Tensor
-    x: Tensor
-    u: Tensor
-    K: Tensor
-
-    @staticmethod
-    def from_result(result: SolveResult) -> "FeedbackPolicy":
-        """Every member's policy."""
-        return FeedbackPolicy(result.times, result.x, result.u, result.K_u)
-
-    @staticmethod
-    def concatenate(policies: list["FeedbackPolicy"]) -> "FeedbackPolicy":
-        """The members of several policies on the same grid, in order."""
-        first = policies[0]
-        for p in policies[1:]:
-            if not torch.equal(p.times, first.times) or p.u.shape[1:] != first.u.shape[1:]:
-                raise ValueError("policies: expected policies on the same grid with the same sizes")
-        return FeedbackPolicy(first.times, *(torch.cat([getattr(p, f) for p in policies]) for f in ("x", "u", "K")))
-
-    def take(self, members: Tensor) -> "FeedbackPolicy":
-        """One row per entry of ``members`` (R,): the policy that run flies."""
-        return FeedbackPolicy(self.times, self.x[members], self.u[members], self.K[members])
-
-    @property
-    def num_steps(self) -> int:
-        return self.times.shape[0] - 1
-
-    @property
-    def dt(self) -> float:
-        return float(self.times[1] - self.times[0])
-
-    @property
-    def held(self) -> bool:
-        """True for a discrete solution: controls held over each knot interval."""
-        return self.u.shape[1] == self.num_steps
-
-    def feedback(self, k: int, x: Tensor) -> Tensor:
-        """K_k (x - x*_k) at knot k for states x (B, n), (B, m_u)."""
-        return _times(self.K[:, k], x - self.x[:, k])
-
-    def feedforward(self, k: int, t: float) -> Tensor:
-        """u*(t) in interval k, (B, m_u): held, or linear between the grid samples."""
-        if self.held:
-            return self.u[:, k]
-        w = (t - float(self.times[k])) / self.dt
-        return (1 - w) * self.u[:, k] + w * self.u[:, k + 1]
-
-
-def _times(K: Tensor, dx: Tensor) -> Tensor:
-    """K dx for K (B, m, n), dx (B, n): (B, m)."""
-    return (K @ dx.unsqueeze(-1)).squeeze(-1)
+from torch_gtddp.feedback_policy import FeedbackPolicy
 
 
 class TruthModel(Protocol):
@@ -165,11 +102,11 @@ def fly(
     s, states, controls = s0, [s0], []
     for k in tqdm(range(N), desc="closed loop", unit="knot", disable=not progress):
         t0, d = float(policy.times[k]), disturbance[:, k]
-        feedback = policy.feedback(k, truth.observe(s))
-        controls.append(policy.feedforward(k, t0) + feedback)
+        feedback = policy.feedback(t0, truth.observe(s))
+        controls.append(policy.feedforward(t0, k) + feedback)
 
         def rate(t: float, state: Tensor, k: int = k, feedback: Tensor = feedback, d: Tensor = d) -> Tensor:
-            return truth.rates(state, policy.feedforward(k, t) + feedback, d, t)
+            return truth.rates(state, policy.feedforward(t, k) + feedback, d, t)
 
         for j in range(substeps):
             t = t0 + j * h
