@@ -472,7 +472,8 @@ def run_comparison(sizes, args, record: dict, save: Callable[[], None], starts: 
     runners = []
     ours_settings = {}
     for rule in args.rules:
-        options = SolverOptions(max_iter=args.max_iter, compile=args.compile, **rule_options(rule, args))
+        options = SolverOptions(max_iter=args.max_iter, compile=args.compile, compile_chunk=args.compile_chunk,
+                                **rule_options(rule, args))
         runners.append((f"ours_{rule}", _ours(functools.partial(problem_at, rule=rule), options), []))
         ours_settings[rule] = {"gamma": options.gamma, "step_rule": options.step_rule,
                                "tol_expected": options.tol_expected, "max_iter": args.max_iter,
@@ -749,6 +750,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--compile", action="store_true",
                         help="SolverOptions(compile=True) for the discrete suites (compile time is in the warm-up, "
                              "reported as warmup_s, not in the timed solves)")
+    parser.add_argument("--compile-chunk", type=int, default=1,
+                        help="with --compile: knots per compiled call (SolverOptions.compile_chunk; default 1)")
     parser.add_argument("--skip", default="", help="suites to leave out, comma separated: "
                         "gtddp_discrete,gtddp_continuous,quadrotor_gtddp,ddp_vs_mpc (each with all its rules)")
     args = parser.parse_args(argv)
@@ -804,12 +807,14 @@ def main(argv: list[str] | None = None) -> int:
 
     if "gtddp_discrete" not in skip:
         for rule in args.rules:
-            options = SolverOptions(max_iter=args.max_iter, compile=args.compile, **rule_options(rule, args))
+            options = SolverOptions(max_iter=args.max_iter, compile=args.compile, compile_chunk=args.compile_chunk,
+                                    **rule_options(rule, args))
             runner = _ours(lambda B, r=rule: rule_problem(r, pendulum_problem(dt=DT, batch=B, **factory)), options)
             run_suite(f"gtddp_discrete_{rule}", args.sizes, runner, args, record, save,
                       {"problem": "pendulum game, dt = 0.01, theta0 spread over pi +- 0.25", "method": "discrete",
                        "rule": rule, "gamma": options.gamma, "step_rule": options.step_rule,
-                       "tol_expected": options.tol_expected, "max_iter": args.max_iter, "compile": args.compile})
+                       "tol_expected": options.tol_expected, "max_iter": args.max_iter, "compile": args.compile,
+                       "compile_chunk": args.compile_chunk})
 
     if "gtddp_continuous" not in skip:
         if "continuous" in METHODS:
@@ -830,6 +835,7 @@ def main(argv: list[str] | None = None) -> int:
             defaults = PROBLEMS["quadrotor"].defaults
             gamma = defaults.get("gamma", args.gamma)
             options = SolverOptions(max_iter=args.quadrotor_max_iter, gamma=gamma, compile=args.compile,
+                                    compile_chunk=args.compile_chunk,
                                     step_rule=defaults.get("step_rule", "fixed"),
                                     regularization=defaults.get("regularization", "remark2"))
             sizes = args.quadrotor_sizes or ((1, 16) if q else (1, 16, 256))
@@ -838,7 +844,8 @@ def main(argv: list[str] | None = None) -> int:
                 run_suite(f"quadrotor_gtddp_{jacobians}", sizes, runner, args, record, save,
                           {"problem": "quadrotor flip game (n = 16, m_u = m_v = 4), dt = 0.01, library defaults",
                            "method": "discrete", "gamma": gamma, "max_iter": args.quadrotor_max_iter,
-                           "compile": args.compile, "step_rule": options.step_rule,
+                           "compile": args.compile, "compile_chunk": args.compile_chunk,
+                           "step_rule": options.step_rule,
                            "regularization": options.regularization, "jacobians": jacobians,
                            "note": f"timing case: max_iter capped at {args.quadrotor_max_iter}, not a converged "
                                    "solve; 'iter (median)' is the solver's own median iteration time"})

@@ -67,6 +67,19 @@ def test_compiled_per_sample_model_with_params_keeps_a_divergence_local():
         torch.testing.assert_close(getattr(fused, name)[others], getattr(plain, name)[others], rtol=1e-10, atol=1e-10)
 
 
+def test_compiled_chunks_of_knots_equal_the_plain_path():
+    # Chunks of 8 knots over 20 (two of 8, one of 4, so both chunk shapes are exercised) at
+    # B = 1, with the full-step rule and the expected-change stop of the low-latency path.
+    problem = pendulum_problem(dt=0.05, t_f=1.0)
+    options = SolverOptions(max_iter=20, gamma=1.0, step_rule="backtracking", tol_expected=1e-10)
+    plain = solve(problem, options=options)
+    fused = solve(problem, options=dataclasses.replace(options, compile=True, compile_chunk=8))
+    assert plain.status[0] is Status.CONVERGED
+    _assert_same_solve(plain, fused)
+    with pytest.raises(ValueError, match="compile_chunk"):
+        SolverOptions(compile=True, compile_chunk=0)
+
+
 def test_compile_is_refused_with_the_continuous_method():
     with pytest.raises(ValueError, match="compile"):
         SolverOptions(method="continuous", compile=True)

@@ -30,7 +30,7 @@ DTYPES = {"float64": torch.float64, "float32": torch.float32}
 PROBLEM_SETTINGS = ("dt", "t_f", "R_v", "spread")
 # The SolverOptions fields the command sets; None means the problem's default, else the option's.
 SOLVER_SETTINGS = ("method", "max_iter", "gamma", "step_rule", "forward_pass", "integrator", "compile",
-                   "regularization", "ode_solver", "rtol", "atol")
+                   "compile_chunk", "regularization", "ode_solver", "rtol", "atol")
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -73,6 +73,8 @@ def register(commands: argparse._SubParsersAction) -> None:
                    help="quadrotor: rotor-speed inputs, bounded to the vehicle's limits less a disturbance budget")
     s.add_argument("--compile", action="store_true", default=None,
                    help="torch.compile the discrete method's hot loops (one-off compile, faster large batches)")
+    s.add_argument("--compile-chunk", type=int, default=None, metavar="KNOTS",
+                   help="with --compile: knots per compiled call (10: fast at small B, longer first compile)")
     s.add_argument("--device", default="cpu")
     s.add_argument("--dtype", choices=sorted(DTYPES), default="float64")
     s.add_argument("--out", type=Path, default=None, help="folder for the PNG plots")

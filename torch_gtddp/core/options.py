@@ -66,6 +66,11 @@ class SolverOptions:
         compile: run the discrete method's derivative evaluations, knot recursion and
             rollout knots through torch.compile (`torch_gtddp.discrete.compiled`); same values to
             rounding, faster for large batches after a one-off compile of tens of seconds.
+        compile_chunk: with ``compile``, the knots of the recursion and of the rollout per
+            compiled call. 1: one call per knot. A compiled call costs tens of microseconds
+            whatever it holds, most of a knot's time at small B, so 10 makes the pendulum's
+            recursion about 7x faster at B = 1, for a first compile of about 20 s more per
+            function and batch size (inductor's on-disk cache keeps it across processes).
     """
 
     method: str = "discrete"
@@ -86,6 +91,7 @@ class SolverOptions:
     atol: float = 1e-10
     ode_solver: str = "dopri5"
     compile: bool = False
+    compile_chunk: int = 1
     regularization: str = "remark2"
     mu_min: float = 1e-2
     mu_max: float = 1e10
@@ -98,6 +104,7 @@ class SolverOptions:
         require_choice("ode_solver", self.ode_solver, ODE_SOLVERS)
         if not isinstance(self.compile, bool):
             raise ValueError(f"compile: expected True or False, got {self.compile!r}")
+        require_int("compile_chunk", self.compile_chunk, 1)
         require_int("backtracks", self.backtracks, 0)
         require_int("max_iter", self.max_iter, 0)
         if not (isinstance(self.gamma, (int, float)) and 0 < self.gamma <= 1):

@@ -10,7 +10,7 @@ from torch_gtddp.core.box import box_saddle_point
 from torch_gtddp.core.regularization import regularize_hessian
 from torch_gtddp.core.saddle import saddle_point_policy, value_expansion
 from torch_gtddp.core.trajectory import Policy, Trajectory
-from torch_gtddp.discrete.compiled import compiled
+from torch_gtddp.discrete.compiled import chunks, compiled_chunk
 
 
 def knot_step(
@@ -83,6 +83,41 @@ def knot_step(
     return l, K, dV, V_x, V_xx, torch.cat([torch.stack(flags), extra])
 
 
+def knot_chunk(
+    F: Tensor,
+    cost_grad: Tensor,
+    cost_hess: Tensor,
+    V_x: Tensor,
+    V_xx: Tensor,
+    m_u: int,
+    xi_u: float,
+    xi_v: float,
+    damping: tuple[Tensor, Tensor] | None,
+    fused: bool,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """`knot_step` over a chunk of C knots, last to first, in one call (for torch.compile).
+
+    Args:
+        F: (B, C, n, n+m), cost_grad: (B, C, n+m), cost_hess: (B, C, n+m, n+m): the chunk's knots.
+        V_x (B, n), V_xx (B, n, n): at the knot after the chunk.
+
+    Returns:
+        l (B, C, m), K (B, C, m, n), dV (B,) summed over the chunk, V_x and V_xx at its first
+        knot, and the flags (3, B) summed over the chunk.
+    """
+    ls, Ks, dVs, flags = [], [], [], []
+    for k in reversed(range(F.shape[1])):
+        l, K, dV, V_x, V_xx, flag = knot_step(
+            F[:, k], cost_grad[:, k], cost_hess[:, k], V_x, V_xx, m_u, xi_u, xi_v, damping, fused, None
+        )
+        ls.append(l)
+        Ks.append(K)
+        dVs.append(dV)
+        flags.append(flag)
+    return (torch.stack(ls[::-1], dim=1), torch.stack(Ks[::-1], dim=1), torch.stack(dVs).sum(0), V_x, V_xx,
+            torch.stack(flags).sum(0))
+
+
 def backward_pass(
     A: Tensor,
     B_c: Tensor,
@@ -96,6 +131,7 @@ def backward_pass(
     damping: tuple[Tensor, Tensor] | None = None,
     fused: bool = False,
     bounds: tuple[Tensor, Tensor] | None = None,
+    chunk: int = 1,
 ) -> Policy:
     """Sweep eqs. (27) and (34)-(36) from t_N back to t_0.
 
@@ -109,7 +145,9 @@ def backward_pass(
         xi_u, xi_v: Remark 2 constants.
         damping: None, or per-member state-space regularisation (mu_u, mu_v), each (B,);
             see `knot_step`.
-        fused: run each knot as one torch.compile'd `knot_step` (same values).
+        fused: run the knots through torch.compile, a chunk of knots per call (`knot_chunk`,
+            `torch_gtddp.discrete.compiled`; same values).
+        chunk: with ``fused``, knots per compiled call.
         bounds: None, or the box (lower, upper), each (B, N, m), of each knot's step
             c = [du, dv]; see `knot_step`. Not with ``fused``.
 
@@ -124,20 +162,31 @@ def backward_pass(
         )
     N = A.shape[1]
     F = torch.cat([A, B_c], dim=-1)
-    step = compiled(knot_step) if fused else knot_step
-    ls, Ks, dVs, flags = [], [], [], []
-    for k in reversed(range(N)):
-        box = None if bounds is None else (bounds[0][:, k], bounds[1][:, k])
-        l, K, dV, V_x, V_xx, flag = step(
-            F[:, k], cost_grad[:, k], cost_hess[:, k], V_x, V_xx, m_u, xi_u, xi_v, damping, fused, box
-        )
-        ls.append(l)
-        Ks.append(K)
-        dVs.append(dV)
-        flags.append(flag)
-    # Stacked time-major (contiguous copies), read batch-first through a transposed view.
-    l = torch.stack(ls[::-1]).transpose(0, 1)
-    K = torch.stack(Ks[::-1]).transpose(0, 1)
+    if fused:
+        run_chunk = compiled_chunk(knot_chunk, F.device, chunk)
+        ls, Ks, dVs, flags = [], [], [], []
+        for start, end in chunks(N, chunk, reverse=True):
+            l, K, dV, V_x, V_xx, flag = run_chunk(F[:, start:end], cost_grad[:, start:end], cost_hess[:, start:end],
+                                              V_x, V_xx, m_u, xi_u, xi_v, damping, fused)
+            ls.append(l)
+            Ks.append(K)
+            dVs.append(dV)
+            flags.append(flag)
+        l, K = torch.cat(ls[::-1], dim=1), torch.cat(Ks[::-1], dim=1)
+    else:
+        ls, Ks, dVs, flags = [], [], [], []
+        for k in reversed(range(N)):
+            box = None if bounds is None else (bounds[0][:, k], bounds[1][:, k])
+            l, K, dV, V_x, V_xx, flag = knot_step(
+                F[:, k], cost_grad[:, k], cost_hess[:, k], V_x, V_xx, m_u, xi_u, xi_v, damping, fused, box
+            )
+            ls.append(l)
+            Ks.append(K)
+            dVs.append(dV)
+            flags.append(flag)
+        # Stacked time-major (contiguous copies), read batch-first through a transposed view.
+        l = torch.stack(ls[::-1]).transpose(0, 1)
+        K = torch.stack(Ks[::-1]).transpose(0, 1)
     counts = torch.stack(flags).sum(dim=0).round().long()
     clamped_u, clamped_v, no_saddle = counts[:3]
     active = {} if bounds is None else dict(active_u=counts[3], active_v=counts[4], box_unsolved=counts[5])

@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 from torch_gtddp.core.trajectory import Policy, Trajectory
-from torch_gtddp.discrete.compiled import compiled
+from torch_gtddp.discrete.compiled import chunks, compiled_chunk
 
 
 def rollout(step: Callable, x0: Tensor, u: Tensor, v: Tensor, times: Tensor) -> Tensor:
@@ -48,23 +48,53 @@ def policy_knot(
     return step(x, c[:, :m_u], c[:, m_u:], t), c
 
 
+def policy_chunk(
+    step: Callable, x: Tensor, x_bar: Tensor, feedforward: Tensor, K: Tensor, times: Tensor, m_u: int
+) -> tuple[Tensor, Tensor]:
+    """`policy_knot` over a chunk of C knots in one call (for torch.compile).
+
+    Args:
+        x: (B, n) at the chunk's first knot; x_bar (B, C, n), feedforward (B, C, m),
+            K (B, C, m, n), times (C,): the chunk's knots.
+
+    Returns:
+        the states after each knot (B, C, n) and the controls (B, C, m).
+    """
+    xs, cs = [], []
+    for k in range(feedforward.shape[1]):
+        x, c = policy_knot(step, x, x_bar[:, k], feedforward[:, k], K[:, k], times[k], m_u)
+        xs.append(x)
+        cs.append(c)
+    return torch.stack(xs, dim=1), torch.stack(cs, dim=1)
+
+
 def policy_rollout(
-    step: Callable, nominal: Trajectory, policy: Policy, gamma: float, times: Tensor, fused: bool = False
+    step: Callable, nominal: Trajectory, policy: Policy, gamma: float, times: Tensor, fused: bool = False,
+    chunk: int = 1,
 ) -> Trajectory:
     """Nonlinear forward pass: c_k = c_bar_k + gamma*l_k + K_k (x_k - x_bar_k), c = [u, v].
 
-    ``fused`` runs each knot as one torch.compile'd `policy_knot` (same values). With
-    ``nominal.bounds`` each c_k is clamped to them (not with ``fused``).
+    ``fused`` runs the knots through torch.compile, ``chunk`` knots per call (`policy_chunk`;
+    same values). With ``nominal.bounds`` each c_k is clamped to them (not with ``fused``).
     """
     if fused and nominal.bounds is not None:
         raise ValueError("compile: control bounds (u_bounds / v_bounds) are not available with compile=True")
     m_u = nominal.u.shape[-1]
-    knot = compiled(policy_knot) if fused else policy_knot
     feedforward = torch.cat([nominal.u, nominal.v], dim=-1) + gamma * policy.l
     x = nominal.x[:, 0]
+    if fused:
+        run_chunk = compiled_chunk(policy_chunk, x.device, chunk)
+        xs, cs = [x.unsqueeze(1)], []
+        for start, end in chunks(feedforward.shape[1], chunk):
+            x_chunk, c = run_chunk(step, xs[-1][:, -1], nominal.x[:, start:end], feedforward[:, start:end],
+                               policy.K[:, start:end], times[start:end], m_u)
+            xs.append(x_chunk)
+            cs.append(c)
+        c = torch.cat(cs, dim=1)
+        return Trajectory(torch.cat(xs, dim=1), c[..., :m_u], c[..., m_u:], nominal.bounds)
     xs, cs = [x], []
     for k in range(feedforward.shape[1]):
-        x, c = knot(step, x, nominal.x[:, k], feedforward[:, k], policy.K[:, k], times[k], m_u, nominal.bounds)
+        x, c = policy_knot(step, x, nominal.x[:, k], feedforward[:, k], policy.K[:, k], times[k], m_u, nominal.bounds)
         xs.append(x)
         cs.append(c)
     c = torch.stack(cs, dim=1)

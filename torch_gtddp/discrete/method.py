@@ -64,7 +64,8 @@ def initial_from(problem: Problem, warm: Trajectory, K: Tensor, options: SolverO
     c = c_w + K (x - x_w) from x0 = ``warm.x[:, 0]``, K (B, N, m, n); and its cost."""
     step = over_members(step_map(problem, options), problem.params, problem.batched)
     warm = dataclasses.replace(warm, bounds=problem.control_bounds())  # the tracking law saturates too
-    traj = policy_rollout(step, warm, Policy.feedback(K), 1.0, problem.times, fused=options.compile)
+    traj = policy_rollout(step, warm, Policy.feedback(K), 1.0, problem.times, fused=options.compile,
+                          chunk=options.compile_chunk)
     return traj, trajectory_cost(problem, traj, problem.params, options)
 
 
@@ -88,7 +89,7 @@ def backward(
     B_c = torch.cat([B_u, B_v], dim=-1)
     policy = backward_pass(
         A, B_c, grad * problem.dt, hess * problem.dt, V_x, V_xx, problem.m_u, options.xi_u, options.xi_v,
-        damping=damping, fused=options.compile, bounds=step_box(nominal),
+        damping=damping, fused=options.compile, bounds=step_box(nominal), chunk=options.compile_chunk,
     )
     if options.forward_pass == "linearized":
         policy = dataclasses.replace(policy, linearization=(A, B_c))
@@ -101,7 +102,8 @@ def forward(
     """The next nominal: the nonlinear policy rollout, or Algorithm 1's linearised update."""
     step = over_members(step_map(problem, options), params, problem.batched)
     if options.forward_pass == "nonlinear":
-        traj = policy_rollout(step, nominal, policy, options.gamma, problem.times, fused=options.compile)
+        traj = policy_rollout(step, nominal, policy, options.gamma, problem.times, fused=options.compile,
+                              chunk=options.compile_chunk)
     else:
         u, v = linearized_update(nominal, policy, options.gamma)
         traj = Trajectory(rollout(step, nominal.x[:, 0], u, v, problem.times), u, v, nominal.bounds)
