@@ -11,16 +11,34 @@ from torch_gtddp.core.trajectory import Policy, Trajectory
 from torch_gtddp.discrete.compiled import chunks, compiled_chunk
 
 
-def rollout(step: Callable, x0: Tensor, u: Tensor, v: Tensor, times: Tensor) -> Tensor:
+def rollout_chunk(step: Callable, x: Tensor, u: Tensor, v: Tensor, times: Tensor) -> Tensor:
+    """The states after each of a chunk's C knots (B, C, n) from x (B, n) under u (B, C, m_u),
+    v (B, C, m_v) at times (C,), in one call (for torch.compile)."""
+    xs = []
+    for k in range(u.shape[1]):
+        x = step(x, u[:, k], v[:, k], times[k])
+        xs.append(x)
+    return torch.stack(xs, dim=1)
+
+
+def rollout(step: Callable, x0: Tensor, u: Tensor, v: Tensor, times: Tensor, fused: bool = False,
+            chunk: int = 1) -> Tensor:
     """Open-loop states under fixed controls.
 
     Args:
         step: batched step map (B, n), (B, m_u), (B, m_v), () -> (B, n).
         x0: (B, n); u: (B, N, m_u); v: (B, N, m_v); times: (N+1,).
+        fused: through torch.compile, ``chunk`` knots per call (`rollout_chunk`; same values).
 
     Returns:
         x (B, N+1, n).
     """
+    if fused:
+        run_chunk = compiled_chunk(rollout_chunk, x0.device, chunk)
+        xs = [x0.unsqueeze(1)]
+        for start, end in chunks(u.shape[1], chunk):
+            xs.append(run_chunk(step, xs[-1][:, -1], u[:, start:end], v[:, start:end], times[start:end]))
+        return torch.cat(xs, dim=1)
     xs = [x0]
     for k in range(u.shape[1]):
         xs.append(step(xs[-1], u[:, k], v[:, k], times[k]))

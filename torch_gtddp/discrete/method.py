@@ -54,7 +54,8 @@ def trajectory_cost(
 def initial(problem: Problem, options: SolverOptions) -> tuple[Trajectory, Tensor]:
     """Roll the initial controls out from x0: the first nominal and its cost."""
     step = over_members(step_map(problem, options), problem.params, problem.batched)
-    x = rollout(step, problem.x0, problem.u_init, problem.v_init, problem.times)
+    x = rollout(step, problem.x0, problem.u_init, problem.v_init, problem.times, fused=options.compile,
+                chunk=options.compile_chunk)
     traj = Trajectory(x, problem.u_init, problem.v_init, problem.control_bounds())
     return traj, trajectory_cost(problem, traj, problem.params, options)
 
@@ -106,7 +107,8 @@ def forward(
                               chunk=options.compile_chunk)
     else:
         u, v = linearized_update(nominal, policy, options.gamma)
-        traj = Trajectory(rollout(step, nominal.x[:, 0], u, v, problem.times), u, v, nominal.bounds)
+        traj = Trajectory(rollout(step, nominal.x[:, 0], u, v, problem.times, fused=options.compile,
+                                  chunk=options.compile_chunk), u, v, nominal.bounds)
     return traj, trajectory_cost(problem, traj, params, options)
 
 
