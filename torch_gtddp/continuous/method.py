@@ -12,23 +12,24 @@ stiff `rosenbrock` integrator under ``ode_solver="rosenbrock23"`` (rtol, atol fr
 options): all members' states are one (B, D) tensor, so the batch shares one adaptive step,
 controlled by the worst member's error (`_worst_member_rms`); no Python loop runs over
 members. The interpolated nominal,
-controls and gains are continuous but kinked at the grid times, so each pass integrates
-knot to knot, one ``odeint`` call per grid interval ending on a ``step_t`` (`_integrate`):
-no step straddles a kink. (``jump_t`` is for discontinuous right-hand sides; ours are
-continuous.) A member whose integrated quantities turn non-finite or exceed
+controls and gains are continuous but kinked at the grid times, so each pass is one
+``odeint`` call with every grid time a ``step_t`` (`_integrate`): no step straddles a
+kink. (``jump_t`` is for discontinuous right-hand sides: it would re-evaluate the rate after
+every grid time, where ours is continuous.) A member whose integrated quantities turn non-finite or exceed
 ``options.max_state`` (for the value path: ``max_state`` times the member's largest terminal
 |V|, |V_x|, |V_xx|) is stopped (zero rate from its next step on), so it neither aborts
 nor steers the others, and is reported as failed.
 
 Passes.
-- backward: the value ODEs (17a-c) from the terminal conditions (18), integrated for the
-  flattened state y = [V, E, V_x, V_xx] (B, 2+n+n*n) from t_f to 0 (E: the integral of
-  (17a) less L, the expected change); at each evaluation the local game (10a-i) is built
-  at the interpolated nominal from F_x, F_u, F_v and L's
-  derivatives and solved by eqs. (12)-(16). Those derivatives depend on t only: a
-  `stages.StageCache` evaluates them, for the whole batch, at many stage times per
-  vmapped call.
-- forward "nonlinear": (1) under u = u_bar + gamma*l_u + K_u (x - x_bar), v likewise, with
+- backward: the value ODEs (17a-c) from the terminal conditions (18), integrated from t_f
+  to 0 as one matrix Riccati equation for V_hat = [[2V, V_x'], [V_x, V_xx]], with E (the
+  integral of (17a) less L, the expected change) alongside: state [E, V_hat] flattened
+  (B, 1+(n+1)^2). Each evaluation solves the local game (10a-i), (12)-(16) in three small
+  products (`value_rates`); what depends on t only (F_x, F_u, F_v, L's derivatives at the
+  interpolated nominal, Q_cc^{-1}) a `stages.StageCache` evaluates, for the whole batch, at
+  many stage times per vmapped call (`value_coefficients`).
+- forward "nonlinear": (1) under u = u_bar + gamma*l_u + K_u (x - x_bar), v likewise, as
+  c = offset(t) + K(t) x with the offset folded once per stage time (a `StageCache` again),
   the running cost integrated alongside (state [x, int L dt]); the new controls are the
   policy's values at the grid times.
 - forward "linearized": Algorithm 1, lines 8-10: (8) for dx under dc = l + K dx, then
@@ -42,6 +43,7 @@ iteration (each adds its count to the policy it is given).
 
 from __future__ import annotations
 
+import bisect
 from typing import Callable, NamedTuple
 
 import torch
@@ -51,6 +53,7 @@ from torchdiffeq import odeint
 from torch_gtddp.continuous import rosenbrock
 from torch_gtddp.continuous.interpolation import NominalPath, linear, locate, time_major
 from torch_gtddp.continuous.stages import StageCache
+from torch_gtddp.core import smallmat
 from torch_gtddp.core.checks import require_definite
 from torch_gtddp.core.derivatives import (
     cost_expansion,
@@ -141,36 +144,135 @@ def value_path(
 ) -> ValuePath:
     """Integrate (17a-c) from t_f to 0 along ``nominal``, from the terminal conditions (18).
 
-    The state is [V, E, V_x, V_xx] flattened, (B, 2+n+n*n), with E the integral of (17a)
-    less L: the batch shares one adaptive step.
+    The state is [E, V_hat] (B, 1+(n+1)^2), V_hat = [[2V, V_x'], [V_x, V_xx]] flattened
+    (`augmented`) and E the integral of (17a) less L: the batch shares one adaptive step.
+    Each evaluation is `value_rates`, three small products; what it needs of the local
+    game that depends on t only (F_x, F_c, L's derivatives, Q_cc^{-1}) a `StageCache`
+    evaluates in blocks (`value_coefficients`).
     ``regularize`` (B,) bool: the members to which Remark 2 is applied (to L_cc, at every
     evaluation); None: none.
     """
     n, m_u, times = problem.n, problem.m_u, problem.times
     B = nominal.x.shape[0]
     path = nominal_path(problem, nominal, params)
-    game = _LocalGame(n, m_u, regularize, options.xi_u, options.xi_v)
-    coefficients = StageCache(
-        lambda t: _expansion_along(problem, path, t, params), times, nominal.x.dtype, reverse=True
-    )
+    if regularize is not None and not bool(regularize.any()):
+        regularize = None  # nobody needs it: skip the eigendecompositions
 
-    def value_rates(t: Tensor, y: Tensor) -> Tensor:  # -(17a-c)
-        F_x, F_c, L, L_z, L_zz = coefficients(t)
-        V_x, V_xx = y[:, 2 : 2 + n], y[:, 2 + n :].reshape(B, n, n)
-        _, _, dV, V_x_rate, V_xx_rate = game(F_x, F_c, L_z, L_zz, V_x, V_xx)
-        return -torch.cat([(L + dV)[:, None], dV[:, None], V_x_rate, V_xx_rate.flatten(1)], dim=-1)
+    def game_at(t: Tensor) -> tuple[Tensor, Tensor, Tensor]:  # `value_coefficients` at times t (P,)
+        expansion = _expansion_along(problem, path, t, params)
+        return value_coefficients(*expansion, regularize, m_u, options.xi_u, options.xi_v)
+
+    coefficients = StageCache(game_at, times, nominal.x.dtype, reverse=True)
+
+    def rates(t: Tensor, y: Tensor) -> Tensor:  # -[(17a) less L, (17a-c)] for [E, V_hat]
+        return value_rates(*coefficients(t), y)
 
     V, V_x, V_xx = terminal_expansion(problem.terminal_cost, nominal.x[:, -1], params)  # (18a-c)
-    y0 = torch.cat([V[:, None], torch.zeros_like(V)[:, None], V_x, V_xx.flatten(1)], dim=-1)
+    y0 = torch.cat([torch.zeros_like(V)[:, None], augmented(V, V_x, V_xx).flatten(1)], dim=-1)
     # The value escapes to infinity at a conjugate point; what counts as escaping is relative
     # to the member's terminal value, since a stiff cost (the quadrotor's Q_f = 1e7) starts
     # with |V| far above any state bound.
     limit = options.max_state * y0.abs().amax(dim=-1, keepdim=True).clamp_min(1.0)
-    field = _Field(value_rates, y0, limit, cache=coefficients)
+    field = _Field(rates, y0, limit, cache=coefficients)
     y = _integrate(field, times, options, reverse=True).transpose(0, 1)  # (B, N+1, D), t_0..t_N
     stats = {"nfe_backward": field.nfe, "derivative_calls_backward": coefficients.calls}
-    V_x, V_xx = y[..., 2 : 2 + n], y[..., 2 + n :].reshape(B, -1, n, n)
-    return ValuePath(y[..., 0], V_x, V_xx, y[:, 0, 1], field.failed(y), stats)
+    V_hat = y[..., 1:].reshape(B, -1, n + 1, n + 1)
+    return ValuePath(V_hat[..., 0, 0] / 2, V_hat[..., 1:, 0], V_hat[..., 1:, 1:], y[:, 0, 0], field.failed(y), stats)
+
+
+def augmented(V: Tensor, V_x: Tensor, V_xx: Tensor) -> Tensor:
+    """The value expansion as one symmetric matrix V_hat = [[2V, V_x'], [V_x, V_xx]] (..., n+1, n+1).
+
+    With z = [1, dx], V + V_x'dx + dx'V_xx dx/2 = z'V_hat z/2, and (17a-c) become one
+    matrix Riccati equation for V_hat (`value_rates`).
+    """
+    top = torch.cat([2 * V[..., None, None], V_x[..., None, :]], -1)
+    return torch.cat([top, torch.cat([V_x[..., None], V_xx], -1)], -2)
+
+
+def value_coefficients(
+    F_x: Tensor,
+    F_c: Tensor,
+    L: Tensor,
+    L_z: Tensor,
+    L_zz: Tensor,
+    regularize: Tensor | None,
+    m_u: int,
+    xi_u: float,
+    xi_v: float,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The parts of the local game (10a-i) that depend on t only, as `value_rates` takes them.
+
+    In z = [1, dx] the linearised dynamics are dz/dt = F_hat z + G_hat dc with
+    F_hat = [[0, 0], [0, F_x]], G_hat = [[0], [F_c]], and L's expansion is
+    z'L_hat z/2 + [L_c, L_cx] z dc + dc'L_cc dc/2 with L_hat = [[2L, L_x'], [L_x, L_xx]].
+
+    Args:
+        F_x (B, P, n, n), F_c (B, P, n, m), L (B, P), L_z (B, P, n+m), L_zz (B, P, n+m, n+m):
+            along the nominal at P times; regularize: (B,) bool, the members whose
+            Q_cc = L_cc gets Remark 2, or None.
+
+    Returns:
+        minus_T (B, P, n+1+m, n+1): -[F_hat, G_hat]'; minus_L_tilde (B, P, n+1+m, n+1):
+        -[[L_hat/2], [L_c, L_cx]]; H (B, P, m, m): Q_cc^{-1} (10e, f, i), Remark 2 applied
+        where asked.
+    """
+    n, m = F_c.shape[-2:]
+    B, P = L.shape
+    Q_cc = L_zz[..., n:, n:]  # (10e, f, i)
+    if regularize is not None:
+        # torch.where, not the clamp for all: a member alone would not be clamped at all.
+        clamped = regularize_hessian(Q_cc.flatten(0, 1), m_u, xi_u, xi_v)[0].reshape(Q_cc.shape)
+        Q_cc = torch.where(regularize[:, None, None, None], clamped, Q_cc)
+    minus_T = F_x.new_zeros(B, P, n + 1 + m, n + 1)
+    minus_T[..., 1 : n + 1, 1:] = -F_x.mT
+    minus_T[..., n + 1 :, 1:] = -F_c.mT
+    minus_L_tilde = torch.empty_like(minus_T)
+    rows = minus_L_tilde[..., 1:, :]
+    rows[..., 0] = -L_z
+    rows[..., 1:] = -L_zz[..., :n]
+    rows[..., :n, :] *= 0.5  # the x rows hold L_hat/2
+    minus_L_tilde[..., 0, 0] = -L
+    minus_L_tilde[..., 0, 1:] = rows[..., :n, 0]
+    # Unrolled elimination: a few kernels for all B*P matrices, where LAPACK's batched
+    # inverse runs a call per matrix. Not after Remark 2: a clamped Q_cc has eigenvalues
+    # near xi, where pivoted LU is the safer choice.
+    if m <= 4 and regularize is None:
+        eye = torch.eye(m, dtype=Q_cc.dtype, device=Q_cc.device).expand(B * P, m, m)
+        H = smallmat.solve_quasidefinite(Q_cc.reshape(B * P, m, m), eye).reshape(B, P, m, m)
+    else:
+        H = torch.linalg.inv_ex(Q_cc).inverse
+    return minus_T, minus_L_tilde, H
+
+
+def value_rates(minus_T: Tensor, minus_L_tilde: Tensor, H: Tensor, y: Tensor) -> Tensor:
+    """d[E, V_hat]/dt: minus (17a) less L, and minus (17a-c) for V_hat (`augmented`).
+
+    The local game (10a-i) in z = [1, dx] (`value_coefficients`): with R = [Q_c, Q_cx] =
+    [L_c, L_cx] + G_hat'V_hat (10b-c, g-h) and H = Q_cc^{-1}, the saddle point
+    [l, K] = -H R (12)-(16) turns (17a-c) into
+
+        -dV_hat/dt = A + A',  A = L_hat/2 + F_hat'V_hat - R'HR/2,
+
+    whose corner is 2(L + dV) with dV = -Q_c'HQ_c/2 = l'Q_c/2 (17a), its first column
+    Q_x - Q_xc H Q_c = Q_x + Q_xc l (17b), and its lower block Q_xx + Q_xc K with
+    Q_xx = L_xx + F_x'V_xx + V_xx F_x (17c). The same values as `_LocalGame` with
+    `saddle.value_expansion`, to rounding, from three small products.
+
+    Args:
+        minus_T, minus_L_tilde, H: (B, ...) slices at one time of `value_coefficients`'
+            results; y (B, 1+(n+1)^2): E, then V_hat flattened.
+
+    Returns:
+        (B, 1+(n+1)^2): -dV, then -(A + A') flattened.
+    """
+    B, k = y.shape[0], minus_T.shape[-1]
+    minus_P = torch.baddbmm(minus_L_tilde, minus_T, y[:, 1:].reshape(B, k, k))  # -[L_hat/2 + F_hat'V_hat; R]
+    minus_R = minus_P[:, k:]
+    H_R = torch.bmm(H, minus_R)
+    minus_A = torch.baddbmm(minus_P[:, :k], minus_R.mT, H_R, alpha=0.5)
+    dV = -0.5 * (minus_R[:, :, 0] * H_R[:, :, 0]).sum(-1, keepdim=True)  # -Q_c'HQ_c/2
+    return torch.cat([-dV, (minus_A + minus_A.mT).flatten(1)], dim=-1)
 
 
 def backward(
@@ -243,17 +345,14 @@ def rollout(
         the trajectory, its cost (B,) (NaN for a member whose integration failed) and the
         number of function evaluations.
     """
-    n, m_u = problem.n, problem.m_u
     c = torch.cat([u, v], dim=-1)
     c_samples = time_major(c)
-    flow = over_members(_flow_and_cost(problem), params, problem.batched)
 
-    def rates(t: Tensor, y: Tensor) -> Tensor:
-        c_t = linear(c_samples, *locate(t.reshape(1), problem.dt, problem.num_steps))[:, 0]
-        return flow(y[:, :n], c_t[:, :m_u], c_t[:, m_u:], t)
+    def controls_at(t: Tensor) -> tuple[Tensor]:  # c (B, P, m) at times t (P,)
+        return (linear(c_samples, *locate(t, problem.dt, problem.num_steps)),)
 
     skip = ~torch.isfinite(c).flatten(1).all(dim=1)
-    x, cost, nfe = _integrate_with_cost(problem, rates, x0, params, options, skip=skip)
+    x, cost, nfe = _integrate_with_cost(problem, controls_at, _open_loop, x0, params, options, skip=skip)
     return Trajectory(x, u, v), cost, nfe
 
 
@@ -268,19 +367,22 @@ def policy_rollout(
     Returns:
         the trajectory, its cost (B,) and the number of function evaluations.
     """
-    n, m_u, gamma = problem.n, problem.m_u, options.gamma
+    m_u, gamma = problem.m_u, options.gamma
     path = nominal_path(problem, nominal, params)
     l_samples, K_samples = time_major(policy.l), time_major(policy.K)
-    flow = over_members(_flow_and_cost(problem), params, problem.batched)
 
-    def rates(t: Tensor, y: Tensor) -> Tensor:
-        k, s = path.locate(t.reshape(1))
+    def policy_at(t: Tensor) -> tuple[Tensor, Tensor]:  # c = offset + K x at times t (P,)
+        k, s = path.locate(t)
         x_bar, c_bar = path.at(k, s)
-        l, K = linear(l_samples, k, s), linear(K_samples, k, s)
-        c = _affine(c_bar[:, 0], l[:, 0], K[:, 0], y[:, :n] - x_bar[:, 0], gamma)
-        return flow(y[:, :n], c[:, :m_u], c[:, m_u:], t)
+        K = linear(K_samples, k, s)
+        # c_bar + gamma*l - K x_bar, folded once per time rather than at every evaluation
+        # (its rounding, eps*|K x_bar|, is far below any ODE tolerance).
+        offset = c_bar + gamma * linear(l_samples, k, s) - (K @ x_bar.unsqueeze(-1)).squeeze(-1)
+        return offset.unsqueeze(-1), K
 
-    x, cost, nfe = _integrate_with_cost(problem, rates, nominal.x[:, 0], params, options, skip=~policy.finite)
+    x, cost, nfe = _integrate_with_cost(
+        problem, policy_at, _feedback, nominal.x[:, 0], params, options, skip=~policy.finite
+    )
     c = _affine(path.c, policy.l, policy.K, x - nominal.x, gamma)
     return Trajectory(x, c[..., :m_u], c[..., m_u:]), cost, nfe
 
@@ -398,19 +500,21 @@ class _Field:
         skip: Tensor | None = None,
     ):
         self.rates, self.limit, self.watch, self.cache, self.nfe = rates, limit, watch, cache, 0
-        self.proposed_step: float | None = None
+        self.knots: list[float] | None = None  # the grid in tau, increasing, while `_integrate` runs dopri5
+        self.knot_states: dict[int, Tensor] = {}
         self.stopped = ~torch.isfinite(y0).all(dim=1)
         if skip is not None:  # e.g. members whose policy already failed: not worth a step
             self.stopped |= skip
         self.y0 = torch.where(self.stopped[:, None], torch.zeros_like(y0), y0)
+        self.idle = bool(self.stopped.all())  # updated as each step starts: one sync a step
 
     def __call__(self, t: Tensor, y: Tensor) -> Tensor:
         self.nfe += 1
-        if bool(self.stopped.all()):  # nothing left to integrate
+        if self.idle:  # nothing left to integrate
             return torch.zeros_like(y)
         rate = self.rates(t, y)
         self.stopped |= ~torch.isfinite(rate).all(dim=1)
-        return torch.where(self.stopped[:, None], torch.zeros_like(rate), rate)
+        return rate.masked_fill(self.stopped[:, None], 0.0)
 
     def rate_and_jacobian(self, t: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
         """The rate (B, D), as a call gives it, and d rate / dy (B, D, D) per member at (t, y),
@@ -423,15 +527,31 @@ class _Field:
                 torch.where(stopped[..., None], torch.zeros_like(jacobian), jacobian))
 
     def callback_step(self, t0: Tensor, y0: Tensor, dt: Tensor) -> None:
-        """torchdiffeq calls this as each step attempt starts, from an accepted state ``y0``."""
+        """torchdiffeq calls this as each step attempt starts, from an accepted state ``y0``.
+
+        ``t0`` comes in t, ``dt`` is the proposed step in tau (tau = -t when integrating
+        backward). Raises `_Landing` for a step that would end exactly on a grid time.
+        """
+        if self.knots is not None:  # Python floats: float64 like the solver's, far cheaper per step
+            tau0 = -float(t0) if self.reverse else float(t0)
+            j = bisect.bisect_right(self.knots, tau0)  # the next grid time
+            if tau0 == self.knots[j - 1]:
+                self.knot_states[j - 1] = y0
+            if j < len(self.knots) - 1 and tau0 + float(dt) == self.knots[j]:
+                raise _Landing(j - 1, t0, y0, dt)
         self.start_step(y0)
-        self.proposed_step = float(dt)
         if self.cache is not None:
             self.cache.step(t0, y0, dt)
+
+    def watch_knots(self, t: Tensor | None, reverse: bool) -> None:
+        """`_integrate`'s grid (N+1,) float64 in integration order, or None when it is done."""
+        self.knots = None if t is None else (-t if reverse else t).tolist()
+        self.reverse, self.knot_states = reverse, {}
 
     def start_step(self, y: Tensor) -> None:
         """A step starts from the accepted state ``y`` (B, D): stop the members outside the limits."""
         self.stopped |= self._outside(y)
+        self.idle = bool(self.stopped.all())
 
     def prefetch(self, t: Tensor) -> None:
         """`rosenbrock.integrate`'s notice of the times (S,) its next attempt evaluates at."""
@@ -451,36 +571,52 @@ class _Field:
 
 
 def _integrate(field: _Field, times: Tensor, options: SolverOptions, *, reverse: bool = False) -> Tensor:
-    """Integrate from ``field.y0`` through the grid ``times`` (N+1,), one grid interval at a time.
+    """Integrate from ``field.y0`` through the grid ``times`` (N+1,), no step straddling a grid time.
 
     ``rosenbrock23`` goes to `rosenbrock.integrate`, which keeps to the same rules. dopri5:
 
-    Each interval is its own ``odeint`` call whose end is a ``step_t``, so every step ends
-    on or before the next grid time and none straddles a kink. (One call over the whole
-    grid with every grid time a ``step_t`` does not guarantee that in torchdiffeq 0.2.5: a
-    proposed step that lands exactly on a grid time leaves its ``step_t`` index behind, and
-    the later grid times are no longer enforced; a uniform grid meets that often.) An
-    interval starts with the step proposed last in the one before, nudged up by 1e-6 so
-    that a proposal of exactly one interval ends on the grid time, not an ulp short of it.
+    One ``odeint`` call over the whole grid with every grid time a ``step_t``, so every step
+    ends on or before the next grid time and none straddles a kink. torchdiffeq 0.2.5 moves
+    on to the next ``step_t`` only after a step it cut short there: a step that lands on one
+    exactly (t0 + dt == t_k, common on a uniform grid, where a proposal of exactly one
+    interval follows a step cut to one) leaves it behind, and the later grid times would no
+    longer be enforced. `_Field.callback_step` sees such a step before it is taken and stops
+    the call (`_Landing`); the integration then restarts from that step's start with the
+    step nudged up by 1e-6, so that it is cut at t_k. A restart costs one evaluation, at its
+    start; the states at the grid times already passed are the steps' accepted starts.
 
     Returns (N+1, B, D) at t_0..t_N; with ``reverse`` the integration runs from t_N to t_0.
     """
     if options.ode_solver == "rosenbrock23":
         return rosenbrock.integrate(field, times, options.rtol, options.atol, _worst_member_rms, reverse=reverse)
-    t = times.flip(0) if reverse else times
-    ys, first_step = [field.y0], None
-    for a, b in zip(t[:-1], t[1:]):
-        step_options = dict(step_t=b.reshape(1), norm=_worst_member_rms)
+    # float64 times (exact for float32 grids): a restart starts between grid times.
+    t = (times.flip(0) if reverse else times).to(torch.float64)
+    field.watch_knots(t, reverse)
+    start, y_start, t_start, first_step = 0, field.y0, t[:1], None
+    while True:
+        step_options = dict(step_t=t[start + 1 :], norm=_worst_member_rms)
         if first_step is not None:
             step_options["first_step"] = first_step
-        ends = torch.stack([a, b])
-        ys.append(
-            odeint(field, ys[-1], ends, method="dopri5", rtol=options.rtol, atol=options.atol,
-                   options=step_options)[-1]
-        )
-        first_step = None if field.proposed_step is None else field.proposed_step * (1 + 1e-6)
-    y = torch.stack(ys)
+        try:
+            ys = odeint(field, y_start, torch.cat([t_start, t[start + 1 :]]), method="dopri5", rtol=options.rtol,
+                        atol=options.atol, options=step_options)
+            break
+        except _Landing as landing:
+            start, y_start, t_start = landing.interval, landing.y0, landing.t0.reshape(1)
+            first_step = landing.dt * (1 + 1e-6)
+    field.knot_states[start] = y_start
+    y = torch.stack([field.knot_states[k] for k in range(start + 1)] + list(ys[1:]))
+    field.watch_knots(None, reverse)
     return y.flip(0) if reverse else y
+
+
+class _Landing(Exception):
+    """A dopri5 attempt from (t0, y0) with step dt is about to end exactly on a grid time
+    inside interval ``interval`` (`_integrate`)."""
+
+    def __init__(self, interval: int, t0: Tensor, y0: Tensor, dt: Tensor):
+        super().__init__(interval)
+        self.interval, self.t0, self.y0, self.dt = interval, t0, y0, dt
 
 
 def _worst_member_rms(scaled_error: Tensor) -> Tensor:
@@ -489,28 +625,52 @@ def _worst_member_rms(scaled_error: Tensor) -> Tensor:
     The default RMS over the whole tensor would let B - 1 easy members dilute one hard
     member's error; taking the worst member gives each member the accuracy it would get alone.
     """
-    return scaled_error.pow(2).mean(dim=-1).sqrt().max()
+    return torch.linalg.vector_norm(scaled_error, dim=-1).max() / scaled_error.shape[-1] ** 0.5  # 2 kernels, not 4
 
 
 def _integrate_with_cost(
     problem: Problem,
-    rates: Callable,
+    law: Callable[[Tensor], tuple[Tensor, ...]],
+    control: Callable[[tuple[Tensor, ...], Tensor], Tensor],
     x0: Tensor,
     params: Tensor | None,
     options: SolverOptions,
     skip: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, int]:
-    """Integrate [x, int L dt] from [x0, 0]; returns x (B, N+1, n), J (B,) and the count.
+    """Integrate [x, int L dt] from [x0, 0] under c = control(law(t), x).
 
+    ``law`` maps times (P,) to the (B, P, ...) tensors that fix the control law there (a
+    `StageCache` serves them to the integrator in blocks); ``control`` maps their (B, ...)
+    slices at one time and x (B, n) to c (B, m_u+m_v).
     Members in ``skip`` (B,) are not integrated: they stay at x0 with cost NaN.
+
+    Returns:
+        x (B, N+1, n), J (B,) and the number of right-hand-side evaluations.
     """
-    n = problem.n
+    n, m_u = problem.n, problem.m_u
+    cache = StageCache(law, problem.times, x0.dtype, reverse=False)
+    flow = over_members(_flow_and_cost(problem), params, problem.batched)
+
+    def rates(t: Tensor, y: Tensor) -> Tensor:
+        c = control(cache(t), y[:, :n])
+        return flow(y[:, :n], c[:, :m_u], c[:, m_u:], t)
+
     y0 = torch.cat([x0, x0.new_zeros(x0.shape[0], 1)], dim=-1)
-    field = _Field(rates, y0, options.max_state, watch=n, skip=skip)
+    field = _Field(rates, y0, options.max_state, watch=n, cache=cache, skip=skip)
     y = _integrate(field, problem.times, options).transpose(0, 1)  # (B, N+1, n+1)
     x = y[..., :n]
     cost = y[:, -1, n] + evaluate_over_members(problem.terminal_cost, x[:, -1], params=params)
     return x, torch.where(field.failed(y), torch.nan, cost), field.nfe
+
+
+def _open_loop(law: tuple[Tensor], x: Tensor) -> Tensor:
+    """`_integrate_with_cost`'s control for given controls: c (B, m)."""
+    return law[0]
+
+
+def _feedback(law: tuple[Tensor, Tensor], x: Tensor) -> Tensor:
+    """`_integrate_with_cost`'s control c = offset + K x, law = (offset (B, m, 1), K (B, m, n))."""
+    return torch.baddbmm(law[0], law[1], x.unsqueeze(-1)).squeeze(-1)
 
 
 def _flow_and_cost(problem: Problem) -> Callable:

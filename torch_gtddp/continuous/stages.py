@@ -9,14 +9,16 @@ times a step evaluates at are known when it starts: torchdiffeq reports each att
 spans one whole grid interval (the usual case once dopri5's step exceeds dt) has stage
 times known for the whole horizon in advance. `StageCache` replays that arithmetic bit for
 bit, evaluates a block of intervals (or one attempt's stages) in one call and serves the
-stages from it. It assumes what `continuous._integrate` does: one ``odeint`` call per grid
-interval, ending on a ``step_t``, so an interval also evaluates at its start. A time it
-did not foresee (the initial-step probe of the first interval) is evaluated on its own: a
+stages from it. It assumes what `continuous._integrate` does: one ``odeint`` call over the grid, every
+grid time a ``step_t`` (dopri5 is FSAL: a step's first stage is the last one's end). A
+time it did not foresee (the first evaluation, the initial-step probe, the first
+evaluation of a restart after `continuous._Landing`) is evaluated on its own: a
 prediction that misses costs a call, never accuracy.
 """
 
 from __future__ import annotations
 
+import bisect
 from typing import Callable
 
 import torch
@@ -25,7 +27,7 @@ from torch import Tensor
 # torchdiffeq's Dormand-Prince nodes strictly inside a step (`_DORMAND_PRINCE_SHAMPINE_TABLEAU`);
 # its last two stages sit at the step's end, evaluated just before it (`Perturb.PREV`).
 _INNER_NODES = (1 / 5, 3 / 10, 4 / 5, 8 / 9)
-TIMES_PER_INTERVAL = len(_INNER_NODES) + 2  # its start, the inner nodes, just before its end
+TIMES_PER_INTERVAL = len(_INNER_NODES) + 1  # the inner nodes, just before its end
 
 
 def stage_times(t0: Tensor, h: Tensor, t1: Tensor, dtype: torch.dtype, reverse: bool) -> Tensor:
@@ -54,8 +56,8 @@ class StageCache:
 
     Args:
         evaluate: maps times (P,) to a tuple of (B, P, ...) tensors.
-        times: (N+1,) grid times, increasing, in the integration's dtype; each interval is
-            integrated by its own ``odeint`` call, with its end a ``step_t``.
+        times: (N+1,) grid times, increasing, in the integration's dtype, each a ``step_t``
+            of the ``odeint`` call.
         dtype: the integrated state's dtype; reverse: whether it runs from t_N to t_0.
         budget: the most elements a block of results may hold (2**24: 128 MiB in float64).
 
@@ -75,9 +77,11 @@ class StageCache:
         # The grid in tau as torchdiffeq holds it: negated in the input dtype, then float64.
         self.knots = (-times.flip(0) if reverse else times).to(torch.float64)
         start, end = self.knots[:-1], self.knots[1:]
-        first = start.to(dtype)[:, None]  # an interval's first evaluation, at its start
-        self.grid = torch.cat([-first if reverse else first, stage_times(start, end - start, end, dtype, reverse)], 1)
-        self.order = {key: j for j, row in enumerate(self.grid.tolist()) for key in row}  # (N, 6)
+        # (An interval's start is the last stage of the step before: dopri5 is FSAL.)
+        self.grid = stage_times(start, end - start, end, dtype, reverse)
+        self.rows = self.grid.tolist()
+        self.order = {key: j for j, row in enumerate(self.rows) for key in row}  # (N, 5)
+        self.knot_list = self.knots.tolist()
         self.blocks: list[tuple[dict[float, int], tuple[Tensor, ...]]] = []  # the grid block, one attempt
         self.intervals_per_block: int | None = None
 
@@ -87,20 +91,22 @@ class StageCache:
         ``t0`` comes in t, ``dt`` is the proposed step in tau, before the solver shortens
         it to end on the next ``step_t``.
         """
-        tau0 = -t0 if self.reverse else t0
-        j = int(torch.searchsorted(self.knots, tau0, right=True))
-        tau1 = tau0 + dt
-        if j < len(self.knots) and tau0 < self.knots[j] < tau1:
-            tau1 = self.knots[j]
-            dt = tau1 - tau0
-        stages = stage_times(tau0.reshape(1), dt.reshape(1), tau1.reshape(1), self.dtype, self.reverse)[0]
-        keys = stages.tolist()
-        if all(self._find(key) is not None for key in keys):
-            return
-        whole_interval = j >= 1 and bool(tau0 == self.knots[j - 1]) and bool(tau1 == self.knots[j])
-        if whole_interval and self.intervals_per_block is not None:
-            self._fill(j - 1)
-        else:
+        # Python floats (float64, as the solver's arithmetic): a few microseconds a step.
+        tau0, h = (-float(t0) if self.reverse else float(t0)), float(dt)
+        j = bisect.bisect_right(self.knot_list, tau0)
+        tau1 = tau0 + h
+        if j < len(self.knot_list) and tau0 < self.knot_list[j] < tau1:
+            tau1 = self.knot_list[j]
+            h = tau1 - tau0
+        if j >= 1 and tau0 == self.knot_list[j - 1] and tau1 == self.knot_list[j]:  # a whole interval
+            if all(self._find(key) is not None for key in self.rows[j - 1]):
+                return
+            if self.intervals_per_block is not None:
+                self._fill(j - 1)
+                return
+        tau0_h_tau1 = torch.tensor([[tau0], [h], [tau1]], dtype=torch.float64, device=self.knots.device)
+        stages = stage_times(*tau0_h_tau1, self.dtype, self.reverse)[0]
+        if any(self._find(key) is None for key in stages.tolist()):
             self.blocks = self.blocks[:1] + [self._memo(stages)]
 
     def prefetch(self, t: Tensor) -> None:

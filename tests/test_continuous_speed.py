@@ -1,0 +1,128 @@
+"""The continuous method's fast paths against slow references (issue 15, item 6).
+
+- `value_rates` (the value ODEs (17) as one matrix Riccati equation in z = [1, dx]) against
+  the local game solved term by term (`_LocalGame`, `saddle.value_expansion`).
+- `_integrate`'s single dopri5 call over the grid: no step straddles a grid time, and the
+  result matches a closed form.
+- The pendulum's J at the default tolerance against a tight-tolerance solve and today's J.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from torch_gtddp import SolverOptions, Status, solve
+from torch_gtddp.continuous import method as continuous
+from torch_gtddp.models.pendulum import pendulum_problem
+
+F64 = torch.float64
+
+
+def _random_game(B: int, n: int, m_u: int, m_v: int, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    m = m_u + m_v
+
+    def randn(*shape):
+        return torch.randn(*shape, dtype=F64, generator=g)
+
+    F_x, F_c, L, L_z = randn(B, n, n), randn(B, n, m), randn(B), randn(B, n + m)
+    a = randn(B, n + m, n + m)
+    L_zz = 0.2 * (a + a.mT)
+    L_zz[:, n : n + m_u, n : n + m_u] += 3 * torch.eye(m_u, dtype=F64)
+    L_zz[:, n + m_u :, n + m_u :] -= 3 * torch.eye(m_v, dtype=F64)
+    L_zz[-1, n + m_u :, n + m_u :] = torch.eye(m_v, dtype=F64)  # the last point lacks (39): Remark 2
+    V, V_x, b = randn(B), randn(B, n), randn(B, n, n)
+    return (F_x, F_c, L, L_z, L_zz), (V, V_x, b @ b.mT)
+
+
+@pytest.mark.parametrize("regularize", [False, True])
+def test_value_rates_equal_the_local_game_term_by_term(regularize):
+    B, n, m_u, m_v = 5, 3, 2, 2
+    (F_x, F_c, L, L_z, L_zz), (V, V_x, V_xx) = _random_game(B, n, m_u, m_v)
+    flags = torch.tensor([False] * (B - 1) + [True]) if regularize else None
+    if not regularize:
+        L_zz[-1] = L_zz[0]  # definite everywhere
+    # The plain right-hand side: (10a-i), (12)-(16), (17) term by term.
+    _, _, dV, V_x_rate, V_xx_rate = continuous._LocalGame(n, m_u, flags, 1e-8, 1e-8)(F_x, F_c, L_z, L_zz, V_x, V_xx)
+    coefficients = continuous.value_coefficients(
+        F_x[:, None], F_c[:, None], L[:, None], L_z[:, None], L_zz[:, None], flags, m_u, 1e-8, 1e-8
+    )
+    y = torch.cat([torch.zeros(B, 1, dtype=F64), continuous.augmented(V, V_x, V_xx).flatten(1)], -1)
+    rates = continuous.value_rates(*(c[:, 0] for c in coefficients), y)
+    E_rate, V_hat_rate = rates[:, 0], rates[:, 1:].reshape(B, n + 1, n + 1)
+    for fused, plain in [
+        (E_rate, -dV),
+        (V_hat_rate[:, 0, 0], -2 * (L + dV)),
+        (V_hat_rate[:, 1:, 0], -V_x_rate),
+        (V_hat_rate[:, 0, 1:], -V_x_rate),
+        (V_hat_rate[:, 1:, 1:], -V_xx_rate),
+    ]:
+        torch.testing.assert_close(fused, plain, rtol=1e-12, atol=1e-12)
+
+
+class _Recording(continuous._Field):
+    """A field that records each evaluation time with the start of the step it belongs to."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.step_start, self.evaluations, self.landings = None, [], 0
+
+    def callback_step(self, t0, y0, dt):
+        try:
+            super().callback_step(t0, y0, dt)
+        except continuous._Landing:
+            self.landings += 1
+            raise
+        self.step_start = float(t0)
+
+    def __call__(self, t, y):
+        self.evaluations.append((self.step_start, float(t)))
+        return super().__call__(t, y)
+
+
+@pytest.mark.parametrize("reverse", [False, True])
+@pytest.mark.parametrize("rtol", [1e-8, 1e-4])
+def test_one_odeint_call_never_steps_over_a_grid_time(reverse, rtol):
+    # A right-hand side kinked at every grid time, (dy/dt = -|sin(pi t/dt)| y): its exact
+    # solution is known, and a step that straddled a kink would show in the times.
+    dt, N = 0.01, 60
+    times = torch.arange(N + 1, dtype=F64) * dt
+
+    def rates(t, y):
+        return -(10.0 * torch.sin(torch.pi * t / dt).abs()) * y
+
+    field = _Recording(rates, torch.ones(2, 3, dtype=F64), 1e8)
+    options = SolverOptions(method="continuous", rtol=rtol, atol=rtol / 100)
+    y = continuous._integrate(field, times, options, reverse=reverse)
+    # int_0^t |sin(pi s/dt)| ds = (2 dt/pi) per whole interval: the grid values are exact.
+    G = 10.0 * (2 * dt / torch.pi) * torch.arange(N + 1, dtype=F64)
+    exact = torch.exp(G[-1] - G) if reverse else torch.exp(-G)
+    torch.testing.assert_close(y[:, 0, 0], exact, rtol=300 * rtol, atol=0)
+    for start, t in field.evaluations:
+        if start is None:  # the first evaluation and the initial-step probe
+            continue
+        k = round(start / dt)
+        if reverse:
+            k_low = k - 1 if abs(start - k * dt) < 1e-12 else int(start // dt)
+        else:
+            k_low = k if abs(start - k * dt) < 1e-12 else int(start // dt)
+        assert k_low * dt - 1e-12 <= t <= (k_low + 1) * dt + 1e-12, (start, t)
+
+
+J_TODAY = 3.828979143547887  # pendulum, dt = 0.01, defaults: one odeint call per grid interval (5ab86ab)
+
+
+def test_default_tolerance_keeps_J():
+    problem = pendulum_problem(dt=0.01)
+    default = solve(problem, options=SolverOptions(method="continuous"))
+    assert default.status == (Status.CONVERGED,)
+    J = float(default.cost[0])
+    assert abs(J - J_TODAY) <= 1e-6 * J_TODAY, J
+    assert abs(J - 3.82897) <= 0.005 * 3.82897
+    # Two iterations at rtol 1e-10 against the same two at the default: the integration error.
+    short, tight = (
+        solve(problem, options=SolverOptions(method="continuous", max_iter=2, **tolerances))
+        for tolerances in ({}, dict(rtol=1e-10, atol=1e-12))
+    )
+    assert abs(float(short.cost[0] - tight.cost[0])) <= 1e-6 * abs(float(tight.cost[0]))
