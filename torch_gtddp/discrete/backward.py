@@ -94,21 +94,25 @@ def knot_chunk(
     xi_v: float,
     damping: tuple[Tensor, Tensor] | None,
     fused: bool,
+    box: tuple[Tensor, Tensor] | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """`knot_step` over a chunk of C knots, last to first, in one call (for torch.compile).
+    """`knot_step` over a chunk of C knots, last to first, in one call (one compiled call
+    a chunk with ``fused``; the whole horizon as one chunk without).
 
     Args:
         F: (B, C, n, n+m), cost_grad: (B, C, n+m), cost_hess: (B, C, n+m, n+m): the chunk's knots.
         V_x (B, n), V_xx (B, n, n): at the knot after the chunk.
+        box: None, or the chunk's boxes (lower, upper), each (B, C, m); see `knot_step`.
 
     Returns:
         l (B, C, m), K (B, C, m, n), dV (B,) summed over the chunk, V_x and V_xx at its first
-        knot, and the flags (3, B) summed over the chunk.
+        knot, and the flags (3, B), or (6, B) with ``box``, summed over the chunk.
     """
     ls, Ks, dVs, flags = [], [], [], []
     for k in reversed(range(F.shape[1])):
+        box_k = None if box is None else (box[0][:, k], box[1][:, k])
         l, K, dV, V_x, V_xx, flag = knot_step(
-            F[:, k], cost_grad[:, k], cost_hess[:, k], V_x, V_xx, m_u, xi_u, xi_v, damping, fused, None
+            F[:, k], cost_grad[:, k], cost_hess[:, k], V_x, V_xx, m_u, xi_u, xi_v, damping, fused, box_k
         )
         ls.append(l)
         Ks.append(K)
@@ -162,31 +166,17 @@ def backward_pass(
         )
     N = A.shape[1]
     F = torch.cat([A, B_c], dim=-1)
-    if fused:
-        run_chunk = compiled_chunk(knot_chunk, F.device, chunk)
-        ls, Ks, dVs, flags = [], [], [], []
-        for start, end in chunks(N, chunk, reverse=True):
-            l, K, dV, V_x, V_xx, flag = run_chunk(F[:, start:end], cost_grad[:, start:end], cost_hess[:, start:end],
-                                              V_x, V_xx, m_u, xi_u, xi_v, damping, fused)
-            ls.append(l)
-            Ks.append(K)
-            dVs.append(dV)
-            flags.append(flag)
-        l, K = torch.cat(ls[::-1], dim=1), torch.cat(Ks[::-1], dim=1)
-    else:
-        ls, Ks, dVs, flags = [], [], [], []
-        for k in reversed(range(N)):
-            box = None if bounds is None else (bounds[0][:, k], bounds[1][:, k])
-            l, K, dV, V_x, V_xx, flag = knot_step(
-                F[:, k], cost_grad[:, k], cost_hess[:, k], V_x, V_xx, m_u, xi_u, xi_v, damping, fused, box
-            )
-            ls.append(l)
-            Ks.append(K)
-            dVs.append(dV)
-            flags.append(flag)
-        # Stacked time-major (contiguous copies), read batch-first through a transposed view.
-        l = torch.stack(ls[::-1]).transpose(0, 1)
-        K = torch.stack(Ks[::-1]).transpose(0, 1)
+    run_chunk = compiled_chunk(knot_chunk, F.device, chunk) if fused else knot_chunk
+    ls, Ks, dVs, flags = [], [], [], []
+    for start, end in chunks(N, chunk, reverse=True) if fused else [(0, N)]:
+        box = None if bounds is None else (bounds[0][:, start:end], bounds[1][:, start:end])
+        l, K, dV, V_x, V_xx, flag = run_chunk(F[:, start:end], cost_grad[:, start:end], cost_hess[:, start:end],
+                                          V_x, V_xx, m_u, xi_u, xi_v, damping, fused, box)
+        ls.append(l)
+        Ks.append(K)
+        dVs.append(dV)
+        flags.append(flag)
+    l, K = torch.cat(ls[::-1], dim=1), torch.cat(Ks[::-1], dim=1)
     counts = torch.stack(flags).sum(dim=0).round().long()
     clamped_u, clamped_v, no_saddle = counts[:3]
     active = {} if bounds is None else dict(active_u=counts[3], active_v=counts[4], box_unsolved=counts[5])

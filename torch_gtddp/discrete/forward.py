@@ -13,7 +13,8 @@ from torch_gtddp.discrete.compiled import chunks, compiled_chunk
 
 def rollout_chunk(step: Callable, x: Tensor, u: Tensor, v: Tensor, times: Tensor) -> Tensor:
     """The states after each of a chunk's C knots (B, C, n) from x (B, n) under u (B, C, m_u),
-    v (B, C, m_v) at times (C,), in one call (for torch.compile)."""
+    v (B, C, m_v) at times (C,), in one call (one compiled call a chunk with `rollout`'s
+    ``fused``; the whole horizon as one chunk without)."""
     xs = []
     for k in range(u.shape[1]):
         x = step(x, u[:, k], v[:, k], times[k])
@@ -33,16 +34,11 @@ def rollout(step: Callable, x0: Tensor, u: Tensor, v: Tensor, times: Tensor, fus
     Returns:
         x (B, N+1, n).
     """
-    if fused:
-        run_chunk = compiled_chunk(rollout_chunk, x0.device, chunk)
-        xs = [x0.unsqueeze(1)]
-        for start, end in chunks(u.shape[1], chunk):
-            xs.append(run_chunk(step, xs[-1][:, -1], u[:, start:end], v[:, start:end], times[start:end]))
-        return torch.cat(xs, dim=1)
-    xs = [x0]
-    for k in range(u.shape[1]):
-        xs.append(step(xs[-1], u[:, k], v[:, k], times[k]))
-    return torch.stack(xs, dim=1)
+    run_chunk = compiled_chunk(rollout_chunk, x0.device, chunk) if fused else rollout_chunk
+    xs = [x0.unsqueeze(1)]
+    for start, end in chunks(u.shape[1], chunk) if fused else [(0, u.shape[1])]:
+        xs.append(run_chunk(step, xs[-1][:, -1], u[:, start:end], v[:, start:end], times[start:end]))
+    return torch.cat(xs, dim=1)
 
 
 def policy_knot(
@@ -67,20 +63,22 @@ def policy_knot(
 
 
 def policy_chunk(
-    step: Callable, x: Tensor, x_bar: Tensor, feedforward: Tensor, K: Tensor, times: Tensor, m_u: int
+    step: Callable, x: Tensor, x_bar: Tensor, feedforward: Tensor, K: Tensor, times: Tensor, m_u: int,
+    bounds: tuple[Tensor, Tensor] | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """`policy_knot` over a chunk of C knots in one call (for torch.compile).
+    """`policy_knot` over a chunk of C knots in one call (one compiled call a chunk with
+    `policy_rollout`'s ``fused``; the whole horizon as one chunk without).
 
     Args:
         x: (B, n) at the chunk's first knot; x_bar (B, C, n), feedforward (B, C, m),
-            K (B, C, m, n), times (C,): the chunk's knots.
+            K (B, C, m, n), times (C,): the chunk's knots; bounds: see `policy_knot`.
 
     Returns:
         the states after each knot (B, C, n) and the controls (B, C, m).
     """
     xs, cs = [], []
     for k in range(feedforward.shape[1]):
-        x, c = policy_knot(step, x, x_bar[:, k], feedforward[:, k], K[:, k], times[k], m_u)
+        x, c = policy_knot(step, x, x_bar[:, k], feedforward[:, k], K[:, k], times[k], m_u, bounds)
         xs.append(x)
         cs.append(c)
     return torch.stack(xs, dim=1), torch.stack(cs, dim=1)
@@ -99,24 +97,16 @@ def policy_rollout(
         raise ValueError("compile: control bounds (u_bounds / v_bounds) are not available with compile=True")
     m_u = nominal.u.shape[-1]
     feedforward = torch.cat([nominal.u, nominal.v], dim=-1) + gamma * policy.l
-    x = nominal.x[:, 0]
-    if fused:
-        run_chunk = compiled_chunk(policy_chunk, x.device, chunk)
-        xs, cs = [x.unsqueeze(1)], []
-        for start, end in chunks(feedforward.shape[1], chunk):
-            x_chunk, c = run_chunk(step, xs[-1][:, -1], nominal.x[:, start:end], feedforward[:, start:end],
-                               policy.K[:, start:end], times[start:end], m_u)
-            xs.append(x_chunk)
-            cs.append(c)
-        c = torch.cat(cs, dim=1)
-        return Trajectory(torch.cat(xs, dim=1), c[..., :m_u], c[..., m_u:], nominal.bounds)
-    xs, cs = [x], []
-    for k in range(feedforward.shape[1]):
-        x, c = policy_knot(step, x, nominal.x[:, k], feedforward[:, k], policy.K[:, k], times[k], m_u, nominal.bounds)
-        xs.append(x)
+    N = feedforward.shape[1]
+    run_chunk = compiled_chunk(policy_chunk, feedforward.device, chunk) if fused else policy_chunk
+    xs, cs = [nominal.x[:, :1]], []
+    for start, end in chunks(N, chunk) if fused else [(0, N)]:
+        x_chunk, c = run_chunk(step, xs[-1][:, -1], nominal.x[:, start:end], feedforward[:, start:end],
+                               policy.K[:, start:end], times[start:end], m_u, nominal.bounds)
+        xs.append(x_chunk)
         cs.append(c)
-    c = torch.stack(cs, dim=1)
-    return Trajectory(torch.stack(xs, dim=1), c[..., :m_u], c[..., m_u:], nominal.bounds)
+    c = torch.cat(cs, dim=1)
+    return Trajectory(torch.cat(xs, dim=1), c[..., :m_u], c[..., m_u:], nominal.bounds)
 
 
 def linearized_update(nominal: Trajectory, policy: Policy, gamma: float) -> tuple[Tensor, Tensor]:
