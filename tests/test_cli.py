@@ -71,9 +71,10 @@ def _options_of(argv, monkeypatch):
 
 def test_continuous_integrator_flags_and_problem_defaults_reach_the_solver(monkeypatch, capsys):
     quadrotor = _options_of(["solve", "quadrotor", "--method", "continuous", "--quiet"], monkeypatch)
-    # The quadrotor's stiff value ODEs get its own integrator; discrete-only defaults do not apply.
+    # The quadrotor's stiff value ODEs get its own integrator; its step rule and adaptive
+    # regularisation apply to the continuous method too (issue 10, item 1).
     assert (quadrotor.ode_solver, quadrotor.rtol, quadrotor.atol) == ("rosenbrock23", 1e-4, 1e-6)
-    assert (quadrotor.step_rule, quadrotor.regularization) == ("fixed", "remark2")
+    assert (quadrotor.step_rule, quadrotor.regularization) == ("backtracking", "adaptive")
     pendulum = _options_of(["solve", "pendulum", "--method", "continuous", "--ode-solver", "rosenbrock23",
                             "--rtol", "1e-6"], monkeypatch)
     assert (pendulum.ode_solver, pendulum.rtol, pendulum.atol) == ("rosenbrock23", 1e-6, 1e-10)

@@ -321,3 +321,60 @@ def test_warm_start_from_the_discrete_solution_reaches_the_continuous_one(contin
     first_gap = (warm.cost_history[:, 0] - optimum) / (continuous_pendulum.cost_history[:, 0] - optimum)
     assert float(first_gap) < 0.05
     assert int(warm.iterations[0]) < int(continuous_pendulum.iterations[0])
+
+
+# ---------------------------------------------------------------------------------------
+# Regularisation in the value ODEs (issue 10, item 1): L_uu + mu_u I and L_vv - mu_v I.
+# With L = x'Qx + u'R_u u - v'R_v v, L_uu = 2 R_u, so the damped game is the LQ game with
+# R_u + mu_u/2 I and R_v + mu_v/2 I, whose Riccati equation is solved here independently.
+# ---------------------------------------------------------------------------------------
+
+
+def _regularised_riccati(game: _LQGame, mu_u: float, mu_v: float):
+    R_u, R_v = game.R_u + 0.5 * mu_u * np.eye(m_u), game.R_v + 0.5 * mu_v * np.eye(m_v)
+    S = game.B_u @ np.linalg.solve(R_u, game.B_u.T) - game.B_v @ np.linalg.solve(R_v, game.B_v.T)
+
+    def riccati(t, p):
+        P = p.reshape(n, n)
+        return -(game.A.T @ P + P @ game.A + game.Q - P @ S @ P).ravel()
+
+    solution = solve_ivp(riccati, (T_F, 0.0), game.Q_f.ravel(), method="DOP853", rtol=1e-12, atol=1e-14,
+                         dense_output=True)
+    return lambda t: solution.sol(t).reshape(n, n), R_u
+
+
+def test_damping_in_the_value_odes_solves_the_regularised_game(game):
+    problem = game.problem(dt=0.01)
+    options = SolverOptions(method="continuous")
+    nominal, _ = continuous.initial(problem, options)
+    plain = continuous.backward(problem, nominal, None, options)
+    zero = torch.zeros(3, dtype=DT)
+    undamped = continuous.backward(problem, nominal, None, options, damping=(zero, zero))
+    for name in ("l", "K", "expected_change"):
+        torch.testing.assert_close(getattr(undamped, name), getattr(plain, name), rtol=0, atol=1e-10)
+
+    mu_u, mu_v = torch.tensor([0.0, 0.6, 1.5], dtype=DT), torch.tensor([0.0, 2.0, 0.5], dtype=DT)
+    damped = continuous.backward(problem, nominal, None, options, damping=(mu_u, mu_v))
+    values = continuous.value_path(problem, nominal, None, options, damping=(mu_u, mu_v))
+    times = problem.times.numpy()
+    for b in range(3):
+        P, R_u = _regularised_riccati(game, float(mu_u[b]), float(mu_v[b]))
+        P_t = np.stack([P(t) for t in times])
+        assert _relative(values.V_xx[b].numpy(), 2 * P_t) < 1e-6
+        K_u = np.stack([-np.linalg.solve(R_u, game.B_u.T @ P(t)) for t in times])
+        assert _relative(damped.K[b, :, :m_u].numpy(), K_u) < 1e-6
+    # A damped member is a different game: its gains differ from the undamped ones.
+    assert _relative(damped.K[1].numpy(), plain.K[1].numpy()) > 1e-2
+
+
+def test_backtracking_accepts_full_steps_on_the_lq_game_and_the_pendulum(game):
+    lq = solve(game.problem(dt=0.01), options=SolverOptions(method="continuous", gamma=1.0,
+                                                             step_rule="backtracking", max_iter=3))
+    assert lq.stats["gamma_mean"][0] == 1.0
+    pendulum = solve(pendulum_problem(dt=0.05), options=SolverOptions(
+        method="continuous", gamma=1.0, step_rule="backtracking", regularization="adaptive"))
+    assert pendulum.status == (Status.CONVERGED,)
+    assert all(g == 1.0 for g in pendulum.stats["gamma_mean"])
+    assert float(pendulum.cost[0]) == pytest.approx(3.82965, rel=5e-3)
+    # The paper's fixed gamma = 0.8 takes 13 iterations here (README); full steps take fewer.
+    assert int(pendulum.iterations[0]) < 13

@@ -69,8 +69,6 @@ def test_adaptive_damps_the_maximiser_where_the_discrete_game_has_no_saddle_poin
 
 def test_adaptive_options_are_checked():
     with pytest.raises(ValueError, match="regularization"):
-        SolverOptions(method="continuous", regularization="adaptive")
-    with pytest.raises(ValueError, match="regularization"):
         SolverOptions(regularization="levenberg")
     with pytest.raises(ValueError, match="mu_max"):
         SolverOptions(mu_min=1.0, mu_max=0.5)

@@ -29,9 +29,3 @@ def test_backtracking_shortens_steps_where_fixed_steps_diverge():
     assert min(back.stats["gamma_mean"]) < 1.0
     assert float(back.cost[0]) < 0.5 * float(back.cost_history[0, 0])
 
-
-def test_backtracking_with_the_continuous_method_is_refused():
-    import pytest
-
-    with pytest.raises(ValueError, match="^step_rule:"):
-        SolverOptions(method="continuous", step_rule="backtracking")

@@ -141,6 +141,7 @@ def value_path(
     options: SolverOptions,
     *,
     regularize: Tensor | None = None,
+    damping: tuple[Tensor, Tensor] | None = None,
 ) -> ValuePath:
     """Integrate (17a-c) from t_f to 0 along ``nominal``, from the terminal conditions (18).
 
@@ -159,8 +160,9 @@ def value_path(
         regularize = None  # nobody needs it: skip the eigendecompositions
 
     def game_at(t: Tensor) -> tuple[Tensor, Tensor, Tensor]:  # `value_coefficients` at times t (P,)
-        expansion = _expansion_along(problem, path, t, params)
-        return value_coefficients(*expansion, regularize, m_u, options.xi_u, options.xi_v)
+        F_x, F_c, L, L_z, L_zz = _expansion_along(problem, path, t, params)
+        return value_coefficients(F_x, F_c, L, L_z, damped(L_zz, damping, n, m_u), regularize, m_u,
+                                  options.xi_u, options.xi_v)
 
     coefficients = StageCache(game_at, times, nominal.x.dtype, reverse=True)
 
@@ -178,6 +180,18 @@ def value_path(
     stats = {"nfe_backward": field.nfe, "derivative_calls_backward": coefficients.calls}
     V_hat = y[..., 1:].reshape(B, -1, n + 1, n + 1)
     return ValuePath(V_hat[..., 0, 0] / 2, V_hat[..., 1:, 0], V_hat[..., 1:, 1:], y[:, 0, 0], field.failed(y), stats)
+
+
+def damped(L_zz: Tensor, damping: tuple[Tensor, Tensor] | None, n: int, m_u: int) -> Tensor:
+    """L_zz (B, ..., n+m, n+m) with each member's control block regularised: L_uu + mu_u I,
+    L_vv - mu_v I (``damping`` = (mu_u, mu_v), each (B,)); unchanged for None."""
+    if damping is None:
+        return L_zz
+    mu_u, mu_v = damping
+    m = L_zz.shape[-1] - n
+    shift = torch.cat([mu_u[:, None].expand(-1, m_u), -mu_v[:, None].expand(-1, m - m_u)], dim=-1)
+    shift = torch.diag_embed(torch.cat([torch.zeros_like(shift[:, :1]).expand(-1, n), shift], dim=-1))
+    return L_zz + shift.reshape(shift.shape[0], *([1] * (L_zz.dim() - 3)), *shift.shape[1:])
 
 
 def augmented(V: Tensor, V_x: Tensor, V_xx: Tensor) -> Tensor:
@@ -276,9 +290,13 @@ def value_rates(minus_T: Tensor, minus_L_tilde: Tensor, H: Tensor, y: Tensor) ->
 
 
 def backward(
-    problem: Problem, nominal: Trajectory, params: Tensor | None, options: SolverOptions
+    problem: Problem, nominal: Trajectory, params: Tensor | None, options: SolverOptions,
+    damping: tuple[Tensor, Tensor] | None = None,
 ) -> Policy:
     """`value_path` along ``nominal``, then the policy (12)-(16) at the grid times.
+
+    ``damping``: None, or per-member (mu_u, mu_v), each (B,): the game with L_uu + mu_u I and
+    L_vv - mu_v I (`damped`), in the value ODEs and in the policy alike.
 
     Returns:
         a `Policy` with l (B, N+1, m), K (B, N+1, m, n); ``expected_change`` is
@@ -290,6 +308,7 @@ def backward(
     B = nominal.x.shape[0]
     F_x, F_u, F_v = dynamics_jacobians(problem.dynamics, nominal.x, nominal.u, nominal.v, times, params)
     _, L_z, L_zz = cost_expansion(problem.running_cost, nominal.x, nominal.u, nominal.v, times, params)
+    L_zz = damped(L_zz, damping, n, m_u)
     # Q_cc = L_cc (10e, f, i) does not involve V: its definiteness is a property of the
     # nominal, checked here at the grid times once per pass rather than at every evaluation.
     _, clamped_u, clamped_v, no_saddle = regularize_hessian(
@@ -298,7 +317,7 @@ def backward(
     # Remark 2 per member: a member whose L_cc has (38)-(39) everywhere is solved exactly as
     # it would be alone, unregularised, whatever the others need (flags are 0/1 in the dtype).
     regularize = (clamped_u + clamped_v).reshape(B, -1).amax(dim=1) > 0  # (B,)
-    values = value_path(problem, nominal, params, options, regularize=regularize)
+    values = value_path(problem, nominal, params, options, regularize=regularize, damping=damping)
 
     # The policy at the B*(N+1) grid points, flattened member-major: each member's switch
     # repeated over its N+1 grid times.
@@ -709,14 +728,13 @@ def _require_saddle_curvature(problem: Problem, traj: Trajectory, members: Tenso
 class ContinuousMethod:
     """Continuous-time GT-DDP (Sec. II, Algorithm 1) as a `Method`.
 
-    It runs with the fixed gamma, Remark 2 alone and no compile. Backtracking's test compares
-    the actual cost with the value ODEs' prediction, which differ by the O(dt^2) error of
-    re-sampling the controls on the grid, so it stalls near the end; adaptive
-    regularisation and compile work on the discrete knot recursion.
+    Every step rule and regularisation applies; ``damping`` (adaptive regularisation) is in
+    control space, inside the value ODEs (`damped`). compile works on the discrete knot
+    recursion only.
     """
 
     name = "continuous"
-    fixed_settings = {"step_rule": "fixed", "regularization": "remark2", "compile": False}
+    fixed_settings = {"compile": False}
 
     @staticmethod
     def control_samples(num_steps: int) -> int:
@@ -734,6 +752,4 @@ class ContinuousMethod:
         options: SolverOptions,
         damping: tuple[Tensor, Tensor] | None = None,
     ) -> Policy:
-        if damping is not None:
-            raise ValueError("damping: the continuous method has no state-space regularisation")
-        return backward(problem, nominal, params, options)
+        return backward(problem, nominal, params, options, damping)

@@ -50,8 +50,9 @@ class SolverOptions:
         xi_u: Remark 2 floor on the eigenvalues of Theta_uu (Q_uu in continuous time).
         xi_v: Remark 2 ceiling -xi_v on the eigenvalues of Theta_vv.
         regularization: "remark2" is the paper's (Remark 2 eigenvalue clamping only);
-            "adaptive" (discrete method) adds per-member, per-player state-space
-            regularisation mu_u, mu_v (`backward.knot_step`): mu_v is raised (x10, from
+            "adaptive" adds per-member, per-player regularisation mu_u, mu_v (discrete:
+            state-space, `backward.knot_step`; continuous: L_uu + mu_u I and L_vv - mu_v I
+            in the value ODEs, `continuous.method.damped`): mu_v is raised (x10, from
             ``mu_min``) and the backward pass redone while Theta_vv is not negative definite;
             mu_u is raised when no step is accepted (needs ``step_rule="backtracking"`` to
             detect), and the step retried. mu_v is halved after an accepted step, mu_u after
