@@ -478,7 +478,7 @@ def run_comparison(sizes, args, record: dict, save: Callable[[], None], starts: 
         ours_settings[rule] = {"gamma": options.gamma, "step_rule": options.step_rule,
                                "tol_expected": options.tol_expected, "max_iter": args.max_iter,
                                "tol_cost": options.tol_cost, "tol_control": options.tol_control,
-                               "compile": options.compile}
+                               "compile": options.compile, "compile_chunk": options.compile_chunk}
     if have_mpc:
         runners.append(("mpc", _mpc_runner(x0_at, args.max_iter, args.mpc_eps, round(1.0 / DT)), []))
     rows: list[dict] = []
