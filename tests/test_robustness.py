@@ -110,14 +110,17 @@ def test_the_quadrotor_experiment_runs_both_policies_and_is_deterministic():
     from torch_gtddp.robustness.quadrotor import QuadrotorRobustnessSettings, run_quadrotor_experiment
 
     settings = QuadrotorRobustnessSettings(paths=("figure8",), cases=("wind 4.4 m/s", "sling load"), runs=2,
-                                           horizon=0.3, max_iter=2, rv_sweep=(1e6,))
+                                           horizon=0.3, max_iter=2, rv_sweep=(20.0, 1e6))
     first, again = run_quadrotor_experiment(settings), run_quadrotor_experiment(settings)
     assert first["table"] == again["table"]
     flights = lambda report: [{k: v for k, v in p.items() if k != "solve"} for p in report["rv_sweep"]["points"]]  # noqa: E731
     assert flights(first) == flights(again)
     # At R_v = 1e6 R_u the maximiser can do nothing: the sweep's end meets DDP (R_v -> infinity),
     # run by run, to 1e-6 of the RMSE.
-    (far,) = first["rv_sweep"]["points"]
+    default, far = first["rv_sweep"]["points"]
+    # At the default R_v = 20 R_u the sweep's point is the main table's GT-DDP policy and runs.
+    table = first["table"]["figure8"]["wind 4.4 m/s"]["GT-DDP"]
+    assert (default["rmse"], default["vs_ddp"]) == (table["rmse"], table["vs_ddp"])
     assert abs(far["vs_ddp"]["mean"]) < 1e-6 * first["rv_sweep"]["DDP"]["rmse"]["mean"]
     assert first["rv_sweep"]["DDP"] == first["table"]["figure8"]["wind 4.4 m/s"]["DDP"]
     assert len(first["flown"]["figure8"]["sling load"]["GT-DDP"]) == 7  # 31 samples, every fifth

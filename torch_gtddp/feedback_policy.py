@@ -123,10 +123,11 @@ class FeedbackPolicy:
         """K_u(t) (B, m_u, n)."""
         return self._read(self.K, t, k, held=self.held)
 
-    def feedback(self, t: float, x: Tensor, wrap: Callable[[Tensor], Tensor] | None = None) -> Tensor:
+    def feedback(self, t: float, x: Tensor, wrap: Callable[[Tensor], Tensor] | None = None,
+                 k: int | None = None) -> Tensor:
         """K_u(t) (x - x*(t)) (B, m_u) for states x (B, n); ``wrap`` maps the state error first
-        (e.g. angles known only modulo 2 pi)."""
-        k = self.interval(t)
+        (e.g. angles known only modulo 2 pi); ``k`` as in `feedforward`."""
+        k = self.interval(t) if k is None else k
         dx = x - self.nominal(t, k)
         if wrap is not None:
             dx = wrap(dx)
@@ -134,4 +135,5 @@ class FeedbackPolicy:
 
     def control(self, t: float, x: Tensor, wrap: Callable[[Tensor], Tensor] | None = None) -> Tensor:
         """u(t, x) = u*(t) + K_u(t) (x - x*(t)) (B, m_u) for states x (B, n)."""
-        return self.feedforward(t) + self.feedback(t, x, wrap)
+        k = self.interval(t)
+        return self.feedforward(t, k) + self.feedback(t, x, wrap, k)

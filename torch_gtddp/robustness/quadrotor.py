@@ -18,10 +18,11 @@ A run starts off the path by an initial position error drawn N(0, sigma^2) per a
 scored by its position RMSE against the path over one period. Run 0's path is kept, every
 fifth sample, for the figures.
 
-The R_v sweep (`run_rv_sweep`) solves GT-DDP at each ``rv_sweep`` value for one path and
-case (fixed here: the figure-eight in the 4.4 m/s wind, the paper's fan) and flies it with
-the same runs, DDP being the R_v -> infinity limit. A solve that does not converge is flown
-all the same (its last accepted iterate is a feasible trajectory with gains) and its
+The R_v sweep (`run_rv_sweep`) solves GT-DDP at each ``rv_sweep`` value (at the default
+value it takes the main table's policy and runs) for one path and case (fixed here: the
+figure-eight in the 4.4 m/s wind, the paper's fan) and flies it with the same runs, DDP
+being the R_v -> infinity limit. A solve that does not converge is flown all the same (its
+last accepted iterate is a feasible trajectory with gains) and its
 status is reported beside it. rotorpy runs are flown by
 `torch_gtddp.closed_loop.fly_policy` (aero on, 100 Hz); the sling-load runs by the batched
 `torch_gtddp.robustness.rollout.fly` (RK4, 5 substeps a knot).
@@ -96,9 +97,10 @@ class QuadrotorRobustnessSettings:
 def solve_path(path: str, adversary: bool, settings: QuadrotorRobustnessSettings,
                R_v: float | None = None) -> SolveResult:
     """The path's DDP or GT-DDP solution from on the path, with the registry's defaults
-    (``R_v``: the game's weight over R_u; None: the problem's default)."""
+    (``R_v``: the game's weight over R_u; None: the registry's default for the path)."""
     spec = PROBLEMS[path]
     defaults = spec.defaults
+    R_v = defaults["R_v"] if R_v is None else R_v
     problem = figure8_problem(path=path, dt=defaults["dt"], t_f=settings.horizon, adversary=adversary,
                               vehicle=VEHICLE, R_v=R_v)
     fields = {f.name for f in dataclasses.fields(SolverOptions)}
@@ -177,7 +179,7 @@ def run_quadrotor_experiment(settings: QuadrotorRobustnessSettings = QuadrotorRo
                     "timing": {"solve_s": 0.0, "fly_s": 0.0}}
     steps = len(settings.paths) * len(settings.cases) * len(POLICIES) + len(settings.rv_sweep)
     bar = tqdm(total=steps, desc="robustness quadrotor", unit="flight set")
-    ddp_rmse = {}
+    ddp_rmse, known = {}, {}
     for path in settings.paths:
         started = time.perf_counter()
         solved = {name: solve_path(path, name == "GT-DDP", settings) for name in POLICIES}
@@ -195,19 +197,23 @@ def run_quadrotor_experiment(settings: QuadrotorRobustnessSettings = QuadrotorRo
             report["table"][path][case] = _summarise(rmse)
             report["flown"][path][case] = flown
             ddp_rmse[path, case] = rmse["DDP"]
+            if (path, case) == (settings.rv_sweep_path, settings.rv_sweep_case):
+                known[float(PROBLEMS[path].defaults["R_v"])] = (solved["GT-DDP"], rmse["GT-DDP"])
     if settings.rv_sweep:
-        report["rv_sweep"] = run_rv_sweep(settings, ddp_rmse, bar, report["timing"])
+        report["rv_sweep"] = run_rv_sweep(settings, ddp_rmse, bar, report["timing"], known)
     bar.close()
     return report
 
 
 def run_rv_sweep(settings: QuadrotorRobustnessSettings, ddp_rmse: dict | None = None, bar=None,
-                 timing: dict | None = None) -> dict:
+                 timing: dict | None = None, known: dict | None = None) -> dict:
     """GT-DDP at each ``settings.rv_sweep`` weight on one path and case, against DDP.
 
     Returns ``{"path", "case", "DDP": cell, "points": [{"R_v", "solve", "rmse", "vs_ddp", "crashed"}]}``
     with cells as in the main table (``vs_ddp``: paired GT-DDP - DDP over the same runs).
-    ``ddp_rmse[(path, case)]`` reuses DDP's runs from the main table when given.
+    ``ddp_rmse[(path, case)]`` reuses DDP's runs from the main table when given, and
+    ``known[R_v]`` = (solve, RMSE (R,)) a GT-DDP policy already flown in this case (the main
+    table's, at the problem's default R_v).
     """
     path, case = settings.rv_sweep_path, settings.rv_sweep_case
     timing = {"solve_s": 0.0, "fly_s": 0.0} if timing is None else timing
@@ -219,14 +225,17 @@ def run_rv_sweep(settings: QuadrotorRobustnessSettings, ddp_rmse: dict | None = 
         started = time.perf_counter()
         ddp, _ = fly_case(result, path, case, settings)
         timing["fly_s"] += time.perf_counter() - started
-    sweep = {"path": path, "case": case, "DDP": _summarise({"DDP": ddp, "GT-DDP": ddp})["DDP"], "points": []}
+    sweep = {"path": path, "case": case, "DDP": _rmse_cell(ddp), "points": []}
     for weight in settings.rv_sweep:
-        started = time.perf_counter()
-        result = solve_path(path, True, settings, R_v=float(weight))
-        timing["solve_s"] += time.perf_counter() - started
-        started = time.perf_counter()
-        rmse, _ = fly_case(result, path, case, settings)
-        timing["fly_s"] += time.perf_counter() - started
+        if float(weight) in (known or {}):
+            result, rmse = known[float(weight)]
+        else:
+            started = time.perf_counter()
+            result = solve_path(path, True, settings, R_v=float(weight))
+            timing["solve_s"] += time.perf_counter() - started
+            started = time.perf_counter()
+            rmse, _ = fly_case(result, path, case, settings)
+            timing["fly_s"] += time.perf_counter() - started
         row = _summarise({"DDP": ddp, "GT-DDP": rmse})["GT-DDP"]
         sweep["points"].append({"R_v": float(weight), "solve": _solve_summary(result), **row})
         if bar is not None:
@@ -234,13 +243,16 @@ def run_rv_sweep(settings: QuadrotorRobustnessSettings, ddp_rmse: dict | None = 
     return sweep
 
 
+def _rmse_cell(values: Tensor) -> dict:
+    """One policy's runs (R,): the RMSE's mean and CI over the runs that did not crash, and their count."""
+    flown = values[torch.isfinite(values)]
+    return {"rmse": mean_confidence_interval(flown).as_dict() if flown.numel() >= 2 else None,
+            "crashed": int((~torch.isfinite(values)).sum())}
+
+
 def _summarise(rmse: dict[str, Tensor]) -> dict:
-    row = {}
+    row = {name: _rmse_cell(values) for name, values in rmse.items()}
     both = torch.isfinite(rmse["DDP"]) & torch.isfinite(rmse["GT-DDP"])
-    for name, values in rmse.items():
-        flown = values[torch.isfinite(values)]
-        row[name] = {"rmse": mean_confidence_interval(flown).as_dict() if flown.numel() >= 2 else None,
-                     "crashed": int((~torch.isfinite(values)).sum())}
     if int(both.sum()) >= 2:
         row["GT-DDP"]["vs_ddp"] = mean_confidence_interval(rmse["GT-DDP"][both] - rmse["DDP"][both]).as_dict()
     return row
