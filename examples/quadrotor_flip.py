@@ -13,16 +13,18 @@ and prints a table: final cost, position and attitude errors, iterations, wall t
 
     python examples/quadrotor_flip.py [--out out/quadrotor_flip] [--quick] [--overwrite]
                                       [--dt 0.01] [--tf 2.0] [--max-iter 50] [--gamma 0.5]
-                                      [--continuous-max-iter 5] [--continuous-start discrete]
+                                      [--continuous-max-iter 50] [--continuous-start hover]
                                       [--ode-solver rosenbrock23] [--rtol 1e-4] [--paper-steps]
 
 The discrete runs use ``step_rule="backtracking"`` and ``regularization="adaptive"``: with
 the paper's fixed gamma and Remark 2 alone (``--paper-steps``) both diverge at iteration 2.
 The continuous run integrates with the stiff ``rosenbrock23`` (its value ODEs hold dopri5 to
-2e-4 s steps) and by default starts from the discrete GT-DDP flip, tracked in continuous
-time by its gains (``solve(..., warm_start=...)``); ``--continuous-start hover`` starts it
-from hover instead. It also reports the feed-forward terms of its last backward pass over
-the final 5 % of the horizon and before: the README explains why they matter.
+2e-4 s steps), with backtracking and adaptive regularisation in the value ODEs and the
+registry's continuous settings for the flip (3 halvings before mu is raised, escapes called
+at |x| > 1e4), from hover like the others; ``--continuous-start discrete`` starts it from the
+discrete GT-DDP flip instead, tracked in continuous time by its gains
+(``solve(..., warm_start=...)``). It also reports the feed-forward terms of its last
+backward pass over the final 5 % of the horizon and before, and every run's rotor speeds.
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ from torch_gtddp.core.options import ODE_SOLVERS  # noqa: E402
 from torch_gtddp.discrete import method as discrete  # noqa: E402
 from torch_gtddp.models.quadrotor import QuadrotorParams, rotation_matrix  # noqa: E402
 from torch_gtddp.models.quadrotor_flip import STATE_NAMES, quadrotor_flip_problem  # noqa: E402
+from torch_gtddp.models.registry import PROBLEMS  # noqa: E402
 from torch_gtddp.solver.methods import METHODS  # noqa: E402
 
 OUTPUTS = ("cost.png", "snapshots.png", "states.png", "results.json")
@@ -87,6 +90,10 @@ def summarise(label: str, result, problem) -> dict:
         "clamped_u": int(result.clamped_u[0]),
         "clamped_v": int(result.clamped_v[0]),
         "no_saddle_knots": int(result.no_saddle_knots[0]),
+        "rotor_speed_min": float(result.x[0, :, 12:16].min()),  # rad/s; hover is 469
+        "rotor_speed_max": float(result.x[0, :, 12:16].max()),
+        "mu_u": (result.stats.get("mu_u") or [None])[0],
+        "mu_v": (result.stats.get("mu_v") or [None])[0],
         "cost_history": result.cost_history[0].tolist(),
     }
 
@@ -96,8 +103,10 @@ def feedforward_profile(result, tail: float = 0.05) -> dict:
     t = result.times
     late = t >= t[-1] * (1 - tail)
     size = result.l_u[0].norm(dim=-1)
+    backward, forward = result.stats.get("nfe_backward"), result.stats.get("nfe_forward")
     return {"max_l_u_final_5pct": float(size[late].max()), "max_l_u_before": float(size[~late].max()),
-            "nfe_backward_per_iteration": result.stats.get("nfe_backward")}
+            "nfe_backward_per_iteration": backward, "nfe_forward_per_iteration": forward,
+            "nfe_median_per_iteration": float(np.median(np.add(backward, forward))) if backward else None}
 
 
 def hover_local_models(problem, continuous_options: SolverOptions) -> dict:
@@ -134,12 +143,13 @@ def hover_local_models(problem, continuous_options: SolverOptions) -> dict:
 
 def format_table(rows: list[dict]) -> str:
     head = (f"{'method':<18} {'final cost':>12} {'pos err [m]':>12} {'att err [rad]':>13} "
-            f"{'pitch-2pi':>10} {'iters':>5} {'wall [s]':>9} {'s/iter':>8}  status")
+            f"{'pitch-2pi':>10} {'rotors [rad/s]':>15} {'iters':>5} {'wall [s]':>9} {'s/iter':>8}  status")
     lines = [head, "-" * len(head)]
     for r in rows:
         lines.append(
             f"{r['method']:<18} {r['final_cost']:>12.5g} {r['position_error_m']:>12.4g} "
-            f"{r['attitude_error_rad']:>13.4g} {r['pitch_error_rad']:>10.4g} {r['iterations']:>5d} "
+            f"{r['attitude_error_rad']:>13.4g} {r['pitch_error_rad']:>10.4g} "
+            f"{r['rotor_speed_min']:>7.0f}..{r['rotor_speed_max']:<6.0f} {r['iterations']:>5d} "
             f"{r['wall_time_s']:>9.2f} {r['wall_time_per_iteration_s']:>8.3f}  {r['status']}"
         )
     return "\n".join(lines)
@@ -224,8 +234,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-iter", type=int, default=None, help="iterations (default 50, the paper's; quick 30)")
     parser.add_argument("--gamma", type=float, default=0.5, help="step multiplier (the paper: 0.5)")
     parser.add_argument("--continuous-max-iter", type=int, default=None,
-                        help="iterations of the continuous method (default 5; quick 0, which skips it)")
-    parser.add_argument("--continuous-start", choices=("discrete", "hover"), default="discrete",
+                        help="iterations of the continuous method (default --max-iter; quick 0, which skips it)")
+    parser.add_argument("--continuous-start", choices=("discrete", "hover"), default="hover",
                         help="the continuous run's first nominal: the discrete GT-DDP flip tracked by its "
                              "gains, or the hover guess")
     parser.add_argument("--ode-solver", choices=ODE_SOLVERS, default="rosenbrock23",
@@ -239,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
     dt = args.dt if args.dt is not None else (0.05 if args.quick else 0.01)
     max_iter = args.max_iter if args.max_iter is not None else (30 if args.quick else 50)
     if args.continuous_max_iter is None:
-        args.continuous_max_iter = 0 if args.quick else 5
+        args.continuous_max_iter = 0 if args.quick else max_iter
 
     paths = [args.out / name for name in OUTPUTS]
     clash = [p for p in paths if p.exists()]
@@ -258,11 +268,12 @@ def main(argv: list[str] | None = None) -> int:
             continue
         problem = quadrotor_flip_problem(dt=dt, t_f=args.tf, adversary=adversary)
         iterations = args.continuous_max_iter if method == "continuous" else max_iter
-        robust = method == "discrete" and not args.paper_steps
+        robust = method == "continuous" or not args.paper_steps
         options = SolverOptions(method=method, max_iter=iterations, gamma=args.gamma, rtol=args.rtol,
                                 atol=args.rtol * 1e-2, ode_solver=args.ode_solver,
                                 step_rule="backtracking" if robust else "fixed",
-                                regularization="adaptive" if robust else "remark2")
+                                regularization="adaptive" if robust else "remark2",
+                                **PROBLEMS["quadrotor"].method_defaults.get(method, {}))
         tracked = method == "continuous" and args.continuous_start == "discrete"
         warm = solved.get("GT-DDP discrete") if tracked else None
         start = "from the discrete flip" if warm is not None else "from hover"
@@ -296,8 +307,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{r['method']}: {r['message']}")
         if "max_l_u_final_5pct" in r:
             print(f"{r['method']} ({r['start']}): largest |l_u| {r['max_l_u_final_5pct']:.3g} over the final 5 % "
-                  f"of the horizon, {r['max_l_u_before']:.3g} before; backward-pass evaluations per iteration "
-                  f"{r['nfe_backward_per_iteration']}")
+                  f"of the horizon, {r['max_l_u_before']:.3g} before; right-hand-side evaluations per "
+                  f"iteration (backward + forward passes), median {r['nfe_median_per_iteration']}")
     if hover is not None:
         low, high = hover["dt_GT_Vxx_G_eigenvalues"]
         print(f"first backward pass from hover: dt G'V_xx G has eigenvalues {low:.3g} to {high:.3g} along the "

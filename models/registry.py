@@ -30,6 +30,8 @@ class ProblemSpec:
         describe_member: a short label of member b's start, for summary tables.
         derived_defaults: solver defaults that depend on the factory's keywords (such as the
             integrator a vehicle's motors need at a dt); they come before ``defaults``.
+        method_defaults: solver defaults for one method only, by method name; they come
+            after ``defaults``.
     """
 
     factory: Callable[..., Problem]
@@ -37,6 +39,7 @@ class ProblemSpec:
     defaults: dict
     describe_member: Callable[[Problem, int], str]
     derived_defaults: Callable[[dict], dict] = field(default=lambda settings: {})
+    method_defaults: dict = field(default_factory=dict)
 
 
 def _pendulum_member(problem: Problem, b: int) -> str:
@@ -78,6 +81,12 @@ PROBLEMS: dict[str, ProblemSpec] = {
                       ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6),
         describe_member=_quadrotor_member,
         derived_defaults=_stable_integrator("grasp"),
+        # Continuous time: the first policies from hover ask for wrenches of 1e4-1e6, and a
+        # rollout under them escapes; mu_u must climb to about 10 before a step holds, so a
+        # rejected gamma should raise mu after 3 halvings rather than 10, and an escape
+        # should be called at 1e4 (rotor speeds stay below 1e3 rad/s), not after tens of
+        # seconds of shrinking steps at 1e8.
+        method_defaults={"continuous": dict(backtracks=3, max_state=1e4)},
     ),
     "figure8": ProblemSpec(
         factory=figure8_problem,

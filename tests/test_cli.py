@@ -75,6 +75,13 @@ def test_continuous_integrator_flags_and_problem_defaults_reach_the_solver(monke
     # regularisation apply to the continuous method too (issue 10, item 1).
     assert (quadrotor.ode_solver, quadrotor.rtol, quadrotor.atol) == ("rosenbrock23", 1e-4, 1e-6)
     assert (quadrotor.step_rule, quadrotor.regularization) == ("backtracking", "adaptive")
+    # Its continuous-only defaults (the registry's method_defaults), which the command overrides.
+    assert (quadrotor.backtracks, quadrotor.max_state) == (3, 1e4)
+    discrete = _options_of(["solve", "quadrotor", "--quiet"], monkeypatch)
+    assert (discrete.backtracks, discrete.max_state) == (10, 1e8)
+    given = _options_of(["solve", "quadrotor", "--method", "continuous", "--backtracks", "5", "--max-state", "1e6",
+                         "--quiet"], monkeypatch)
+    assert (given.backtracks, given.max_state) == (5, 1e6)
     pendulum = _options_of(["solve", "pendulum", "--method", "continuous", "--ode-solver", "rosenbrock23",
                             "--rtol", "1e-6"], monkeypatch)
     assert (pendulum.ode_solver, pendulum.rtol, pendulum.atol) == ("rosenbrock23", 1e-6, 1e-10)

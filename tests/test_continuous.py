@@ -4,6 +4,7 @@ as dt -> 0, and bad input."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -159,23 +160,29 @@ def test_stiff_integrator_takes_the_same_iteration_to_the_saddle_point(game):
     assert max(_relative(result.u.numpy(), u_ref), _relative(result.v.numpy(), v_ref)) < 1.5e-3
 
 
-def test_a_member_without_a_saddle_point_fails_alone():
-    # dx/dt = u + v, L = x^2 + u^2 - r v^2: -dP/dt = 1 - (1 - 1/r) P^2. For r = 0.2 the value
-    # escapes to infinity at t_f - pi/4 (a conjugate point, no saddle point); r = 5 is fine.
-    r_v = torch.tensor([[5.0], [0.2]], dtype=DT)
-    problem = Problem(
+def _conjugate_point_game() -> Problem:
+    """dx/dt = u + v, L = x^2 + u^2 - r v^2, no terminal cost: member 0 has r = 5, member 1
+    r = 0.2, whose value escapes to infinity at t_f - pi/4 (a conjugate point)."""
+    return Problem(
         lambda x, u, v, t, p: u + v,
         lambda x, u, v, t, p: x @ x + u @ u - p[0] * (v @ v),
         lambda x, p: 0.0 * (x @ x),
-        n=1, m_u=1, m_v=1, t_f=1.0, dt=0.05, x0=torch.ones(2, 1, dtype=DT), params=r_v,
+        n=1, m_u=1, m_v=1, t_f=1.0, dt=0.05, x0=torch.ones(2, 1, dtype=DT),
+        params=torch.tensor([[5.0], [0.2]], dtype=DT),
     )
+
+
+def test_a_member_without_a_saddle_point_fails_alone():
+    # dx/dt = u + v, L = x^2 + u^2 - r v^2: -dP/dt = 1 - (1 - 1/r) P^2. For r = 0.2 the value
+    # escapes to infinity at t_f - pi/4 (a conjugate point, no saddle point); r = 5 is fine.
+    problem = _conjugate_point_game()
     # A low max_state freezes the escaping member early: closing in on the pole takes steps
     # that the whole batch shares.
     options = SolverOptions(method="continuous", gamma=1.0, max_iter=5, tol_control=1e-5, max_state=1e4)
     result = solve(problem, options=options)
     assert result.status[1] is Status.DIVERGED, result.messages
     assert result.status[0] is Status.CONVERGED, result.messages
-    one = dict(x0=problem.x0[:1], u_init=problem.u_init[:1], v_init=problem.v_init[:1], params=r_v[:1])
+    one = dict(x0=problem.x0[:1], u_init=problem.u_init[:1], v_init=problem.v_init[:1], params=problem.params[:1])
     alone = solve(dataclasses.replace(problem, **one), options=options)
     torch.testing.assert_close(result.u[0], alone.u[0], rtol=0, atol=1e-6)
     torch.testing.assert_close(result.cost[0], alone.cost[0], rtol=1e-8, atol=0)
@@ -378,3 +385,40 @@ def test_backtracking_accepts_full_steps_on_the_lq_game_and_the_pendulum(game):
     assert float(pendulum.cost[0]) == pytest.approx(3.82965, rel=5e-3)
     # The paper's fixed gamma = 0.8 takes 13 iterations here (README); full steps take fewer.
     assert int(pendulum.iterations[0]) < 13
+
+
+def test_adaptive_regularisation_damps_a_conjugate_point_away_and_says_so():
+    # The game of `test_a_member_without_a_saddle_point_fails_alone`, r = 0.2: its value
+    # escapes at t_f - pi/4. Damped (L_uu = 2 + mu_u, L_vv = -2 r - mu_v), with V = p x^2,
+    # -dp/dt = 1 - a p^2, a = 1/(1 + mu_u/2) - 1/(r + mu_v/2), p(t_f) = 0: for a < 0,
+    # p(0) = tan(sqrt(-a) t_f) / sqrt(-a), finite while sqrt(-a) t_f < pi/2; for a > 0, tanh.
+    problem = _conjugate_point_game()
+    options = SolverOptions(method="continuous", gamma=1.0, max_iter=5, tol_control=1e-5, max_state=1e4,
+                            step_rule="backtracking", regularization="adaptive")
+    result = solve(problem, options=options)
+    assert result.status[0] is Status.CONVERGED and result.stats["mu_v"][0] == 0.0, result.messages
+    assert result.status[1] is Status.NO_SADDLE_POINT and "conjugate point" in result.messages[1]
+    mu_u, mu_v = result.stats["mu_u"][1], result.stats["mu_v"][1]
+    assert mu_v > 0
+    a = 1 / (1 + mu_u / 2) - 1 / (0.2 + max(mu_u, mu_v) / 2)  # the maximiser at least as damped
+    assert a > -((math.pi / 2) ** 2)  # the damped game has no conjugate point on [0, t_f]
+    p0 = math.tan(math.sqrt(-a)) / math.sqrt(-a) if a < 0 else math.tanh(math.sqrt(a)) / math.sqrt(a)
+    # The returned gain is the damped game's saddle point u = -p x / (1 + mu_u/2) at t = 0.
+    assert float(result.K_u[1, 0, 0, 0]) == pytest.approx(-p0 / (1 + mu_u / 2), rel=1e-4)
+    assert torch.isfinite(result.cost).all() and torch.isfinite(result.K_v).all()
+
+
+def test_the_continuous_method_damps_the_maximiser_at_least_as_much_as_the_minimiser(game):
+    problem = game.problem(dt=0.05)
+    options = SolverOptions(method="continuous")
+    nominal, _ = continuous.initial(problem, options)
+    mu_u, mu_v = torch.tensor([0.0, 0.6, 1.5], dtype=DT), torch.tensor([0.0, 2.0, 0.5], dtype=DT)
+    through_method = continuous.ContinuousMethod.backward(problem, nominal, None, options, (mu_u, mu_v))
+    floor = continuous.backward(problem, nominal, None, options, damping=(mu_u, torch.maximum(mu_u, mu_v)))
+    as_given = continuous.backward(problem, nominal, None, options, damping=(mu_u, mu_v))
+    for name in ("l", "K", "expected_change"):
+        torch.testing.assert_close(getattr(through_method, name), getattr(floor, name), rtol=0, atol=0)
+    # Members 0 and 1 already have mu_v >= mu_u (equal to the shared step's tolerance: the
+    # batch shares dopri5's step); member 2 gets mu_v = 1.5, not 0.5.
+    torch.testing.assert_close(through_method.K[:2], as_given.K[:2], rtol=1e-6, atol=1e-8)
+    assert (through_method.K[2] - as_given.K[2]).abs().max() > 1e-3

@@ -30,7 +30,7 @@ DTYPES = {"float64": torch.float64, "float32": torch.float32}
 PROBLEM_SETTINGS = ("dt", "t_f", "R_v", "spread")
 # The SolverOptions fields the command sets; None means the problem's default, else the option's.
 SOLVER_SETTINGS = ("method", "max_iter", "gamma", "step_rule", "forward_pass", "integrator", "compile",
-                   "compile_chunk", "regularization", "ode_solver", "rtol", "atol")
+                   "compile_chunk", "regularization", "ode_solver", "rtol", "atol", "backtracks", "max_state")
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -56,6 +56,8 @@ def register(commands: argparse._SubParsersAction) -> None:
     s.add_argument("--rtol", type=float, default=None, help="continuous method's relative tolerance")
     s.add_argument("--atol", type=float, default=None, help="continuous method's absolute tolerance")
     s.add_argument("--max-iter", type=int, default=None)
+    s.add_argument("--backtracks", type=int, default=None, help="most halvings of gamma per iteration (backtracking)")
+    s.add_argument("--max-state", type=float, default=None, help="a rollout beyond this |x| has escaped (diverged)")
     s.add_argument("--batch", type=int, default=1, help="B members with spread-out starts")
     s.add_argument("--spread", type=float, default=None, help="width of the spread of starts")
     s.add_argument("--vehicle", default=None, help="the quadrotor's vehicle preset (quadrotor problems)")
@@ -152,7 +154,8 @@ def build_options(spec: ProblemSpec, args: argparse.Namespace) -> SolverOptions:
     option's own default; the method's fixed settings win over a problem's defaults."""
     method = METHODS[args.method]
     plain = SolverOptions()
-    defaults = {**spec.derived_defaults(problem_settings(spec, args)), **spec.defaults}
+    defaults = {**spec.derived_defaults(problem_settings(spec, args)), **spec.defaults,
+                **spec.method_defaults.get(args.method, {})}
     chosen = {}
     for name in SOLVER_SETTINGS:
         given = getattr(args, name.replace("-", "_"), None)

@@ -752,4 +752,17 @@ class ContinuousMethod:
         options: SolverOptions,
         damping: tuple[Tensor, Tensor] | None = None,
     ) -> Policy:
-        return backward(problem, nominal, params, options, damping)
+        return backward(problem, nominal, params, options, None if damping is None else maximiser_at_least(*damping))
+
+
+def maximiser_at_least(mu_u: Tensor, mu_v: Tensor) -> tuple[Tensor, Tensor]:
+    """(mu_u, max(mu_v, mu_u)), each (B,): the damping the continuous value ODEs apply.
+
+    Damping the minimiser alone hands the maximiser relative authority, and in continuous
+    time nothing checks the game knot by knot (Q_vv = L_vv - mu_v I is negative whatever V
+    is): the loss shows up only as a conjugate point, the value escaping to infinity. On the
+    flip, whose players share one channel, mu_u = 10 with mu_v = 0 escapes from hover, and
+    so do mu_u = 5 with mu_v = 2.5, where (5, 5) and (10, 10) step well (README). The
+    discrete method needs no such floor: its saddle check raises mu_v knot by knot.
+    """
+    return mu_u, torch.maximum(mu_v, mu_u)

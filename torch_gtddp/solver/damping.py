@@ -69,9 +69,12 @@ def damped_step(
         if policy is None:
             policy, new, new_cost, gamma = trial_policy, trial, trial_cost, trial_gamma
         else:
-            policy = policy.scatter(pending, trial_policy)
-            new = new.scatter(pending, trial)
-            new_cost[pending], gamma[pending] = trial_cost, trial_gamma
+            # A retry whose pass is not finite (even under Remark 2 or mu_v = mu_max) leaves the
+            # member as the first try did: finite, no step accepted, so stalled, not diverged.
+            kept = trial_policy.finite
+            policy = policy.scatter(pending[kept], trial_policy.select(kept))
+            new = new.scatter(pending[kept], trial.select(kept))
+            new_cost[pending[kept]], gamma[pending[kept]] = trial_cost[kept], trial_gamma[kept]
         retry = trial_policy.finite & (trial_gamma == 0) & (mu_u[members] <= options.mu_max)
         if not bool(retry.any()):
             return policy, new, new_cost, gamma
@@ -88,14 +91,24 @@ def backward_with_saddle(
     idx: Tensor,
     mu_u: Tensor,
     mu_v: Tensor,
+    until_saddle: bool = True,
 ) -> Policy:
-    """The backward pass of members ``idx`` with mu_v raised until Theta_vv < 0 at every knot.
+    """The backward pass of members ``idx`` with mu_v raised until it is finite and, with
+    ``until_saddle``, Theta_vv < 0 at every knot.
 
-    Raises ``mu_v[idx]`` in place; a member that reaches ``mu_max`` keeps Remark 2's clamp.
+    A game's backward pass turns non-finite at a conjugate point, where the maximiser's
+    curvature no longer bounds its gain (the continuous flip under mu_u = 10 and mu_v = 0,
+    whose maximiser then outweighs the minimiser in their shared channel): more mu_v
+    is the remedy there too. Without a maximiser (m_v = 0) a non-finite pass is not retried.
+    Raises ``mu_v[idx]`` in place; a member that reaches ``mu_max`` keeps Remark 2's clamp,
+    or its non-finite pass.
     """
     policy = method.backward(problem, old, params, options, (mu_u[idx], mu_v[idx]))
     while True:
-        retry = (policy.finite & (policy.no_saddle > 0) & (mu_v[idx] < options.mu_max)).nonzero().flatten()
+        wanted = (policy.finite & (policy.no_saddle > 0)) if until_saddle else torch.zeros_like(policy.finite)
+        if problem.m_v:
+            wanted = wanted | ~policy.finite
+        retry = (wanted & (mu_v[idx] < options.mu_max)).nonzero().flatten()
         if retry.numel() == 0:
             return policy
         members = idx[retry]

@@ -16,6 +16,7 @@ def describe_members(
     active_u: Tensor | None = None,
     active_v: Tensor | None = None,
     box_unsolved: Tensor | None = None,
+    escaped: Tensor | None = None,
 ) -> tuple[tuple[Status, ...], tuple[str, ...]]:
     """The B statuses and messages of a finished solve.
 
@@ -24,11 +25,14 @@ def describe_members(
     there is reported `Status.NO_SADDLE_POINT`. With control bounds, ``active_u``,
     ``active_v`` and ``box_unsolved`` (B,) count the returned trajectory's knots with an
     active bound of each player and with a box game whose active sets did not settle; the
-    message then ends with them.
+    message then ends with them. ``escaped`` (B,) bool: members whose own game's value
+    escapes to infinity along the returned trajectory (a conjugate point: no saddle point)
+    while the regularised game's does not; reported `Status.NO_SADDLE_POINT` too.
     """
     statuses, messages = [], []
     for b, code in enumerate(state.code.tolist()):
-        status, message = _describe(CODES[code], b, state, int(no_saddle_knots[b]), options)
+        conjugate = escaped is not None and bool(escaped[b])
+        status, message = _describe(CODES[code], b, state, int(no_saddle_knots[b]), options, conjugate)
         if active_u is not None:
             message += _bounds(int(active_u[b]), int(active_v[b]), int(box_unsolved[b]))
         statuses.append(status)
@@ -37,13 +41,19 @@ def describe_members(
 
 
 def _describe(
-    status: Status, b: int, state: SolverState, no_saddle: int, options: SolverOptions
+    status: Status, b: int, state: SolverState, no_saddle: int, options: SolverOptions, conjugate: bool = False
 ) -> tuple[Status, str]:
     if status is Status.STALLED:
         return status, _stalled(options, int(state.iterations[b]))
     if status is Status.DIVERGED:
         return status, _diverged(options, int(state.stopped_at[b]))
     ending = _ending(status, b, state, options)
+    if conjugate:
+        return Status.NO_SADDLE_POINT, (
+            "no saddle point: the game's own value escapes to infinity along the returned trajectory "
+            f"(a conjugate point); the returned gains are those of the regularised game, mu_u = "
+            f"{float(state.mu_u[b]):.2g}, mu_v = {float(state.mu_v[b]):.2g}; {ending}"
+        )
     if no_saddle:
         return Status.NO_SADDLE_POINT, _no_saddle(no_saddle, float(state.mu_v[b]), options, ending)
     return status, ending

@@ -13,7 +13,7 @@ from torch_gtddp.core.options import SolverOptions
 from torch_gtddp.core.problem import Problem
 from torch_gtddp.core.result import SolveResult
 from torch_gtddp.core.trajectory import Trajectory
-from torch_gtddp.solver.damping import damped_step, relax_after_step
+from torch_gtddp.solver.damping import backward_with_saddle, damped_step, relax_after_step
 from torch_gtddp.solver.messages import describe_members
 from torch_gtddp.solver.methods import method_named
 from torch_gtddp.solver.state import SolverState
@@ -96,12 +96,16 @@ def solve(
         # A member whose own game has a saddle point along the returned trajectory gets its
         # own gains. The regularised ones are damped by mu B'B, which can dwarf R dt (on
         # rotorpy's hummingbird mu_u = 0.1 shrinks the tracking gains 1000-fold): too weak to fly.
-        damped = method.backward(problem, state.nominal, problem.params, options, (state.mu_u, state.mu_v))
+        # mu_v relaxed after the last steps can be too little for a conjugate point along the
+        # final nominal: raised again where the damped pass is not finite.
+        everyone = torch.arange(problem.batch_size, device=state.cost.device)
+        damped = backward_with_saddle(method, problem, state.nominal, problem.params, options, everyone,
+                                      state.mu_u, state.mu_v, until_saddle=False)
         needs_damping = ~bare.finite | (bare.no_saddle > 0)
         final = bare.scatter(needs_damping.nonzero().flatten(), damped.select(needs_damping))
     state.finish(final.finite)
     status, messages = describe_members(state, bare.no_saddle, options, final.active_u, final.active_v,
-                                        final.box_unsolved)
+                                        final.box_unsolved, escaped=~bare.finite & final.finite)
     m_u = problem.m_u
     return SolveResult(
         x=state.nominal.x,
