@@ -1,0 +1,88 @@
+"""Continuous against discrete GT-DDP per iteration on the quadrotor flip (issue 10's aim: under 3x).
+
+    python benchmarks/flip_iteration.py [--iterations 8] [--dt 0.01] [--threads 1] [--out DIR]
+
+Both methods solve the flip from hover with the registry's settings for the quadrotor
+(`torch_gtddp.models.registry.PROBLEMS["quadrotor"]`: backtracking, adaptive regularisation,
+and for the continuous method rosenbrock23 at rtol 1e-4 with its `method_defaults`), at
+B = 1, for ``--iterations`` iterations each. Prints each method's seconds per iteration
+(all, and the median after the first two, where the continuous method's mu still climbs),
+their ratio, the continuous method's right-hand-side evaluations per iteration, and the
+load average before and after; ``--out`` also writes flip_iteration.json there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+from pathlib import Path
+
+import torch
+
+from torch_gtddp import SolverOptions, solve
+from torch_gtddp.models.quadrotor_flip import quadrotor_flip_problem
+from torch_gtddp.models.registry import PROBLEMS
+
+SOLVER_FIELDS = ("gamma", "step_rule", "regularization", "ode_solver", "rtol", "atol")
+
+
+def _load() -> str:
+    try:
+        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    except OSError:
+        return "n/a"
+
+
+def registry_options(method: str, iterations: int, dt: float) -> SolverOptions:
+    """The quadrotor's registry settings for ``method``, as `solve quadrotor` builds them."""
+    spec = PROBLEMS["quadrotor"]
+    chosen = {name: spec.defaults[name] for name in SOLVER_FIELDS}
+    chosen.update(spec.derived_defaults({"dt": dt}))
+    chosen.update(spec.method_defaults.get(method, {}))
+    return SolverOptions(method=method, max_iter=iterations, **chosen)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--iterations", type=int, default=8)
+    parser.add_argument("--dt", type=float, default=0.01)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    problem = quadrotor_flip_problem(dt=args.dt)
+    figures = {"load_before": _load(), "dt": args.dt, "iterations": args.iterations, "threads": args.threads}
+    for method in ("discrete", "continuous"):
+        result = solve(problem, options=registry_options(method, args.iterations, args.dt))
+        times = result.stats["iteration_time_s"]
+        steady = times[2:] or times
+        figures[method] = {
+            "iteration_s": times,
+            "median_after_two_s": statistics.median(steady),
+            "cost": float(result.cost[0]),
+            "status": result.status[0].value,
+            "nfe_per_iteration": [b + f for b, f in zip(result.stats.get("nfe_backward", []),
+                                                        result.stats.get("nfe_forward", []))],
+        }
+        print(f"{method:<10}: {len(times)} iterations, median {figures[method]['median_after_two_s']:.3f} s "
+              f"after the first two (all: {', '.join(f'{t:.2f}' for t in times)}); J = {figures[method]['cost']:.4e}, "
+              f"{figures[method]['status']}", flush=True)
+    ratio = figures["continuous"]["median_after_two_s"] / figures["discrete"]["median_after_two_s"]
+    figures["ratio"], figures["load_after"] = ratio, _load()
+    print(f"continuous / discrete per iteration: {ratio:.1f}x (aim: under 3x); right-hand-side evaluations per "
+          f"continuous iteration: {figures['continuous']['nfe_per_iteration']}")
+    print(f"load average before {figures['load_before']}, after {figures['load_after']}")
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        path = args.out / "flip_iteration.json"
+        if path.exists():
+            print(f"error: would overwrite {path}")
+            return 2
+        path.write_text(json.dumps(figures, indent=2))
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
