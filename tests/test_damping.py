@@ -52,6 +52,8 @@ def test_adaptive_leaves_a_well_posed_game_as_the_paper_solves_it():
     adaptive = solve(problem, options=dataclasses.replace(options, regularization="adaptive"))
     assert all(s is Status.CONVERGED for s in adaptive.status)
     assert adaptive.stats["mu_u"] == [0.0] * 4 and adaptive.stats["mu_v"] == [0.0] * 4
+    iterations = int(adaptive.iterations.max())
+    assert adaptive.stats["mu_u_max"] == adaptive.stats["mu_v_max"] == [0.0] * iterations  # per iteration
     for name in ("x", "u", "v", "K_u", "K_v", "cost"):
         torch.testing.assert_close(getattr(adaptive, name), getattr(paper, name), rtol=1e-12, atol=1e-12)
 

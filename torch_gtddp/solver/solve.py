@@ -84,7 +84,9 @@ def solve(
 
         history.append(state.cost.clone())
         iteration_times.append(time.perf_counter() - tic)
-        method_stats.append({**policy.stats, "gamma_mean": float(gamma.mean())})
+        method_stats.append({**policy.stats, "gamma_mean": float(gamma.mean()),
+                             **({"mu_u_max": float(state.mu_u[idx].max()), "mu_v_max": float(state.mu_v[idx].max())}
+                                if adaptive else {})})
         if progress is not None:
             progress(it, state.cost, int(state.running().numel()))
 
