@@ -14,6 +14,7 @@ load average before and after; ``--out`` also writes flip_iteration.json there.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 from pathlib import Path
@@ -24,7 +25,7 @@ from torch_gtddp import SolverOptions, solve
 from torch_gtddp.models.quadrotor_flip import quadrotor_flip_problem
 from torch_gtddp.models.registry import PROBLEMS
 
-SOLVER_FIELDS = ("gamma", "step_rule", "regularization", "ode_solver", "rtol", "atol")
+SOLVER_FIELDS = {f.name for f in dataclasses.fields(SolverOptions)}
 
 
 def _load() -> str:
@@ -36,11 +37,9 @@ def _load() -> str:
 
 def registry_options(method: str, iterations: int, dt: float) -> SolverOptions:
     """The quadrotor's registry settings for ``method``, as `solve quadrotor` builds them."""
-    spec = PROBLEMS["quadrotor"]
-    chosen = {name: spec.defaults[name] for name in SOLVER_FIELDS}
-    chosen.update(spec.derived_defaults({"dt": dt}))
-    chosen.update(spec.method_defaults.get(method, {}))
-    return SolverOptions(method=method, max_iter=iterations, **chosen)
+    defaults = PROBLEMS["quadrotor"].solver_defaults(method, {"dt": dt})
+    chosen = {name: value for name, value in defaults.items() if name in SOLVER_FIELDS}
+    return SolverOptions(**{**chosen, "method": method, "max_iter": iterations})
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -41,6 +41,11 @@ class ProblemSpec:
     derived_defaults: Callable[[dict], dict] = field(default=lambda settings: {})
     method_defaults: dict = field(default_factory=dict)
 
+    def solver_defaults(self, method: str, settings: dict) -> dict:
+        """Every default of this problem for ``method``, given the factory's ``settings``:
+        derived ones, then ``defaults``, then ``method_defaults``, each over the one before."""
+        return {**self.derived_defaults(settings), **self.defaults, **self.method_defaults.get(method, {})}
+
 
 def _pendulum_member(problem: Problem, b: int) -> str:
     return f"theta0={float(problem.x0[b, 0]):.4f}"

@@ -154,8 +154,7 @@ def build_options(spec: ProblemSpec, args: argparse.Namespace) -> SolverOptions:
     option's own default; the method's fixed settings win over a problem's defaults."""
     method = METHODS[args.method]
     plain = SolverOptions()
-    defaults = {**spec.derived_defaults(problem_settings(spec, args)), **spec.defaults,
-                **spec.method_defaults.get(args.method, {})}
+    defaults = spec.solver_defaults(args.method, problem_settings(spec, args))
     chosen = {}
     for name in SOLVER_SETTINGS:
         given = getattr(args, name.replace("-", "_"), None)
