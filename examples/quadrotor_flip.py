@@ -92,6 +92,11 @@ def summarise(label: str, result, problem) -> dict:
         "no_saddle_knots": int(result.no_saddle_knots[0]),
         "rotor_speed_min": float(result.x[0, :, 12:16].min()),  # rad/s; hover is 469
         "rotor_speed_max": float(result.x[0, :, 12:16].max()),
+        # The players share one channel (eq. 44): u + v is the wrench that acts (DDP: v is empty).
+        "max_abs_u": float(result.u[0].abs().max()),
+        "max_abs_v": float(result.v[0].abs().max()) if result.v.numel() else 0.0,
+        "max_abs_u_plus_v": float((result.u[0] + result.v[0]).abs().max()) if result.v.numel()
+        else float(result.u[0].abs().max()),
         "mu_u": (result.stats.get("mu_u") or [None])[0],
         "mu_v": (result.stats.get("mu_v") or [None])[0],
         "cost_history": result.cost_history[0].tolist(),
@@ -305,6 +310,8 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         if r["status"] != "converged":
             print(f"{r['method']}: {r['message']}")
+        print(f"{r['method']}: largest |u| {r['max_abs_u']:.3g}, |v| {r['max_abs_v']:.3g}, |u + v| (the wrench "
+              f"that acts) {r['max_abs_u_plus_v']:.3g}; mu_u {r['mu_u']}, mu_v {r['mu_v']} at the end")
         if "max_l_u_final_5pct" in r:
             print(f"{r['method']} ({r['start']}): largest |l_u| {r['max_l_u_final_5pct']:.3g} over the final 5 % "
                   f"of the horizon, {r['max_l_u_before']:.3g} before; right-hand-side evaluations per "

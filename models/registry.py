@@ -87,11 +87,11 @@ PROBLEMS: dict[str, ProblemSpec] = {
         describe_member=_quadrotor_member,
         derived_defaults=_stable_integrator("grasp"),
         # Continuous time: the first policies from hover ask for wrenches of 1e4-1e6, and a
-        # rollout under them escapes; mu_u must climb to about 10 before a step holds, so a
-        # rejected gamma should raise mu after 3 halvings rather than 10, and an escape
-        # should be called at 1e4 (rotor speeds stay below 1e3 rad/s), not after tens of
-        # seconds of shrinking steps at 1e8.
-        method_defaults={"continuous": dict(backtracks=3, max_state=1e4)},
+        # rollout under them escapes; mu_u must climb to about 10 before a step holds, so it
+        # starts there, a rejected gamma should raise mu after 3 halvings rather than 10,
+        # and an escape should be called at 1e4 (rotor speeds stay below 1e3 rad/s), not
+        # after tens of seconds of shrinking steps at 1e8.
+        method_defaults={"continuous": dict(backtracks=3, max_state=1e4, mu_init=10.0)},
     ),
     "figure8": ProblemSpec(
         factory=figure8_problem,

@@ -76,12 +76,12 @@ def test_continuous_integrator_flags_and_problem_defaults_reach_the_solver(monke
     assert (quadrotor.ode_solver, quadrotor.rtol, quadrotor.atol) == ("rosenbrock23", 1e-4, 1e-6)
     assert (quadrotor.step_rule, quadrotor.regularization) == ("backtracking", "adaptive")
     # Its continuous-only defaults (the registry's method_defaults), which the command overrides.
-    assert (quadrotor.backtracks, quadrotor.max_state) == (3, 1e4)
+    assert (quadrotor.backtracks, quadrotor.max_state, quadrotor.mu_init) == (3, 1e4, 10.0)
     discrete = _options_of(["solve", "quadrotor", "--quiet"], monkeypatch)
-    assert (discrete.backtracks, discrete.max_state) == (10, 1e8)
+    assert (discrete.backtracks, discrete.max_state, discrete.mu_init) == (10, 1e8, 0.0)
     given = _options_of(["solve", "quadrotor", "--method", "continuous", "--backtracks", "5", "--max-state", "1e6",
-                         "--quiet"], monkeypatch)
-    assert (given.backtracks, given.max_state) == (5, 1e6)
+                         "--mu-init", "0", "--quiet"], monkeypatch)
+    assert (given.backtracks, given.max_state, given.mu_init) == (5, 1e6, 0.0)
     pendulum = _options_of(["solve", "pendulum", "--method", "continuous", "--ode-solver", "rosenbrock23",
                             "--rtol", "1e-6"], monkeypatch)
     assert (pendulum.ode_solver, pendulum.rtol, pendulum.atol) == ("rosenbrock23", 1e-6, 1e-10)

@@ -2,6 +2,8 @@
 
 - `value_rates` (the value ODEs (17) as one matrix Riccati equation in z = [1, dx]) against
   the local game solved term by term (`_LocalGame`, `saddle.value_expansion`).
+- The rosenbrock integrator's closed-form Jacobians (`value_rates_and_jacobian`,
+  `flow_jacobian`) against autodiff.
 - `_integrate`'s single dopri5 call over the grid: no step straddles a grid time, and the
   result matches a closed form.
 - The pendulum's J at the default tolerance against a tight-tolerance solve and today's J.
@@ -14,7 +16,9 @@ import torch
 
 from torch_gtddp import SolverOptions, Status, solve
 from torch_gtddp.continuous import method as continuous
+from torch_gtddp.core.derivatives import member_jacobian, over_members
 from torch_gtddp.models.pendulum import pendulum_problem
+from torch_gtddp.models.quadrotor_flip import quadrotor_flip_problem
 
 F64 = torch.float64
 
@@ -59,6 +63,46 @@ def test_value_rates_equal_the_local_game_term_by_term(regularize):
         (V_hat_rate[:, 1:, 1:], -V_xx_rate),
     ]:
         torch.testing.assert_close(fused, plain, rtol=1e-12, atol=1e-12)
+
+
+def test_value_jacobian_in_closed_form_equals_autodiff():
+    B, n, m_u, m_v = 5, 3, 2, 2
+    (F_x, F_c, L, L_z, L_zz), _ = _random_game(B, n, m_u, m_v)
+    L_zz[-1] = L_zz[0]
+    coefficients = continuous.value_coefficients(
+        F_x[:, None], F_c[:, None], L[:, None], L_z[:, None], L_zz[:, None], None, m_u, 1e-8, 1e-8
+    )
+    coefficients = [c[:, 0] for c in coefficients]
+    # Any y, not only symmetric V_hat: the integrator's Jacobian is taken in all (n+1)^2 entries.
+    y = torch.randn(B, 1 + (n + 1) ** 2, dtype=F64, generator=torch.Generator().manual_seed(1))
+    rates, jacobian = continuous.value_rates_and_jacobian(*coefficients, y)
+    reference_rates, reference = member_jacobian(lambda y_: continuous.value_rates(*coefficients, y_), y)
+    torch.testing.assert_close(rates, reference_rates, rtol=0, atol=0)
+    torch.testing.assert_close(jacobian, reference, rtol=1e-12, atol=1e-12 * float(reference.abs().max()))
+
+
+@pytest.mark.parametrize("problem", ["quadrotor", "pendulum"])
+@pytest.mark.parametrize("feedback", [True, False])
+def test_flow_jacobian_equals_autodiff_through_the_control_law(problem, feedback):
+    # The quadrotor's F_x, F_c are its closed forms, the pendulum's come from torch.func.
+    problem = quadrotor_flip_problem(dt=0.01, t_f=0.1, batch=3) if problem == "quadrotor" else pendulum_problem(batch=3)
+    g = torch.Generator().manual_seed(0)
+    B, n, m_u = problem.batch_size, problem.n, problem.m_u
+    m = m_u + problem.m_v
+    x = problem.x0 + 0.1 * torch.randn(B, n, dtype=F64, generator=g)
+    offset = 10 * torch.randn(B, m, dtype=F64, generator=g)
+    K = torch.randn(B, m, n, dtype=F64, generator=g) if feedback else torch.zeros(B, m, n, dtype=F64)
+    t = torch.tensor(0.03, dtype=F64)
+    flow = over_members(continuous._flow_and_cost(problem), problem.params, problem.batched)
+
+    def rates(y):
+        c = offset + (K @ y[:, :n, None]).squeeze(-1)
+        return flow(y[:, :n], c[:, :m_u], c[:, m_u:], t)
+
+    _, reference = member_jacobian(rates, torch.cat([x, torch.zeros(B, 1, dtype=F64)], -1))
+    c = offset + (K @ x[..., None]).squeeze(-1)
+    jacobian = continuous.flow_jacobian(problem, x, c, K if feedback else None, t, problem.params)
+    torch.testing.assert_close(jacobian, reference, rtol=1e-10, atol=1e-12 * float(reference.abs().max()))
 
 
 class _Recording(continuous._Field):

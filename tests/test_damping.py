@@ -91,3 +91,22 @@ def test_a_well_posed_member_returns_its_own_gains_not_the_damped_ones():
     torch.testing.assert_close(adaptive.x, plain.x, rtol=1e-8, atol=1e-8)
     torch.testing.assert_close(adaptive.K_u, plain.K_u, rtol=1e-6, atol=1e-6)
     assert float(adaptive.K_u.abs().max()) > 100  # N per unit state error: a gain that can fly
+
+
+def test_mu_init_must_be_zero_or_within_the_mu_range():
+    with pytest.raises(ValueError, match="^mu_init:"):
+        SolverOptions(mu_init=1e-3)  # below mu_min = 1e-2
+    with pytest.raises(ValueError, match="^mu_init:"):
+        SolverOptions(mu_init=1e11)
+
+
+def test_mu_init_starts_the_damping_and_leaves_the_optimum_alone():
+    problem = pendulum_problem()
+    options = dict(step_rule="backtracking", regularization="adaptive", gamma=1.0, tol_expected=1e-10, max_iter=60)
+    plain = solve(problem, options=SolverOptions(**options))
+    damped = solve(problem, options=SolverOptions(**options, mu_init=10.0))
+    # mu_u is halved after a full step only: the first iteration runs under 10, ends at 5 or 10.
+    assert plain.stats["mu_u_max"][0] == 0.0 and damped.stats["mu_u_max"][0] in (5.0, 10.0)
+    assert damped.status[0] is Status.CONVERGED and plain.status[0] is Status.CONVERGED
+    torch.testing.assert_close(damped.cost, plain.cost, rtol=1e-8, atol=0)
+    assert damped.iterations[0] > plain.iterations[0]  # the damped steps are shorter

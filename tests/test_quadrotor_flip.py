@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -103,9 +104,14 @@ def _independent_cost(problem, result):
 
 
 def _check_flip(problem, result, reduction):
-    hover = 0.5 * 1e7 * TWO_PI**2 + 0.5 * 1e5 * TWO_PI**2 * problem.t_f  # closed form, see above
     cost = _independent_cost(problem, result)
     assert cost == pytest.approx(float(result.cost[0]), rel=1e-9)
+    _check_loop(problem, result, cost, reduction)
+
+
+def _check_loop(problem, result, cost, reduction):
+    """J below the hover start's by ``reduction``, pitch 2 pi and back over the origin at t_f."""
+    hover = 0.5 * 1e7 * TWO_PI**2 + 0.5 * 1e5 * TWO_PI**2 * problem.t_f  # closed form, see above
     assert hover / cost > reduction
     assert abs(float(result.x[0, -1, 4]) - TWO_PI) < 0.2
     assert float(result.x[0, -1, :3].norm()) < 0.1  # back over the origin
@@ -127,3 +133,21 @@ def test_reduced_gtddp_flip_loops_2_pi_against_the_adversary():
     # In discrete time Theta_vv = -R_v dt + B_v' V_xx B_v is not negative definite here, and
     # the result says so rather than hiding it behind the regularisation.
     assert result.status[0].value == "no_saddle_point" and "mu_v" in result.messages[0]
+
+
+def test_reduced_continuous_flip_lowers_the_cost_over_50x_and_loops_2_pi():
+    # Issue 10's reduced flip: continuous GT-DDP from hover with the registry's settings for
+    # the quadrotor (mu_init = 10 among them), on a 1.5 s horizon at dt = 0.02 and rtol 1e-3;
+    # 11 iterations take about 50 s. The hover cost in `_check_loop` holds for continuous
+    # time too: the integrand is constant along hover.
+    problem = quadrotor_flip_problem(dt=0.02, t_f=1.5)
+    defaults = PROBLEMS["quadrotor"].solver_defaults("continuous", {"dt": problem.dt})
+    fields = {f.name for f in dataclasses.fields(SolverOptions)}
+    options = {**{k: v for k, v in defaults.items() if k in fields}, "method": "continuous", "rtol": 1e-3,
+               "max_iter": 11}
+    result = solve(problem, options=SolverOptions(**options))
+    assert result.method == "continuous" and result.status[0].value in ("max_iterations", "stalled")
+    assert float(result.cost_history[0, 0]) == pytest.approx(
+        0.5 * 1e7 * TWO_PI**2 + 0.5 * 1e5 * TWO_PI**2 * problem.t_f, rel=1e-6
+    )
+    _check_loop(problem, result, float(result.cost[0]), reduction=50)

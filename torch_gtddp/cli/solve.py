@@ -30,7 +30,8 @@ DTYPES = {"float64": torch.float64, "float32": torch.float32}
 PROBLEM_SETTINGS = ("dt", "t_f", "R_v", "spread")
 # The SolverOptions fields the command sets; None means the problem's default, else the option's.
 SOLVER_SETTINGS = ("method", "max_iter", "gamma", "step_rule", "forward_pass", "integrator", "compile",
-                   "compile_chunk", "regularization", "ode_solver", "rtol", "atol", "backtracks", "max_state")
+                   "compile_chunk", "regularization", "ode_solver", "rtol", "atol", "backtracks", "max_state",
+                   "mu_init")
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -58,6 +59,8 @@ def register(commands: argparse._SubParsersAction) -> None:
     s.add_argument("--max-iter", type=int, default=None)
     s.add_argument("--backtracks", type=int, default=None, help="most halvings of gamma per iteration (backtracking)")
     s.add_argument("--max-state", type=float, default=None, help="a rollout beyond this |x| has escaped (diverged)")
+    s.add_argument("--mu-init", type=float, default=None,
+                   help="the minimiser's regularisation each member starts with (adaptive)")
     s.add_argument("--batch", type=int, default=1, help="B members with spread-out starts")
     s.add_argument("--spread", type=float, default=None, help="width of the spread of starts")
     s.add_argument("--vehicle", default=None, help="the quadrotor's vehicle preset (quadrotor problems)")

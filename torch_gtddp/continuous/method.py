@@ -169,13 +169,16 @@ def value_path(
     def rates(t: Tensor, y: Tensor) -> Tensor:  # -[(17a) less L, (17a-c)] for [E, V_hat]
         return value_rates(*coefficients(t), y)
 
+    def rates_and_jacobian(t: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+        return value_rates_and_jacobian(*coefficients(t), y)
+
     V, V_x, V_xx = terminal_expansion(problem.terminal_cost, nominal.x[:, -1], params)  # (18a-c)
     y0 = torch.cat([torch.zeros_like(V)[:, None], augmented(V, V_x, V_xx).flatten(1)], dim=-1)
     # The value escapes to infinity at a conjugate point; what counts as escaping is relative
     # to the member's terminal value, since a stiff cost (the quadrotor's Q_f = 1e7) starts
     # with |V| far above any state bound.
     limit = options.max_state * y0.abs().amax(dim=-1, keepdim=True).clamp_min(1.0)
-    field = _Field(rates, y0, limit, cache=coefficients)
+    field = _Field(rates, y0, limit, cache=coefficients, jacobian=rates_and_jacobian)
     y = _integrate(field, times, options, reverse=True).transpose(0, 1)  # (B, N+1, D), t_0..t_N
     stats = {"nfe_backward": field.nfe, "derivative_calls_backward": coefficients.calls}
     V_hat = y[..., 1:].reshape(B, -1, n + 1, n + 1)
@@ -289,6 +292,28 @@ def value_rates(minus_T: Tensor, minus_L_tilde: Tensor, H: Tensor, y: Tensor) ->
     return torch.cat([-dV, (minus_A + minus_A.mT).flatten(1)], dim=-1)
 
 
+def value_rates_and_jacobian(minus_T: Tensor, minus_L_tilde: Tensor, H: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+    """`value_rates` (B, D) and its Jacobian d rates / d y (B, D, D), D = 1+(n+1)^2, in closed form.
+
+    With M = F_hat + G_hat [l, K] the closed loop of the local game, a change W of V_hat
+    changes R by G_hat'W, and since the saddle point makes the rates stationary in [l, K],
+    -d(A + A') = -(M'W + W'M): a Lyapunov operator, (n+1)^2 square. The corner rate
+    Q_c'HQ_c/2 changes by (G_hat H Q_c)'W[:, 0]; nothing depends on E. The rosenbrock
+    integrator needs this once per step, where autodiff would take (n+1)^2 reverse passes.
+    """
+    B, k = y.shape[0], minus_T.shape[-1]
+    minus_G_t = minus_T[:, k:]  # -G_hat' (B, m, k)
+    H_R = torch.bmm(H, torch.baddbmm(minus_L_tilde[:, k:], minus_G_t, y[:, 1:].reshape(B, k, k)))  # -HR
+    M_t = -minus_T[:, :k] - torch.bmm(H_R.mT, minus_G_t)  # M' (B, k, k)
+    eye = torch.eye(k, dtype=y.dtype, device=y.device)
+    # J[(i, j), (a, b)] = -(M'[i, a] delta_jb + delta_ib M'[j, a]), row-major vec of V_hat.
+    lyapunov = torch.einsum("zia,jb->zijab", M_t, eye) + torch.einsum("ib,zja->zijab", eye, M_t)
+    jacobian = y.new_zeros(B, 1 + k * k, 1 + k * k)
+    jacobian[:, 1:, 1:] = -lyapunov.reshape(B, k * k, k * k)
+    jacobian[:, 0, 1 :: k] = torch.bmm(minus_G_t.mT, H_R[:, :, :1]).squeeze(-1)  # columns W[c, 0]
+    return value_rates(minus_T, minus_L_tilde, H, y), jacobian
+
+
 def backward(
     problem: Problem, nominal: Trajectory, params: Tensor | None, options: SolverOptions,
     damping: tuple[Tensor, Tensor] | None = None,
@@ -371,7 +396,7 @@ def rollout(
         return (linear(c_samples, *locate(t, problem.dt, problem.num_steps)),)
 
     skip = ~torch.isfinite(c).flatten(1).all(dim=1)
-    x, cost, nfe = _integrate_with_cost(problem, controls_at, _open_loop, x0, params, options, skip=skip)
+    x, cost, nfe = _integrate_with_cost(problem, controls_at, False, x0, params, options, skip=skip)
     return Trajectory(x, u, v), cost, nfe
 
 
@@ -400,7 +425,7 @@ def policy_rollout(
         return offset.unsqueeze(-1), K
 
     x, cost, nfe = _integrate_with_cost(
-        problem, policy_at, _feedback, nominal.x[:, 0], params, options, skip=~policy.finite
+        problem, policy_at, True, nominal.x[:, 0], params, options, skip=~policy.finite
     )
     c = _affine(path.c, policy.l, policy.K, x - nominal.x, gamma)
     return Trajectory(x, c[..., :m_u], c[..., m_u:]), cost, nfe
@@ -507,6 +532,8 @@ class _Field:
     zero: it stays put and no longer steers the shared step. (Deciding at step starts keeps
     the rates of one step attempt consistent: a member stopped between its stages would be
     a discontinuity the error control could only answer by shrinking the step to nothing.)
+    ``jacobian``: (t, y) -> (rates, d rates / dy) in closed form, for `rate_and_jacobian`;
+    None: by autodiff (`member_jacobian`).
     """
 
     def __init__(
@@ -517,8 +544,10 @@ class _Field:
         watch: int | None = None,
         cache: StageCache | None = None,
         skip: Tensor | None = None,
+        jacobian: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]] | None = None,
     ):
         self.rates, self.limit, self.watch, self.cache, self.nfe = rates, limit, watch, cache, 0
+        self.jacobian = jacobian
         self.knots: list[float] | None = None  # the grid in tau, increasing, while `_integrate` runs dopri5
         self.knot_states: dict[int, Tensor] = {}
         self.stopped = ~torch.isfinite(y0).all(dim=1)
@@ -539,7 +568,10 @@ class _Field:
         """The rate (B, D), as a call gives it, and d rate / dy (B, D, D) per member at (t, y),
         from one pass; a member whose Jacobian is non-finite is stopped too."""
         self.nfe += 1
-        rate, jacobian = member_jacobian(lambda y_: self.rates(t, y_), y)
+        if self.jacobian is not None:
+            rate, jacobian = self.jacobian(t, y)
+        else:
+            rate, jacobian = member_jacobian(lambda y_: self.rates(t, y_), y)
         self.stopped |= ~torch.isfinite(rate).all(dim=1) | ~torch.isfinite(jacobian).flatten(1).all(dim=1)
         stopped = self.stopped[:, None]
         return (torch.where(stopped, torch.zeros_like(rate), rate),
@@ -650,17 +682,17 @@ def _worst_member_rms(scaled_error: Tensor) -> Tensor:
 def _integrate_with_cost(
     problem: Problem,
     law: Callable[[Tensor], tuple[Tensor, ...]],
-    control: Callable[[tuple[Tensor, ...], Tensor], Tensor],
+    feedback: bool,
     x0: Tensor,
     params: Tensor | None,
     options: SolverOptions,
     skip: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, int]:
-    """Integrate [x, int L dt] from [x0, 0] under c = control(law(t), x).
+    """Integrate [x, int L dt] from [x0, 0] under the control law ``law(t)`` gives.
 
     ``law`` maps times (P,) to the (B, P, ...) tensors that fix the control law there (a
-    `StageCache` serves them to the integrator in blocks); ``control`` maps their (B, ...)
-    slices at one time and x (B, n) to c (B, m_u+m_v).
+    `StageCache` serves them to the integrator in blocks): (c,), the controls, or with
+    ``feedback`` (offset (..., m, 1), K (..., m, n)) for c = offset + K x.
     Members in ``skip`` (B,) are not integrated: they stay at x0 with cost NaN.
 
     Returns:
@@ -670,26 +702,45 @@ def _integrate_with_cost(
     cache = StageCache(law, problem.times, x0.dtype, reverse=False)
     flow = over_members(_flow_and_cost(problem), params, problem.batched)
 
+    def control(x: Tensor, t: Tensor) -> tuple[Tensor, Tensor | None]:  # c (B, m) and dc/dx (B, m, n) or None
+        here = cache(t)
+        if not feedback:
+            return here[0], None
+        return torch.baddbmm(here[0], here[1], x.unsqueeze(-1)).squeeze(-1), here[1]
+
     def rates(t: Tensor, y: Tensor) -> Tensor:
-        c = control(cache(t), y[:, :n])
+        c, _ = control(y[:, :n], t)
         return flow(y[:, :n], c[:, :m_u], c[:, m_u:], t)
 
+    def rates_and_jacobian(t: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+        x = y[:, :n]
+        c, gain = control(x, t)
+        return flow(x, c[:, :m_u], c[:, m_u:], t), flow_jacobian(problem, x, c, gain, t, params)
+
     y0 = torch.cat([x0, x0.new_zeros(x0.shape[0], 1)], dim=-1)
-    field = _Field(rates, y0, options.max_state, watch=n, cache=cache, skip=skip)
+    field = _Field(rates, y0, options.max_state, watch=n, cache=cache, skip=skip, jacobian=rates_and_jacobian)
     y = _integrate(field, problem.times, options).transpose(0, 1)  # (B, N+1, n+1)
     x = y[..., :n]
     cost = y[:, -1, n] + evaluate_over_members(problem.terminal_cost, x[:, -1], params=params)
     return x, torch.where(field.failed(y), torch.nan, cost), field.nfe
 
 
-def _open_loop(law: tuple[Tensor], x: Tensor) -> Tensor:
-    """`_integrate_with_cost`'s control for given controls: c (B, m)."""
-    return law[0]
-
-
-def _feedback(law: tuple[Tensor, Tensor], x: Tensor) -> Tensor:
-    """`_integrate_with_cost`'s control c = offset + K x, law = (offset (B, m, 1), K (B, m, n))."""
-    return torch.baddbmm(law[0], law[1], x.unsqueeze(-1)).squeeze(-1)
+def flow_jacobian(
+    problem: Problem, x: Tensor, c: Tensor, gain: Tensor | None, t: Tensor, params: Tensor | None
+) -> Tensor:
+    """d[F, L]/d[x, int L dt] (B, n+1, n+1) at x (B, n) under c = offset + gain x (c (B, m) its value,
+    gain (B, m, n), or None for given controls), at time t (): the chain rule through the
+    problem's own F_x, F_c (`dynamics_jacobians`: the quadrotor's closed forms) and L_z."""
+    n, m_u = problem.n, problem.m_u
+    at = (x[:, None], c[:, None, :m_u], c[:, None, m_u:], t.reshape(1), params)
+    F_x, F_u, F_v = (j[:, 0] for j in dynamics_jacobians(problem.dynamics, *at))
+    L_z = cost_expansion(problem.running_cost, *at)[1][:, 0]  # (B, n+m)
+    jacobian = x.new_zeros(x.shape[0], n + 1, n + 1)  # nothing depends on the cost column
+    jacobian[:, :n, :n], jacobian[:, n, :n] = F_x, L_z[:, :n]
+    if gain is not None:
+        jacobian[:, :n, :n] += torch.bmm(torch.cat([F_u, F_v], dim=-1), gain)
+        jacobian[:, n, :n] += torch.bmm(L_z[:, None, n:], gain).squeeze(1)
+    return jacobian
 
 
 def _flow_and_cost(problem: Problem) -> Callable:

@@ -59,6 +59,10 @@ class SolverOptions:
             a full one (gamma as given); either drops to 0 below ``mu_min``. A member whose
             mu_u passes ``mu_max`` is stalled. See `torch_gtddp.solver.damping`.
         mu_min, mu_max: the smallest non-zero and the largest mu of "adaptive".
+        mu_init: the mu_u every member starts with under "adaptive" (0, the default, or
+            in [mu_min, mu_max]): for a problem whose first steps are known to need damping
+            (the continuous flip from hover holds a step only from mu_u = 10), it saves
+            the rejected passes of the climb there.
         max_state: a rollout with any |x| above this, or non-finite, marks the member diverged.
         ode_solver: the continuous method's integrator: "dopri5" (torchdiffeq, explicit) or
             "rosenbrock23" (`torch_gtddp.continuous.rosenbrock`, linearly implicit, for stiff problems
@@ -96,6 +100,7 @@ class SolverOptions:
     regularization: str = "remark2"
     mu_min: float = 1e-2
     mu_max: float = 1e10
+    mu_init: float = 0.0
 
     def __post_init__(self) -> None:
         require_choice("forward_pass", self.forward_pass, FORWARD_PASSES)
@@ -117,6 +122,10 @@ class SolverOptions:
             raise ValueError(f"tol_expected: expected a number in [0, 1) (0: off), got {self.tol_expected!r}")
         if self.mu_max < self.mu_min:
             raise ValueError(f"mu_max: expected >= mu_min = {self.mu_min!r}, got {self.mu_max!r}")
+        in_range = isinstance(self.mu_init, (int, float)) and self.mu_min <= self.mu_init <= self.mu_max
+        if not (in_range or self.mu_init == 0):
+            raise ValueError(f"mu_init: expected 0 or a number in [mu_min, mu_max] = [{self.mu_min!r}, "
+                             f"{self.mu_max!r}], got {self.mu_init!r}")
         # Each formulation declares what it supports; they live above this module, which
         # they import, hence the import here.
         from torch_gtddp.core.method import require_supported

@@ -60,7 +60,7 @@ def solve(
         nominal, cost = method.initial(problem, options)
     else:
         nominal, cost = method.initial_from(problem, *_warm_start(problem, warm_start, method), options)
-    state = SolverState.start(nominal, cost, options.max_state)
+    state = SolverState.start(nominal, cost, options.max_state, options.mu_init if adaptive else 0.0)
     history, iteration_times, method_stats = [cost.clone()], [], []
 
     for it in range(1, options.max_iter + 1):

@@ -45,8 +45,9 @@ class SolverState:
     mu_v: Tensor
 
     @staticmethod
-    def start(nominal: Trajectory, cost: Tensor, max_state: float) -> "SolverState":
-        """Every member running, except those whose first nominal is not sane (diverged)."""
+    def start(nominal: Trajectory, cost: Tensor, max_state: float, mu_u: float = 0.0) -> "SolverState":
+        """Every member running, except those whose first nominal is not sane (diverged);
+        each starts with the minimiser's regularisation ``mu_u`` (the maximiser's at 0)."""
         sane = nominal.is_sane(max_state) & torch.isfinite(cost)
         zeros = torch.zeros_like(cost, dtype=torch.long)
         inf = torch.full_like(cost, float("inf"))
@@ -60,7 +61,7 @@ class SolverState:
             step=inf.clone(),
             clamped_u=zeros.clone(),
             clamped_v=zeros.clone(),
-            mu_u=torch.zeros_like(cost),
+            mu_u=torch.full_like(cost, mu_u),
             mu_v=torch.zeros_like(cost),
         )
 
