@@ -14,18 +14,15 @@ load average before and after; ``--out`` also writes flip_iteration.json there.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import statistics
 from pathlib import Path
 
 import torch
 
-from torch_gtddp import SolverOptions, solve
+from torch_gtddp import solve
 from torch_gtddp.models.quadrotor_flip import quadrotor_flip_problem
 from torch_gtddp.models.registry import PROBLEMS
-
-SOLVER_FIELDS = {f.name for f in dataclasses.fields(SolverOptions)}
 
 
 def _load() -> str:
@@ -33,13 +30,6 @@ def _load() -> str:
         return " ".join(Path("/proc/loadavg").read_text().split()[:3])
     except OSError:
         return "n/a"
-
-
-def registry_options(method: str, iterations: int, dt: float) -> SolverOptions:
-    """The quadrotor's registry settings for ``method``, as `solve quadrotor` builds them."""
-    defaults = PROBLEMS["quadrotor"].solver_defaults(method, {"dt": dt})
-    chosen = {name: value for name, value in defaults.items() if name in SOLVER_FIELDS}
-    return SolverOptions(**{**chosen, "method": method, "max_iter": iterations})
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -53,7 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     problem = quadrotor_flip_problem(dt=args.dt)
     figures = {"load_before": _load(), "dt": args.dt, "iterations": args.iterations, "threads": args.threads}
     for method in ("discrete", "continuous"):
-        result = solve(problem, options=registry_options(method, args.iterations, args.dt))
+        options = PROBLEMS["quadrotor"].solver_options(method, {"dt": args.dt}, max_iter=args.iterations)
+        result = solve(problem, options=options)
         times = result.stats["iteration_time_s"]
         steady = times[2:] or times
         figures[method] = {

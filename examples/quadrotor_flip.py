@@ -274,11 +274,10 @@ def main(argv: list[str] | None = None) -> int:
         problem = quadrotor_flip_problem(dt=dt, t_f=args.tf, adversary=adversary)
         iterations = args.continuous_max_iter if method == "continuous" else max_iter
         robust = method == "continuous" or not args.paper_steps
-        options = SolverOptions(method=method, max_iter=iterations, gamma=args.gamma, rtol=args.rtol,
-                                atol=args.rtol * 1e-2, ode_solver=args.ode_solver,
-                                step_rule="backtracking" if robust else "fixed",
-                                regularization="adaptive" if robust else "remark2",
-                                **PROBLEMS["quadrotor"].method_defaults.get(method, {}))
+        options = PROBLEMS["quadrotor"].solver_options(
+            method, {"dt": dt}, max_iter=iterations, gamma=args.gamma, rtol=args.rtol, atol=args.rtol * 1e-2,
+            ode_solver=args.ode_solver, step_rule="backtracking" if robust else "fixed",
+            regularization="adaptive" if robust else "remark2")
         tracked = method == "continuous" and args.continuous_start == "discrete"
         warm = solved.get("GT-DDP discrete") if tracked else None
         start = "from the discrete flip" if warm is not None else "from hover"

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
+from torch_gtddp.core.options import SolverOptions
 from torch_gtddp.core.problem import Problem
 from torch_gtddp.models.figure8 import figure8_problem
 from torch_gtddp.models.pendulum import pendulum_problem
@@ -13,6 +15,7 @@ from torch_gtddp.models.quadrotor_flip import STATE_NAMES as QUADROTOR_STATE_NAM
 from torch_gtddp.models.quadrotor_flip import quadrotor_flip_problem
 from torch_gtddp.models.vehicles import vehicle_params
 
+SOLVER_FIELDS = tuple(f.name for f in dataclasses.fields(SolverOptions))
 RV_FIGURE8 = 20.0  # the figure-eight maximiser's weight, in units of the minimiser's (see figure8_problem)
 
 
@@ -45,6 +48,13 @@ class ProblemSpec:
         """Every default of this problem for ``method``, given the factory's ``settings``:
         derived ones, then ``defaults``, then ``method_defaults``, each over the one before."""
         return {**self.derived_defaults(settings), **self.defaults, **self.method_defaults.get(method, {})}
+
+    def solver_options(self, method: str, settings: dict, **overrides) -> SolverOptions:
+        """`SolverOptions` for ``method`` from `solver_defaults` (its solver fields only: the
+        factory's keywords are not options), with ``overrides`` over them."""
+        defaults = self.solver_defaults(method, settings)
+        chosen = {name: defaults[name] for name in SOLVER_FIELDS if name in defaults}
+        return SolverOptions(**{**chosen, "method": method, **overrides})
 
 
 def _pendulum_member(problem: Problem, b: int) -> str:

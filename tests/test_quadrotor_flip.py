@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 
@@ -76,6 +75,12 @@ def test_registry_entry():
     assert spec.defaults == dict(dt=0.01, t_f=2.0, R_v=5e-4, spread=0.5, gamma=0.5, max_iter=50,
                                  step_rule="backtracking", regularization="adaptive",
                                  ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6)
+    # Options from the registry: the solver fields of derived, problem and method defaults, then overrides.
+    options = spec.solver_options("continuous", {"dt": 0.01}, rtol=1e-3)
+    assert (options.method, options.integrator, options.gamma, options.step_rule) == (
+        "continuous", "euler", 0.5, "backtracking")
+    assert (options.backtracks, options.max_state, options.mu_init, options.rtol) == (3, 1e4, 10.0, 1e-3)
+    assert spec.solver_options("discrete", {"dt": 0.01}).mu_init == 0.0
 
 
 def test_cli_solve_quadrotor_writes_json(tmp_path, capsys):
@@ -141,11 +146,8 @@ def test_reduced_continuous_flip_lowers_the_cost_over_50x_and_loops_2_pi():
     # 11 iterations take about 50 s. The hover cost in `_check_loop` holds for continuous
     # time too: the integrand is constant along hover.
     problem = quadrotor_flip_problem(dt=0.02, t_f=1.5)
-    defaults = PROBLEMS["quadrotor"].solver_defaults("continuous", {"dt": problem.dt})
-    fields = {f.name for f in dataclasses.fields(SolverOptions)}
-    options = {**{k: v for k, v in defaults.items() if k in fields}, "method": "continuous", "rtol": 1e-3,
-               "max_iter": 11}
-    result = solve(problem, options=SolverOptions(**options))
+    options = PROBLEMS["quadrotor"].solver_options("continuous", {"dt": problem.dt}, rtol=1e-3, max_iter=11)
+    result = solve(problem, options=options)
     assert result.method == "continuous" and result.status[0].value in ("max_iterations", "stalled")
     assert float(result.cost_history[0, 0]) == pytest.approx(
         0.5 * 1e7 * TWO_PI**2 + 0.5 * 1e5 * TWO_PI**2 * problem.t_f, rel=1e-6
