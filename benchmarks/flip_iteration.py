@@ -1,11 +1,12 @@
 """Continuous against discrete GT-DDP per iteration on the quadrotor flip (issue 10's aim: under 3x).
 
-    python benchmarks/flip_iteration.py [--iterations 8] [--dt 0.01] [--threads 1] [--out DIR]
+    python benchmarks/flip_iteration.py [--iterations 8] [--dt 0.01] [--batch 1] [--threads 1] [--out DIR]
 
 Both methods solve the flip from hover with the registry's settings for the quadrotor
 (`torch_gtddp.models.registry.PROBLEMS["quadrotor"]`: backtracking, adaptive regularisation,
 and for the continuous method rosenbrock23 at rtol 1e-4 with its `method_defaults`), at
-B = 1, for ``--iterations`` iterations each. Prints each method's seconds per iteration
+B = 1 (``--batch B``: B starts spread as the registry spreads them, 0.5), for
+``--iterations`` iterations each. Prints each method's seconds per iteration
 (all, and the median after the first two, where the continuous method's mu still climbs),
 their ratio, the continuous method's right-hand-side evaluations per iteration, and the
 load average before and after; ``--out`` also writes flip_iteration.json there.
@@ -32,16 +33,31 @@ def _load() -> str:
         return "n/a"
 
 
+def _span(values: torch.Tensor) -> str:
+    low, high = float(values.min()), float(values.max())
+    return f"{low:.4e}" if low == high else f"{low:.4e} to {high:.4e}"
+
+
+def _statuses(status: list) -> str:
+    counts: dict[str, int] = {}
+    for s in status:
+        counts[s.value] = counts.get(s.value, 0) + 1
+    return ", ".join(f"{name} x{count}" if len(status) > 1 else name for name, count in counts.items())
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--iterations", type=int, default=8)
     parser.add_argument("--dt", type=float, default=0.01)
+    parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    problem = quadrotor_flip_problem(dt=args.dt)
-    figures = {"load_before": _load(), "dt": args.dt, "iterations": args.iterations, "threads": args.threads}
+    spread = PROBLEMS["quadrotor"].defaults["spread"]
+    problem = quadrotor_flip_problem(dt=args.dt, batch=args.batch, spread=spread)
+    figures = {"load_before": _load(), "dt": args.dt, "iterations": args.iterations, "batch": args.batch,
+               "threads": args.threads}
     for method in ("discrete", "continuous"):
         options = PROBLEMS["quadrotor"].solver_options(method, {"dt": args.dt}, max_iter=args.iterations)
         result = solve(problem, options=options)
@@ -50,14 +66,14 @@ def main(argv: list[str] | None = None) -> int:
         figures[method] = {
             "iteration_s": times,
             "median_after_two_s": statistics.median(steady),
-            "cost": float(result.cost[0]),
-            "status": result.status[0].value,
+            "cost": result.cost.tolist(),
+            "status": [status.value for status in result.status],
             "nfe_per_iteration": [b + f for b, f in zip(result.stats.get("nfe_backward", []),
                                                         result.stats.get("nfe_forward", []))],
         }
         print(f"{method:<10}: {len(times)} iterations, median {figures[method]['median_after_two_s']:.3f} s "
-              f"after the first two (all: {', '.join(f'{t:.2f}' for t in times)}); J = {figures[method]['cost']:.4e}, "
-              f"{figures[method]['status']}", flush=True)
+              f"after the first two (all: {', '.join(f'{t:.2f}' for t in times)}); J = {_span(result.cost)}, "
+              f"{_statuses(result.status)}", flush=True)
     ratio = figures["continuous"]["median_after_two_s"] / figures["discrete"]["median_after_two_s"]
     figures["ratio"], figures["load_after"] = ratio, _load()
     print(f"continuous / discrete per iteration: {ratio:.1f}x (aim: under 3x); right-hand-side evaluations per "

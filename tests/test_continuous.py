@@ -422,3 +422,22 @@ def test_the_continuous_method_damps_the_maximiser_at_least_as_much_as_the_minim
     # batch shares dopri5's step); member 2 gets mu_v = 1.5, not 0.5.
     torch.testing.assert_close(through_method.K[:2], as_given.K[:2], rtol=1e-6, atol=1e-8)
     assert (through_method.K[2] - as_given.K[2]).abs().max() > 1e-3
+
+
+def test_the_forward_pass_leaves_the_nominal_its_own_controls_fly():
+    # The closed loop's states are not what the linear interpolant of its control samples
+    # flies (the law is not linear between grid times): on the pendulum they differ by
+    # 0.04 rad. The nominal the forward pass returns, and its cost, are those controls' own
+    # flight, here against a rollout 1e4 times tighter.
+    problem = pendulum_problem(batch=2)
+    options = SolverOptions(method="continuous")
+    nominal, _ = continuous.initial(problem, options)
+    policy = continuous.backward(problem, nominal, problem.params, options)
+    flown, _, _ = continuous.policy_rollout(problem, nominal, policy, problem.params, options)
+    new, cost = continuous.forward(problem, nominal, policy, problem.params, options)
+    tight = dataclasses.replace(options, rtol=1e-12, atol=1e-14)
+    reference, reference_cost, _ = continuous.rollout(problem, problem.x0, new.u, new.v, problem.params, tight)
+    torch.testing.assert_close(new.x, reference.x, rtol=0, atol=1e-6)
+    torch.testing.assert_close(cost, reference_cost, rtol=1e-7, atol=0)
+    assert torch.equal(new.u, flown.u) and torch.equal(new.v, flown.v)
+    assert float((flown.x - reference.x).abs().max()) > 1e-2

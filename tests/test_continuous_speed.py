@@ -2,8 +2,8 @@
 
 - `value_rates` (the value ODEs (17) as one matrix Riccati equation in z = [1, dx]) against
   the local game solved term by term (`_LocalGame`, `saddle.value_expansion`).
-- The rosenbrock integrator's closed-form Jacobians (`value_rates_and_jacobian`,
-  `flow_jacobian`) against autodiff.
+- The rosenbrock integrator's closed-form Jacobians against autodiff: `flow_jacobian`, and
+  `value_rates_and_jacobian` through the shifted solves (Bartels-Stewart) it serves.
 - `_integrate`'s single dopri5 call over the grid: no step straddles a grid time, and the
   result matches a closed form.
 - The pendulum's J at the default tolerance against a tight-tolerance solve and today's J.
@@ -65,20 +65,45 @@ def test_value_rates_equal_the_local_game_term_by_term(regularize):
         torch.testing.assert_close(fused, plain, rtol=1e-12, atol=1e-12)
 
 
-def test_value_jacobian_in_closed_form_equals_autodiff():
+@pytest.mark.parametrize("dtype", [F64, torch.float32])
+@pytest.mark.parametrize("c", [1e-3, -0.4, 3.0])
+def test_value_jacobian_solves_the_shifted_systems_of_the_autodiff_jacobian(c, dtype):
+    # The rosenbrock step's (I - c J) x = r, by Bartels-Stewart on the Lyapunov operator,
+    # against a dense solve with J from autodiff; both signs of c (backward passes step
+    # with h < 0), a large one where the shifted operator is far from I. The integrator's
+    # right-hand sides are symmetric in V_hat, as are y and r here.
     B, n, m_u, m_v = 5, 3, 2, 2
     (F_x, F_c, L, L_z, L_zz), _ = _random_game(B, n, m_u, m_v)
     L_zz[-1] = L_zz[0]
     coefficients = continuous.value_coefficients(
         F_x[:, None], F_c[:, None], L[:, None], L_z[:, None], L_zz[:, None], None, m_u, 1e-8, 1e-8
     )
-    coefficients = [c[:, 0] for c in coefficients]
-    # Any y, not only symmetric V_hat: the integrator's Jacobian is taken in all (n+1)^2 entries.
-    y = torch.randn(B, 1 + (n + 1) ** 2, dtype=F64, generator=torch.Generator().manual_seed(1))
+    coefficients = [c_[:, 0] for c_ in coefficients]
+    g = torch.Generator().manual_seed(1)
+
+    def symmetric():
+        W = torch.randn(B, n + 1, n + 1, dtype=F64, generator=g)
+        return torch.cat([torch.randn(B, 1, dtype=F64, generator=g), (W + W.mT).flatten(1)], dim=-1)
+
+    y = symmetric()
     rates, jacobian = continuous.value_rates_and_jacobian(*coefficients, y)
     reference_rates, reference = member_jacobian(lambda y_: continuous.value_rates(*coefficients, y_), y)
     torch.testing.assert_close(rates, reference_rates, rtol=0, atol=0)
-    torch.testing.assert_close(jacobian, reference, rtol=1e-12, atol=1e-12 * float(reference.abs().max()))
+    r = symmetric()
+    expected = torch.linalg.solve(torch.eye(r.shape[1], dtype=F64) - c * reference, r)
+    if dtype != F64:  # the same game in float32: the Schur form and the solves in single precision
+        jacobian = continuous.value_rates_and_jacobian(*[c_.to(dtype) for c_ in coefficients], y.to(dtype))[1]
+    x = jacobian.shifted_solver(c)(r.to(dtype))
+    assert x.dtype == dtype
+    tolerance = 1e-10 if dtype == F64 else 1e-4
+    torch.testing.assert_close(x.to(F64), expected, rtol=tolerance, atol=tolerance * float(expected.abs().max()))
+    # A stopped member's rows are zero, even where its Jacobian was not finite: (I - c 0) x = r.
+    stopped = torch.tensor([False, True, False, False, False])
+    jacobian.M_t[1, 0, 0] = float("nan")
+    assert jacobian.finite().tolist() == [True, False, True, True, True]
+    jacobian = type(jacobian)(jacobian.M_t, jacobian.g)  # a fresh one: no Schur form computed yet
+    torch.testing.assert_close(jacobian.without(stopped).shifted_solver(c)(r.to(dtype))[1], r[1].to(dtype),
+                               rtol=tolerance, atol=tolerance)
 
 
 @pytest.mark.parametrize("problem", ["quadrotor", "pendulum"])

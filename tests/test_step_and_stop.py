@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 import torch
+from torch import Tensor
 
 from torch_gtddp import Problem, SolverOptions, Status, solve
+from torch_gtddp.core.trajectory import Policy, Trajectory
 from torch_gtddp.models.pendulum import pendulum_problem
 from torch_gtddp.solver.state import expected_change_converged
+from torch_gtddp.solver.step import take_step
 
 F64 = torch.float64
 FAST = SolverOptions(gamma=1.0, step_rule="backtracking", tol_expected=1e-10)
@@ -79,3 +83,38 @@ def test_a_small_prediction_alone_does_not_stop_a_member():
 def test_tol_expected_is_checked(value):
     with pytest.raises(ValueError, match="^tol_expected:"):
         SolverOptions(tol_expected=value)
+
+
+class _ScriptedMethod:
+    """A `Method` whose forward pass misses the local model by a set relative amount: the
+    trial cost at gamma is J + gamma (2 - gamma) E + miss * |J| (member by member)."""
+
+    def __init__(self, accuracy: float, miss: Tensor):
+        self.accuracy, self.miss = accuracy, miss
+
+    def cost_accuracy(self, options):
+        return self.accuracy
+
+    def forward(self, problem, nominal, policy, params, options):
+        J, E = nominal.x[:, 0, 0], policy.expected_change
+        miss = self.miss[nominal.x[:, 0, 1].long()]  # which member: its index rides in x
+        return nominal, J + options.gamma * (2 - options.gamma) * E + miss * J.abs()
+
+
+def test_backtracking_accepts_agreement_to_the_methods_cost_accuracy_and_no_closer():
+    # A prediction far below the accuracy of J (E = -1e-9 J): only the floor can accept the
+    # step. A continuous method's J is integrated to rtol, so its floor is rtol (1e-4 here);
+    # a miss of 0.5e-4 J is accepted at the first gamma, 2e-4 J at none; a discrete method
+    # (exact J) accepts neither.
+    B = 2
+    J = torch.tensor([1e6, 1e6], dtype=F64)
+    nominal = Trajectory(torch.stack([J, torch.arange(B, dtype=F64)], -1)[:, None, :],
+                         torch.zeros(B, 1, 1, dtype=F64), torch.zeros(B, 1, 0, dtype=F64))
+    policy = Policy.feedback(torch.zeros(B, 1, 1, 2, dtype=F64))
+    policy = dataclasses.replace(policy, expected_change=-1e-9 * J)
+    options = SolverOptions(step_rule="backtracking", gamma=1.0, backtracks=2)
+    miss = torch.tensor([0.5e-4, 2e-4], dtype=F64)
+    for accuracy, accepted in ((1e-4, [True, False]), (0.0, [False, False])):
+        _, _, gamma = take_step(_ScriptedMethod(accuracy, miss), None, nominal, J, policy, None, options)
+        assert (gamma > 0).tolist() == accepted
+        assert gamma[0] == (1.0 if accepted[0] else 0.0)

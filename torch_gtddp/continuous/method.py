@@ -29,9 +29,13 @@ Passes.
   interpolated nominal, Q_cc^{-1}) a `stages.StageCache` evaluates, for the whole batch, at
   many stage times per vmapped call (`value_coefficients`).
 - forward "nonlinear": (1) under u = u_bar + gamma*l_u + K_u (x - x_bar), v likewise, as
-  c = offset(t) + K(t) x with the offset folded once per stage time (a `StageCache` again),
-  the running cost integrated alongside (state [x, int L dt]); the new controls are the
-  policy's values at the grid times.
+  c = offset(t) + K(t) x with the offset folded once per stage time (a `StageCache` again);
+  the new controls are the policy's values at the grid times, and the new nominal is what
+  they fly: (1) integrated again under them, open loop, with the running cost alongside
+  (state [x, int L dt]). Between grid times the law that flew and the linear interpolant of
+  its samples differ by O(dt^2): the flown states are not what the nominal's controls fly,
+  and the value ODEs (which linearise about those controls) and the step rule's reference
+  cost would describe two trajectories (`flown_nominal`).
 - forward "linearized": Algorithm 1, lines 8-10: (8) for dx under dc = l + K dx, then
   c_bar += gamma*dc at the grid times, then an open-loop rollout of (1) with its cost.
 
@@ -52,6 +56,7 @@ from torchdiffeq import odeint
 
 from torch_gtddp.continuous import rosenbrock
 from torch_gtddp.continuous.interpolation import NominalPath, linear, locate, time_major
+from torch_gtddp.continuous.lyapunov import LyapunovJacobian
 from torch_gtddp.continuous.stages import StageCache
 from torch_gtddp.core import smallmat
 from torch_gtddp.core.checks import require_definite
@@ -109,7 +114,7 @@ def initial_from(problem: Problem, warm: Trajectory, K: Tensor, options: SolverO
     c = c_w + K (x - x_w) from x0 = ``warm.x[:, 0]``, K (B, N+1, m, n), integrated like the
     nonlinear forward pass; and its cost. Raises like `initial`."""
     _refuse_bounds(problem)
-    traj, cost, _ = policy_rollout(problem, warm, Policy.feedback(K), problem.params, options)
+    traj, cost, _ = flown_nominal(problem, warm, Policy.feedback(K), problem.params, options)
     _require_saddle_curvature(problem, traj, traj.is_sane(options.max_state) & torch.isfinite(cost))
     return traj, cost
 
@@ -169,7 +174,7 @@ def value_path(
     def rates(t: Tensor, y: Tensor) -> Tensor:  # -[(17a) less L, (17a-c)] for [E, V_hat]
         return value_rates(*coefficients(t), y)
 
-    def rates_and_jacobian(t: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+    def rates_and_jacobian(t: Tensor, y: Tensor) -> tuple[Tensor, LyapunovJacobian]:
         return value_rates_and_jacobian(*coefficients(t), y)
 
     V, V_x, V_xx = terminal_expansion(problem.terminal_cost, nominal.x[:, -1], params)  # (18a-c)
@@ -292,26 +297,23 @@ def value_rates(minus_T: Tensor, minus_L_tilde: Tensor, H: Tensor, y: Tensor) ->
     return torch.cat([-dV, (minus_A + minus_A.mT).flatten(1)], dim=-1)
 
 
-def value_rates_and_jacobian(minus_T: Tensor, minus_L_tilde: Tensor, H: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
-    """`value_rates` (B, D) and its Jacobian d rates / d y (B, D, D), D = 1+(n+1)^2, in closed form.
+def value_rates_and_jacobian(
+    minus_T: Tensor, minus_L_tilde: Tensor, H: Tensor, y: Tensor
+) -> tuple[Tensor, LyapunovJacobian]:
+    """`value_rates` (B, D) and its Jacobian d rates / d y, D = 1+(n+1)^2, in closed form.
 
     With M = F_hat + G_hat [l, K] the closed loop of the local game, a change W of V_hat
     changes R by G_hat'W, and since the saddle point makes the rates stationary in [l, K],
-    -d(A + A') = -(M'W + W'M): a Lyapunov operator, (n+1)^2 square. The corner rate
-    Q_c'HQ_c/2 changes by (G_hat H Q_c)'W[:, 0]; nothing depends on E. The rosenbrock
-    integrator needs this once per step, where autodiff would take (n+1)^2 reverse passes.
+    -d(A + A') = -(M'W + W'M): a Lyapunov operator, held as M' (`LyapunovJacobian`, whose
+    shifted solves take a Schur form of M' where a dense J would take an LU of D x D). The
+    corner rate Q_c'HQ_c/2 changes by (G_hat H Q_c)'W[:, 0]; nothing depends on E.
     """
     B, k = y.shape[0], minus_T.shape[-1]
     minus_G_t = minus_T[:, k:]  # -G_hat' (B, m, k)
     H_R = torch.bmm(H, torch.baddbmm(minus_L_tilde[:, k:], minus_G_t, y[:, 1:].reshape(B, k, k)))  # -HR
     M_t = -minus_T[:, :k] - torch.bmm(H_R.mT, minus_G_t)  # M' (B, k, k)
-    eye = torch.eye(k, dtype=y.dtype, device=y.device)
-    # J[(i, j), (a, b)] = -(M'[i, a] delta_jb + delta_ib M'[j, a]), row-major vec of V_hat.
-    lyapunov = torch.einsum("zia,jb->zijab", M_t, eye) + torch.einsum("ib,zja->zijab", eye, M_t)
-    jacobian = y.new_zeros(B, 1 + k * k, 1 + k * k)
-    jacobian[:, 1:, 1:] = -lyapunov.reshape(B, k * k, k * k)
-    jacobian[:, 0, 1 :: k] = torch.bmm(minus_G_t.mT, H_R[:, :, :1]).squeeze(-1)  # columns W[c, 0]
-    return value_rates(minus_T, minus_L_tilde, H, y), jacobian
+    g = torch.bmm(minus_G_t.mT, H_R[:, :, :1]).squeeze(-1)  # the E row, on W[:, 0]
+    return value_rates(minus_T, minus_L_tilde, H, y), LyapunovJacobian(M_t, g)
 
 
 def backward(
@@ -370,7 +372,7 @@ def forward(
     Adds its function evaluations to ``policy.stats["nfe_forward"]``.
     """
     if options.forward_pass == "nonlinear":
-        traj, cost, nfe = policy_rollout(problem, nominal, policy, params, options)
+        traj, cost, nfe = flown_nominal(problem, nominal, policy, params, options)
     else:
         u, v, nfe_update = linearized_update(problem, nominal, policy, params, options)
         traj, cost, nfe = rollout(problem, nominal.x[:, 0], u, v, params, options)
@@ -380,10 +382,30 @@ def forward(
     return traj, cost
 
 
+def flown_nominal(
+    problem: Problem, nominal: Trajectory, policy: Policy, params: Tensor | None, options: SolverOptions
+) -> tuple[Trajectory, Tensor, int]:
+    """The nominal the nonlinear forward pass leaves: `policy_rollout`'s controls, and the
+    states and cost (B,) they give under `rollout`, so that the value ODEs (which linearise
+    about piecewise-linear controls) and the cost describe one trajectory. A member whose
+    closed-loop pass failed is not integrated again (cost NaN).
+
+    Returns:
+        the trajectory, its cost (B,) and the function evaluations of both integrations.
+    """
+    flown, closed_loop_cost, nfe = policy_rollout(problem, nominal, policy, params, options)
+    traj, cost, nfe_open = rollout(problem, nominal.x[:, 0], flown.u, flown.v, params, options,
+                                   skip=~torch.isfinite(closed_loop_cost))
+    return traj, cost, nfe + nfe_open
+
+
 def rollout(
-    problem: Problem, x0: Tensor, u: Tensor, v: Tensor, params: Tensor | None, options: SolverOptions
+    problem: Problem, x0: Tensor, u: Tensor, v: Tensor, params: Tensor | None, options: SolverOptions,
+    skip: Tensor | None = None,
 ) -> tuple[Trajectory, Tensor, int]:
     """(1) under the piecewise-linear controls u (B, N+1, m_u), v (B, N+1, m_v) from x0 (B, n).
+
+    ``skip`` (B,): members not to integrate (cost NaN), besides those with non-finite controls.
 
     Returns:
         the trajectory, its cost (B,) (NaN for a member whose integration failed) and the
@@ -395,7 +417,7 @@ def rollout(
     def controls_at(t: Tensor) -> tuple[Tensor]:  # c (B, P, m) at times t (P,)
         return (linear(c_samples, *locate(t, problem.dt, problem.num_steps)),)
 
-    skip = ~torch.isfinite(c).flatten(1).all(dim=1)
+    skip = ~torch.isfinite(c).flatten(1).all(dim=1) | (False if skip is None else skip)
     x, cost, nfe = _integrate_with_cost(problem, controls_at, False, x0, params, options, skip=skip)
     return Trajectory(x, u, v), cost, nfe
 
@@ -403,7 +425,7 @@ def rollout(
 def policy_rollout(
     problem: Problem, nominal: Trajectory, policy: Policy, params: Tensor | None, options: SolverOptions
 ) -> tuple[Trajectory, Tensor, int]:
-    """The nonlinear forward pass: (1) under c = c_bar + gamma*l + K (x - x_bar), c = [u, v].
+    """The nonlinear forward pass's flight: (1) under c = c_bar + gamma*l + K (x - x_bar), c = [u, v].
 
     l, K and c_bar are interpolated linearly between the grid times, x_bar by `NominalPath`.
     The new controls are the policy's values at the grid times.
@@ -532,8 +554,8 @@ class _Field:
     zero: it stays put and no longer steers the shared step. (Deciding at step starts keeps
     the rates of one step attempt consistent: a member stopped between its stages would be
     a discontinuity the error control could only answer by shrinking the step to nothing.)
-    ``jacobian``: (t, y) -> (rates, d rates / dy) in closed form, for `rate_and_jacobian`;
-    None: by autodiff (`member_jacobian`).
+    ``jacobian``: (t, y) -> (rates, d rates / dy as a `rosenbrock.Jacobian`) in closed form,
+    for `rate_and_jacobian`; None: by autodiff (`member_jacobian`).
     """
 
     def __init__(
@@ -544,7 +566,7 @@ class _Field:
         watch: int | None = None,
         cache: StageCache | None = None,
         skip: Tensor | None = None,
-        jacobian: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]] | None = None,
+        jacobian: Callable[[Tensor, Tensor], tuple[Tensor, rosenbrock.Jacobian]] | None = None,
     ):
         self.rates, self.limit, self.watch, self.cache, self.nfe = rates, limit, watch, cache, 0
         self.jacobian = jacobian
@@ -564,18 +586,17 @@ class _Field:
         self.stopped |= ~torch.isfinite(rate).all(dim=1)
         return rate.masked_fill(self.stopped[:, None], 0.0)
 
-    def rate_and_jacobian(self, t: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
-        """The rate (B, D), as a call gives it, and d rate / dy (B, D, D) per member at (t, y),
-        from one pass; a member whose Jacobian is non-finite is stopped too."""
+    def rate_and_jacobian(self, t: Tensor, y: Tensor) -> tuple[Tensor, rosenbrock.Jacobian]:
+        """The rate (B, D), as a call gives it, and d rate / dy per member at (t, y), from one
+        pass; a member whose Jacobian is non-finite is stopped too."""
         self.nfe += 1
         if self.jacobian is not None:
             rate, jacobian = self.jacobian(t, y)
         else:
-            rate, jacobian = member_jacobian(lambda y_: self.rates(t, y_), y)
-        self.stopped |= ~torch.isfinite(rate).all(dim=1) | ~torch.isfinite(jacobian).flatten(1).all(dim=1)
-        stopped = self.stopped[:, None]
-        return (torch.where(stopped, torch.zeros_like(rate), rate),
-                torch.where(stopped[..., None], torch.zeros_like(jacobian), jacobian))
+            rate, matrix = member_jacobian(lambda y_: self.rates(t, y_), y)
+            jacobian = rosenbrock.DenseJacobian(matrix)
+        self.stopped |= ~torch.isfinite(rate).all(dim=1) | ~jacobian.finite()
+        return rate.masked_fill(self.stopped[:, None], 0.0), jacobian.without(self.stopped)
 
     def callback_step(self, t0: Tensor, y0: Tensor, dt: Tensor) -> None:
         """torchdiffeq calls this as each step attempt starts, from an accepted state ``y0``.
@@ -712,10 +733,11 @@ def _integrate_with_cost(
         c, _ = control(y[:, :n], t)
         return flow(y[:, :n], c[:, :m_u], c[:, m_u:], t)
 
-    def rates_and_jacobian(t: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+    def rates_and_jacobian(t: Tensor, y: Tensor) -> tuple[Tensor, rosenbrock.DenseJacobian]:
         x = y[:, :n]
         c, gain = control(x, t)
-        return flow(x, c[:, :m_u], c[:, m_u:], t), flow_jacobian(problem, x, c, gain, t, params)
+        jacobian = rosenbrock.DenseJacobian(flow_jacobian(problem, x, c, gain, t, params))
+        return flow(x, c[:, :m_u], c[:, m_u:], t), jacobian
 
     y0 = torch.cat([x0, x0.new_zeros(x0.shape[0], 1)], dim=-1)
     field = _Field(rates, y0, options.max_state, watch=n, cache=cache, skip=skip, jacobian=rates_and_jacobian)
@@ -790,6 +812,10 @@ class ContinuousMethod:
     @staticmethod
     def control_samples(num_steps: int) -> int:
         return num_steps + 1  # piecewise-linear controls: a sample at every grid time
+
+    @staticmethod
+    def cost_accuracy(options: SolverOptions) -> float:
+        return options.rtol  # J is integrated with the states, to the ODE tolerance
 
     initial = staticmethod(initial)
     initial_from = staticmethod(initial_from)

@@ -7,9 +7,11 @@ size is set by accuracy alone, where an explicit method such as dopri5 is held t
 |h lambda| < 3.3 by the fastest mode. Continuous GT-DDP needs this for stiff games: the
 quadrotor flip's value ODEs (17) have modes near 1e4 1/s, which hold dopri5 to 2e-4 s steps.
 
-The members of a batch are independent, so J is block diagonal: one (D, D) block per member,
-(B, D, D) in all, factorised by a batched LU. As in dopri5 the batch shares one step, set
-by the worst member's error.
+The members of a batch are independent, so J is block diagonal: one (D, D) block per member.
+The field hands it over as a `Jacobian`, which solves the shifted systems itself: a
+`DenseJacobian` (B, D, D) by a batched LU, the value ODEs' Lyapunov operator by
+Bartels-Stewart (`lyapunov`). As in dopri5 the batch shares one step, set by the worst
+member's error.
 """
 
 from __future__ import annotations
@@ -25,6 +27,34 @@ _E32 = 6 + math.sqrt(2)
 _SAFETY, _MIN_FACTOR, _MAX_FACTOR = 0.8, 0.2, 5.0
 
 
+class Jacobian(Protocol):
+    """df/dy of a batch at a step's start, in whatever form solves its shifted systems best."""
+
+    def finite(self) -> Tensor: ...  # (B,) members whose Jacobian is finite
+
+    def without(self, stopped: Tensor) -> Jacobian: ...  # the stopped (B,) members' rows zero
+
+    def shifted_solver(self, c: float) -> Callable[[Tensor], Tensor]: ...  # r (B, D) -> (I - c J)^{-1} r
+
+
+class DenseJacobian:
+    """A `Jacobian` held as its matrices (B, D, D), solved by a batched LU."""
+
+    def __init__(self, matrix: Tensor):
+        self.matrix = matrix
+
+    def finite(self) -> Tensor:
+        return torch.isfinite(self.matrix).flatten(1).all(1)
+
+    def without(self, stopped: Tensor) -> DenseJacobian:
+        return DenseJacobian(torch.where(stopped[:, None, None], torch.zeros_like(self.matrix), self.matrix))
+
+    def shifted_solver(self, c: float) -> Callable[[Tensor], Tensor]:
+        eye = torch.eye(self.matrix.shape[-1], dtype=self.matrix.dtype, device=self.matrix.device)
+        lu, pivots = torch.linalg.lu_factor(eye - c * self.matrix)
+        return lambda rhs: torch.linalg.lu_solve(lu, pivots, rhs.unsqueeze(-1)).squeeze(-1)
+
+
 class StiffField(Protocol):
     """The right-hand side `integrate` drives (`continuous._Field` is one).
 
@@ -37,7 +67,7 @@ class StiffField(Protocol):
 
     def __call__(self, t: Tensor, y: Tensor) -> Tensor: ...  # (B, D)
 
-    def rate_and_jacobian(self, t: Tensor, y: Tensor) -> tuple[Tensor, Tensor]: ...  # (B, D), (B, D, D)
+    def rate_and_jacobian(self, t: Tensor, y: Tensor) -> tuple[Tensor, Jacobian]: ...  # (B, D) and df/dy
 
     def start_step(self, y: Tensor) -> None: ...  # a step begins at the accepted state y
 
@@ -108,19 +138,14 @@ def integrate(
 
 
 def _attempt(
-    field: StiffField, t: Tensor, y: Tensor, f0: Tensor, jacobian: Tensor, h: float, shift: float
+    field: StiffField, t: Tensor, y: Tensor, f0: Tensor, jacobian: Jacobian, h: float, shift: float
 ) -> tuple[Tensor, Tensor]:
     """One ode23s step of size h from (t[0], y) (B, D); returns y_new and its error estimate.
 
     t = [t0, t0 + shift, t0 + h/2, t0 + h]; the time derivative of f is a forward difference
     over ``shift``.
     """
-    eye = torch.eye(y.shape[-1], dtype=y.dtype, device=y.device)
-    lu, pivots = torch.linalg.lu_factor(eye - (h * _D) * jacobian)
-
-    def solve(rhs: Tensor) -> Tensor:
-        return torch.linalg.lu_solve(lu, pivots, rhs.unsqueeze(-1)).squeeze(-1)
-
+    solve = jacobian.shifted_solver(h * _D)
     f_t = (field(t[1], y) - f0) / shift
     k1 = solve(f0 + (h * _D) * f_t)
     f1 = field(t[2], y + (0.5 * h) * k1)

@@ -30,6 +30,11 @@ class Method(Protocol):
         """How many control samples a nominal of N = ``num_steps`` intervals keeps."""
         ...
 
+    def cost_accuracy(self, options: SolverOptions) -> float:
+        """The relative error of the costs it returns beyond rounding, 0 for exact ones: the
+        step rule cannot ask the actual change of J to agree with the model more closely."""
+        ...
+
     def initial(self, problem: Problem, options: SolverOptions) -> tuple[Trajectory, Tensor]:
         """The first nominal, from ``problem.u_init`` / ``v_init``, and its cost."""
         ...

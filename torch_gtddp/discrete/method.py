@@ -122,6 +122,10 @@ class DiscreteMethod:
     def control_samples(num_steps: int) -> int:
         return num_steps
 
+    @staticmethod
+    def cost_accuracy(options: SolverOptions) -> float:
+        return 0.0  # J is a sum over the knots, exact to rounding
+
     initial = staticmethod(initial)
     initial_from = staticmethod(initial_from)
     backward = staticmethod(backward)

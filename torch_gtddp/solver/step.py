@@ -5,7 +5,8 @@ cost-decrease test is wrong (the maximiser's step raises the cost): it halves ga
 the rollout is sane and the actual change of J agrees with the local model's prediction
 gamma*(2 - gamma)*E (eq. 34's terms, E = `Policy.expected_change`; its linear and quadratic
 parts are 2*gamma*E and -gamma^2*E) to within ``options.model_agreement`` of the size of
-those parts.
+those parts, or to the accuracy of J (`Method.cost_accuracy`: rounding for the discrete
+method, the integration tolerance rtol for the continuous one).
 As gamma shrinks the model error falls like gamma^2 while the terms fall like gamma, so a
 smooth problem accepts some step; a member that accepts none keeps its nominal and is
 reported stalled: the local model no longer predicts its game (with
@@ -50,7 +51,9 @@ def take_step(
     new, new_cost = nominal, cost.clone()
     pending = torch.arange(B, device=cost.device)
     E = policy.expected_change
-    eps = torch.finfo(cost.dtype).eps
+    # Agreement to rounding, or to the integration error of a continuous J: below it the
+    # actual change is noise, and asking for more would stall a member at that noise.
+    floor = max(100 * torch.finfo(cost.dtype).eps, method.cost_accuracy(options))
     for attempt in range(options.backtracks + 1):
         gamma = options.gamma * 0.5**attempt
         # The first try is for every member: no copies of the nominal and the policy.
@@ -63,7 +66,7 @@ def take_step(
         size = gamma * (2 + gamma) * E[pending].abs()
         error = (trial_cost - cost[pending] - predicted).abs()
         sane = trial.is_sane(options.max_state) & torch.isfinite(trial_cost)
-        accept = sane & (error <= options.model_agreement * size + 100 * eps * cost[pending].abs())
+        accept = sane & (error <= options.model_agreement * size + floor * cost[pending].abs())
         if everyone and bool(accept.all()):  # the usual case near the optimum: the full step for all
             return trial, trial_cost, torch.full_like(cost, gamma)
         chosen = pending[accept]
