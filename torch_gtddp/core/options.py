@@ -29,7 +29,8 @@ class SolverOptions:
             4-5 iterations where the paper's gamma = 0.8 takes 14, and mpc.pytorch 9.
         backtracks: most halvings of gamma per iteration under "backtracking".
         model_agreement: accepted |actual - predicted change| relative to the size of the
-            predicted terms, under "backtracking".
+            predicted terms, under "backtracking"; a change that agrees to J's own accuracy
+            (the continuous method's: rtol |J|) is accepted too.
         forward_pass: "nonlinear" rolls the true dynamics out under
             u = u_bar + gamma*l_u + K_u dx; "linearized" is Algorithm 1: propagate the
             linearised dx under du = l_u + K_u dx, then u_bar += gamma*du.
