@@ -8,14 +8,16 @@ and for the continuous method rosenbrock23 at rtol 1e-4 with its `method_default
 B = 1 (``--batch B``: B starts spread as the registry spreads them, 0.5), for
 ``--iterations`` iterations each. Prints each method's seconds per iteration
 (all, and the median after the first two, where the continuous method's mu still climbs),
-their ratio, the continuous method's right-hand-side evaluations per iteration, and the
-load average before and after; ``--out`` also writes flip_iteration.json there.
+the worst member's distance from the loop's goal (pitch 2 pi, the origin), their ratio,
+the continuous method's right-hand-side evaluations per iteration, and the load average
+before and after; ``--out`` also writes flip_iteration.json there.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 from pathlib import Path
 
@@ -67,13 +69,17 @@ def main(argv: list[str] | None = None) -> int:
             "iteration_s": times,
             "median_after_two_s": statistics.median(steady),
             "cost": result.cost.tolist(),
+            # The loop's goal: pitch 2 pi, back over the origin (`quadrotor_flip`'s Q_f).
+            "worst_pitch_error_rad": float((result.x[:, -1, 4] - 2 * math.pi).abs().max()),
+            "worst_position_error_m": float(result.x[:, -1, :3].norm(dim=-1).max()),
             "status": [status.value for status in result.status],
             "nfe_per_iteration": [b + f for b, f in zip(result.stats.get("nfe_backward", []),
                                                         result.stats.get("nfe_forward", []))],
         }
         print(f"{method:<10}: {len(times)} iterations, median {figures[method]['median_after_two_s']:.3f} s "
               f"after the first two (all: {', '.join(f'{t:.2f}' for t in times)}); J = {_span(result.cost)}, "
-              f"{_statuses(result.status)}", flush=True)
+              f"{_statuses(result.status)}; worst |pitch - 2 pi| {figures[method]['worst_pitch_error_rad']:.3f} rad, "
+              f"worst position error {figures[method]['worst_position_error_m'] * 1e3:.0f} mm", flush=True)
     ratio = figures["continuous"]["median_after_two_s"] / figures["discrete"]["median_after_two_s"]
     figures["ratio"], figures["load_after"] = ratio, _load()
     print(f"continuous / discrete per iteration: {ratio:.1f}x (aim: under 3x); right-hand-side evaluations per "
