@@ -16,6 +16,7 @@ before and after; ``--out`` also writes flip_iteration.json there.
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import math
 import statistics
@@ -41,9 +42,7 @@ def _span(values: torch.Tensor) -> str:
 
 
 def _statuses(status: list) -> str:
-    counts: dict[str, int] = {}
-    for s in status:
-        counts[s.value] = counts.get(s.value, 0) + 1
+    counts = collections.Counter(s.value for s in status)
     return ", ".join(f"{name} x{count}" if len(status) > 1 else name for name, count in counts.items())
 
 
