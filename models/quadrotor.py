@@ -351,6 +351,23 @@ def rotation_matrix(euler: Tensor) -> Tensor:
     return torch.stack([torch.stack(row, dim=-1) for row in rows], dim=-2)
 
 
+def body_z_axis(euler: Tensor) -> Tensor:
+    """The body z axis in world coordinates, ``rotation_matrix(euler)[..., :, 2]``, alone.
+
+    Args:
+        euler: (..., 3) angles (phi, theta, psi) [rad].
+
+    Returns:
+        (..., 3) unit vectors.
+    """
+    phi, theta, psi = euler.unbind(-1)
+    c_phi, s_phi = torch.cos(phi), torch.sin(phi)
+    c_theta, s_theta = torch.cos(theta), torch.sin(theta)
+    c_psi, s_psi = torch.cos(psi), torch.sin(psi)
+    return torch.stack((c_psi * s_theta + c_theta * s_phi * s_psi, s_psi * s_theta - c_psi * c_theta * s_phi,
+                        c_phi * c_theta), dim=-1)
+
+
 def euler_rates(euler: Tensor, body_rates: Tensor) -> Tensor:
     """Z-X-Y Euler-angle rates from body rates, ``Phi_dot = W(phi, theta)^-1 omega``.
 
@@ -382,8 +399,9 @@ class QuadrotorDynamics(torch.nn.Module):
     yaw moment [N m]) from hover, mapped to motor-speed commands by the mixer
     linearised at hover (see the module docstring for the error this makes). Every
     method broadcasts over leading dims, so the same object serves one sample (as the
-    solver's vmap calls it) or a batch; constants are Python floats, so the output
-    takes the dtype and device of ``x`` and works under ``torch.func`` transforms.
+    solver's vmap calls it) or a batch; constants are Python floats or tensors made in
+    ``x``'s dtype and on its device, so the output takes both and works under
+    ``torch.func`` transforms.
 
     With ``input="rotor_speeds"`` both inputs are instead rotor-speed command deviations
     ``w_des - w_h`` per rotor [rad/s], ``G = [0; k_m I]``: the same dynamics read in other
@@ -417,9 +435,15 @@ class QuadrotorDynamics(torch.nn.Module):
         else:
             self._motor_input_gain = tuple(tuple(params.motor_gain * float(i == j) for j in range(4))
                                            for i in range(4))
-        # G is a constant; keep one copy per (dtype, device) instead of rebuilding it
-        # (a host-to-device copy on GPU) at every dynamics call.
-        self._input_matrix_cache: dict[tuple[torch.dtype, torch.device], Tensor] = {}
+        # The constants the dynamics read, as nested Python floats; `_constant` keeps one tensor
+        # per (dtype, device) instead of rebuilding it (a host-to-device copy on GPU) at every call.
+        self._constant_values = {
+            "input_matrix": tuple((0.0,) * CONTROL_DIM for _ in range(12)) + self._motor_input_gain,
+            "mixer_transposed": tuple(zip(*self._mixer)),
+            "inertia": (params.inertia_xx, params.inertia_yy, params.inertia_zz),
+            "gravity": (0.0, 0.0, params.gravity),
+        }
+        self._constant_cache: dict[tuple[str, torch.dtype, torch.device], Tensor] = {}
 
     # ----------------------------------------------------------------- constants
     @property
@@ -459,16 +483,18 @@ class QuadrotorDynamics(torch.nn.Module):
 
         The returned tensor is cached and shared; do not modify it in place.
         """
+        return self._constant("input_matrix", dtype, device)
+
+    def _constant(self, name: str, dtype: torch.dtype, device: torch.device | str | None) -> Tensor:
+        """The cached tensor of ``_constant_values[name]`` in ``dtype`` on ``device``."""
         device = torch.device("cpu") if device is None else torch.device(device)
-        key = (dtype, device)
-        if key not in self._input_matrix_cache:
+        key = (name, dtype, device)
+        if key not in self._constant_cache:
             # A normal tensor even if first asked for under inference_mode, so that later
             # autograd / torch.func calls may save it for backward.
             with torch.inference_mode(False):
-                rigid_body_rows = torch.zeros(12, CONTROL_DIM, dtype=dtype, device=device)
-                motor_rows = torch.tensor(self._motor_input_gain, dtype=dtype, device=device)
-                self._input_matrix_cache[key] = torch.cat((rigid_body_rows, motor_rows))
-        return self._input_matrix_cache[key]
+                self._constant_cache[key] = torch.tensor(self._constant_values[name], dtype=dtype, device=device)
+        return self._constant_cache[key]
 
     def input_from_motor_command(self, motor_command: Tensor) -> Tensor:
         """The input u whose motor-speed command is ``motor_command``: ``u = 2 w_h A (w_cmd - w_h)``.
@@ -518,8 +544,8 @@ class QuadrotorDynamics(torch.nn.Module):
         Returns:
             (..., 4) (thrust [N], roll, pitch, yaw moment [N m]).
         """
-        squared = motor_speeds * motor_speeds
-        return torch.stack([_dot(row, squared) for row in self._mixer], dim=-1)
+        mixer_transposed = self._constant("mixer_transposed", motor_speeds.dtype, motor_speeds.device)
+        return (motor_speeds * motor_speeds) @ mixer_transposed
 
     def motor_speeds_for_wrench(self, wrench: Tensor) -> Tensor:
         """Exact steady-state rotor speeds for an absolute wrench, ``sqrt(A^-1 wrench)``.
@@ -549,16 +575,12 @@ class QuadrotorDynamics(torch.nn.Module):
         body_rates, motor_speeds = x[..., BODY_RATES], x[..., MOTOR_SPEEDS]
 
         wrench = self.wrench_from_motor_speeds(motor_speeds)
-        thrust, moments = wrench[..., 0], wrench[..., 1:]
+        thrust, moments = wrench[..., :1], wrench[..., 1:]
+        acceleration = body_z_axis(euler) * (thrust / p.mass) - self._constant("gravity", x.dtype, x.device)
 
-        body_z = rotation_matrix(euler)[..., :, 2]
-        thrust_acceleration = body_z * (thrust / p.mass).unsqueeze(-1)
-        acceleration = torch.cat((thrust_acceleration[..., :2], thrust_acceleration[..., 2:] - p.gravity), dim=-1)
-
-        inertia = (p.inertia_xx, p.inertia_yy, p.inertia_zz)
-        momentum = torch.stack([inertia[i] * body_rates[..., i] for i in range(3)], dim=-1)
-        torque = moments - torch.linalg.cross(body_rates, momentum, dim=-1)
-        angular_acceleration = torch.stack([torque[..., i] / inertia[i] for i in range(3)], dim=-1)
+        inertia = self._constant("inertia", x.dtype, x.device)
+        torque = moments - torch.linalg.cross(body_rates, body_rates * inertia, dim=-1)
+        angular_acceleration = torque / inertia
 
         motor_rates = p.motor_gain * (p.hover_motor_speed - motor_speeds)
 

@@ -14,6 +14,7 @@ with T and M = A w^2 the mixer's thrust and moments (dT/dw_j = 2 A_0j w_j).
 
 from __future__ import annotations
 
+import functools
 from typing import TYPE_CHECKING
 
 import torch
@@ -46,33 +47,20 @@ def quadrotor_jacobians(
     c_phi, s_phi = torch.cos(phi), torch.sin(phi)
     c_theta, s_theta = torch.cos(theta), torch.sin(theta)
     c_psi, s_psi = torch.cos(psi), torch.sin(psi)
-    mixer = model.mixer_matrix(x.dtype, x.device)  # (4, 4): w^2 -> (T, M)
+    mixer = model._constant("mixer_transposed", x.dtype, x.device).mT  # (4, 4): w^2 -> (T, M)
     d_wrench = mixer * (2.0 * w).unsqueeze(-2)  # (..., 4, 4): d(T, M)/dw
     thrust = (mixer[0] * w * w).sum(-1)
-
-    F_x = x.new_zeros(*lead, STATE_DIM, STATE_DIM)
-    F_x[..., POSITION, VELOCITY] = torch.eye(3, dtype=x.dtype, device=x.device)
 
     # Phi_dot = (roll, pitch, yaw) rates of `euler_rates`: roll = c_th p + s_th r,
     # yaw = (c_th r - s_th p) / c_phi, pitch = q - s_phi yaw.
     yaw = (c_theta * rate_r - s_theta * rate_p) / c_phi
-    d_yaw = {"phi": yaw * s_phi / c_phi, "theta": (-s_theta * rate_r - c_theta * rate_p) / c_phi,
-             "p": -s_theta / c_phi, "r": c_theta / c_phi}
-    i_phi, i_theta = EULER.start, EULER.start + 1
-    i_p, i_q, i_r = BODY_RATES.start, BODY_RATES.start + 1, BODY_RATES.start + 2
-    roll_row, pitch_row, yaw_row = EULER.start, EULER.start + 1, EULER.start + 2
-    F_x[..., roll_row, i_theta] = -s_theta * rate_p + c_theta * rate_r
-    F_x[..., roll_row, i_p] = c_theta
-    F_x[..., roll_row, i_r] = s_theta
-    F_x[..., yaw_row, i_phi] = d_yaw["phi"]
-    F_x[..., yaw_row, i_theta] = d_yaw["theta"]
-    F_x[..., yaw_row, i_p] = d_yaw["p"]
-    F_x[..., yaw_row, i_r] = d_yaw["r"]
-    F_x[..., pitch_row, i_phi] = -c_phi * yaw - s_phi * d_yaw["phi"]
-    F_x[..., pitch_row, i_theta] = -s_phi * d_yaw["theta"]
-    F_x[..., pitch_row, i_p] = -s_phi * d_yaw["p"]
-    F_x[..., pitch_row, i_q] = 1.0
-    F_x[..., pitch_row, i_r] = -s_phi * d_yaw["r"]
+    yaw_phi, yaw_theta = yaw * s_phi / c_phi, (-s_theta * rate_r - c_theta * rate_p) / c_phi
+    yaw_p, yaw_r = -s_theta / c_phi, c_theta / c_phi
+    euler_rows = torch.stack([  # (..., 3, 4): d(roll, pitch, yaw rate)/d(phi, theta, p, r); d pitch/dq = 1
+        torch.stack([torch.zeros_like(phi), -s_theta * rate_p + c_theta * rate_r, c_theta, s_theta], -1),
+        torch.stack([-c_phi * yaw - s_phi * yaw_phi, -s_phi * yaw_theta, -s_phi * yaw_p, -s_phi * yaw_r], -1),
+        torch.stack([yaw_phi, yaw_theta, yaw_p, yaw_r], -1),
+    ], -2)
 
     # r_ddot = z_B(Phi) T / m with z_B the third column of R = Rz(psi) Rx(phi) Ry(theta).
     body_z = torch.stack([c_psi * s_theta + c_theta * s_phi * s_psi, s_psi * s_theta - c_psi * c_theta * s_phi,
@@ -84,24 +72,56 @@ def quadrotor_jacobians(
                      c_psi * s_theta + s_psi * c_theta * s_phi], -1),
         torch.stack([-s_phi * c_theta, -c_phi * s_theta, torch.zeros_like(phi)], -1),
     ], -2)
-    F_x[..., VELOCITY, EULER] = d_body_z * (thrust / p.mass)[..., None, None]
-    F_x[..., VELOCITY, MOTOR_SPEEDS] = body_z.unsqueeze(-1) * d_wrench[..., 0:1, :] / p.mass
 
     # omega_dot_i = (M_i - (omega x I omega)_i) / I_i, (omega x I omega) = ((I_z - I_y) q r,
     # (I_x - I_z) r p, (I_y - I_x) p q).
     I_x, I_y, I_z = p.inertia_xx, p.inertia_yy, p.inertia_zz
-    inertia = torch.tensor([I_x, I_y, I_z], dtype=x.dtype, device=x.device)
+    inertia = model._constant("inertia", x.dtype, x.device)
     zero = torch.zeros_like(rate_p)
     d_gyro = torch.stack([  # (..., 3, 3): d(omega x I omega)/d(p, q, r)
         torch.stack([zero, (I_z - I_y) * rate_r, (I_z - I_y) * rate_q], -1),
         torch.stack([(I_x - I_z) * rate_r, zero, (I_x - I_z) * rate_p], -1),
         torch.stack([(I_y - I_x) * rate_q, (I_y - I_x) * rate_p, zero], -1),
     ], -2)
-    F_x[..., BODY_RATES, BODY_RATES] = -d_gyro / inertia[:, None]
-    F_x[..., BODY_RATES, MOTOR_SPEEDS] = d_wrench[..., 1:, :] / inertia[:, None]
 
-    F_x[..., MOTOR_SPEEDS, MOTOR_SPEEDS] = -p.motor_gain * torch.eye(4, dtype=x.dtype, device=x.device)
+    # F_x is these blocks in a constant frame: one scatter, where block assignments took one
+    # kernel each (this runs at every step of a continuous solve).
+    blocks = (euler_rows, d_body_z * (thrust / p.mass)[..., None, None],
+              body_z.unsqueeze(-1) * d_wrench[..., 0:1, :] / p.mass, -d_gyro / inertia[:, None],
+              d_wrench[..., 1:, :] / inertia[:, None])
+    values = torch.cat([block.flatten(-2) for block in blocks], dim=-1)
+    F_x = _frame(p.motor_gain, x.dtype, x.device).expand(*lead, STATE_DIM * STATE_DIM).clone()
+    F_x[..., _block_indices(x.device)] = values
+    F_x = F_x.unflatten(-1, (STATE_DIM, STATE_DIM))
 
     G = model.input_matrix(x.dtype, x.device)
     F_u = G.expand(*lead, *G.shape)
     return F_x, F_u, G[:, : v.shape[-1]].expand(*lead, STATE_DIM, v.shape[-1])
+
+
+@functools.cache
+def _block_indices(device: torch.device) -> Tensor:
+    """The flat (16 * 16) positions of `quadrotor_jacobians`' blocks, in its order (cached, shared)."""
+    def flat(rows, columns):
+        return [r * STATE_DIM + c for r in rows for c in columns]
+
+    euler_columns = (EULER.start, EULER.start + 1, BODY_RATES.start, BODY_RATES.start + 2)
+    indices = (flat(range(EULER.start, EULER.stop), euler_columns)
+               + flat(range(VELOCITY.start, VELOCITY.stop), range(EULER.start, EULER.stop))
+               + flat(range(VELOCITY.start, VELOCITY.stop), range(MOTOR_SPEEDS.start, MOTOR_SPEEDS.stop))
+               + flat(range(BODY_RATES.start, BODY_RATES.stop), range(BODY_RATES.start, BODY_RATES.stop))
+               + flat(range(BODY_RATES.start, BODY_RATES.stop), range(MOTOR_SPEEDS.start, MOTOR_SPEEDS.stop)))
+    with torch.inference_mode(False):  # a normal tensor, which autograd may save, whoever asks first
+        return torch.tensor(indices, device=device)
+
+
+@functools.cache
+def _frame(motor_gain: float, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """F_x's constant entries, flat (16 * 16): d r/d r_dot = I, d pitch rate/dq = 1, motors
+    -k_m I (cached, shared: do not modify)."""
+    with torch.inference_mode(False):
+        frame = torch.zeros(STATE_DIM, STATE_DIM, dtype=dtype, device=device)
+        frame[POSITION, VELOCITY] = torch.eye(3, dtype=dtype, device=device)
+        frame[EULER.start + 1, BODY_RATES.start + 1] = 1.0
+        frame[MOTOR_SPEEDS, MOTOR_SPEEDS] = -motor_gain * torch.eye(4, dtype=dtype, device=device)
+        return frame.flatten()

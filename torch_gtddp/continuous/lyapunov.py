@@ -8,13 +8,13 @@ the first column of W. A rosenbrock step solves (I - c J) k = r three times: as 
 
     A X + X A' = R,  A = I/2 + c M',
 
-takes a Schur form of the (n+1)-square M' and k triangular solves (Bartels and Stewart,
-Comm. ACM 15 (1972)). The Schur form is the step's: every attempt with another c reuses it.
-Its eigenvectors will not do instead: along the flip M' is near defective (eigenvector
-condition numbers 1e6 at the median, some singular).
+takes a real Schur form of the (n+1)-square M' and one quasi-triangular Sylvester solve
+(Bartels and Stewart, Comm. ACM 15 (1972); LAPACK's trsyl). The Schur form is the step's:
+every attempt with another c reuses it. Its eigenvectors will not do instead: along the
+flip M' is near defective (eigenvector condition numbers 1e6 at the median, some singular).
 
-torch has no Schur decomposition, so scipy's (LAPACK gees, complex form) runs per member on
-the CPU; everything else stays on the tensors' device.
+torch has neither a Schur decomposition nor a Sylvester solver, so scipy's (LAPACK gees and
+trsyl) run per member on the CPU; the changes of basis stay on the tensors' device.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from typing import Callable
 import numpy as np
 import scipy.linalg
 import torch
+from scipy.linalg.lapack import get_lapack_funcs
 from torch import Tensor
 
 
@@ -58,36 +59,31 @@ class LyapunovJacobian:
         """
         T, Z = self.schur()
         B, k = self.g.shape
-        T_A = c * T + 0.5 * torch.eye(k, dtype=T.dtype, device=T.device)  # Z'AZ, upper triangular
-        diagonal = T_A.diagonal(dim1=-2, dim2=-1)
-        # Column j of Y solves (T_A + T_A[j, j] I) y_j = s_j - sum_{l > j} T_A[j, l] y_l.
-        shifted = T_A[:, None] + torch.diag_embed(diagonal[:, :, None].expand(B, k, k))  # (B, j, k, k)
-        Z_h, Z_t, Z_c = Z.mH, Z.mT, Z.conj()
+        T_A = (c * T + 0.5 * torch.eye(k, dtype=T.dtype)).numpy()  # Z'AZ, quasi-upper-triangular
+        trsyl = get_lapack_funcs("trsyl", (T_A,))
 
         def solve(r: Tensor) -> Tensor:
-            # A = Z T_A Z^H and A' = conj(Z) T_A' Z', so Y = Z^H X conj(Z) has T_A Y + Y T_A' = S.
+            # A = Z T_A Z', so Y = Z'XZ solves T_A Y + Y T_A' = Z'RZ.
             R = r[:, 1:].reshape(B, k, k)
-            S = Z_h @ (0.5 * (R + R.mT)).to(T.dtype) @ Z_c
-            Y = torch.empty_like(S)
-            for j in range(k - 1, -1, -1):
-                y = torch.linalg.solve_triangular(shifted[:, j], S[:, :, j : j + 1], upper=True)
-                Y[:, :, j : j + 1] = y
-                if j:
-                    S[:, :, :j] -= y * T_A[:, None, :j, j]
-            X = (Z @ Y @ Z_t).real.to(r.dtype)
+            S = (Z.mT @ (0.5 * (R + R.mT)) @ Z).cpu().numpy()
+            Y = np.empty_like(S)
+            for b in range(B):
+                y, scale, _ = trsyl(T_A[b], T_A[b], S[b], tranb="T")  # scale < 1 only against overflow
+                Y[b] = y / scale
+            X = Z @ torch.from_numpy(Y).to(Z.device) @ Z.mT
             x_E = r[:, 0] + c * (self.g * X[:, :, 0]).sum(-1)
             return torch.cat([x_E[:, None], X.flatten(1)], dim=-1)
 
         return solve
 
     def schur(self) -> tuple[Tensor, Tensor]:
-        """The complex Schur form M' = Z T Z^H per member: T (B, k, k) upper triangular, Z unitary."""
+        """The real Schur form M' = Z T Z' per member: T (B, k, k) on the CPU, quasi-upper-
+        triangular (2 x 2 blocks for complex pairs), and Z orthogonal on M's device."""
         if self._schur is None:
-            forms = [scipy.linalg.schur(a, output="complex") for a in self.M_t.detach().cpu().numpy()]
+            forms = [scipy.linalg.schur(a, output="real") for a in self.M_t.detach().cpu().numpy()]
             if forms:
                 T, Z = (torch.from_numpy(np.stack(part)) for part in zip(*forms))
             else:  # no members
-                T = Z = self.M_t.new_empty(self.M_t.shape)
-            complex_dtype = torch.promote_types(self.M_t.dtype, torch.complex64)
-            self._schur = T.to(self.M_t.device, complex_dtype), Z.to(self.M_t.device, complex_dtype)
+                T = Z = self.M_t.detach().cpu().new_empty(self.M_t.shape)
+            self._schur = T, Z.to(self.M_t.device)
         return self._schur
