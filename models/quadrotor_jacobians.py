@@ -14,7 +14,6 @@ with T and M = A w^2 the mixer's thrust and moments (dT/dw_j = 2 A_0j w_j).
 
 from __future__ import annotations
 
-import functools
 from typing import TYPE_CHECKING
 
 import torch
@@ -90,8 +89,9 @@ def quadrotor_jacobians(
               body_z.unsqueeze(-1) * d_wrench[..., 0:1, :] / p.mass, -d_gyro / inertia[:, None],
               d_wrench[..., 1:, :] / inertia[:, None])
     values = torch.cat([block.flatten(-2) for block in blocks], dim=-1)
-    F_x = _frame(p.motor_gain, x.dtype, x.device).expand(*lead, STATE_DIM * STATE_DIM).clone()
-    F_x[..., _block_indices(x.device)] = values
+    frame = (_UNIT_FRAME - p.motor_gain * _MOTOR_FRAME).to(x.device, x.dtype)
+    F_x = frame.expand(*lead, STATE_DIM * STATE_DIM).clone()
+    F_x[..., _BLOCK_INDICES.to(x.device)] = values
     F_x = F_x.unflatten(-1, (STATE_DIM, STATE_DIM))
 
     G = model.input_matrix(x.dtype, x.device)
@@ -99,29 +99,21 @@ def quadrotor_jacobians(
     return F_x, F_u, G[:, : v.shape[-1]].expand(*lead, STATE_DIM, v.shape[-1])
 
 
-@functools.cache
-def _block_indices(device: torch.device) -> Tensor:
-    """The flat (16 * 16) positions of `quadrotor_jacobians`' blocks, in its order (cached, shared)."""
-    def flat(rows, columns):
-        return [r * STATE_DIM + c for r in rows for c in columns]
-
-    euler_columns = (EULER.start, EULER.start + 1, BODY_RATES.start, BODY_RATES.start + 2)
-    indices = (flat(range(EULER.start, EULER.stop), euler_columns)
-               + flat(range(VELOCITY.start, VELOCITY.stop), range(EULER.start, EULER.stop))
-               + flat(range(VELOCITY.start, VELOCITY.stop), range(MOTOR_SPEEDS.start, MOTOR_SPEEDS.stop))
-               + flat(range(BODY_RATES.start, BODY_RATES.stop), range(BODY_RATES.start, BODY_RATES.stop))
-               + flat(range(BODY_RATES.start, BODY_RATES.stop), range(MOTOR_SPEEDS.start, MOTOR_SPEEDS.stop)))
-    with torch.inference_mode(False):  # a normal tensor, which autograd may save, whoever asks first
-        return torch.tensor(indices, device=device)
+def _flat(rows: range, columns) -> list[int]:
+    return [r * STATE_DIM + c for r in rows for c in columns]
 
 
-@functools.cache
-def _frame(motor_gain: float, dtype: torch.dtype, device: torch.device) -> Tensor:
-    """F_x's constant entries, flat (16 * 16): d r/d r_dot = I, d pitch rate/dq = 1, motors
-    -k_m I (cached, shared: do not modify)."""
-    with torch.inference_mode(False):
-        frame = torch.zeros(STATE_DIM, STATE_DIM, dtype=dtype, device=device)
-        frame[POSITION, VELOCITY] = torch.eye(3, dtype=dtype, device=device)
-        frame[EULER.start + 1, BODY_RATES.start + 1] = 1.0
-        frame[MOTOR_SPEEDS, MOTOR_SPEEDS] = -motor_gain * torch.eye(4, dtype=dtype, device=device)
-        return frame.flatten()
+# The flat (16 * 16) positions of `quadrotor_jacobians`' blocks, in its order.
+_BLOCK_INDICES = torch.tensor(
+    _flat(range(EULER.start, EULER.stop), (EULER.start, EULER.start + 1, BODY_RATES.start, BODY_RATES.start + 2))
+    + _flat(range(VELOCITY.start, VELOCITY.stop), range(EULER.start, EULER.stop))
+    + _flat(range(VELOCITY.start, VELOCITY.stop), range(MOTOR_SPEEDS.start, MOTOR_SPEEDS.stop))
+    + _flat(range(BODY_RATES.start, BODY_RATES.stop), range(BODY_RATES.start, BODY_RATES.stop))
+    + _flat(range(BODY_RATES.start, BODY_RATES.stop), range(MOTOR_SPEEDS.start, MOTOR_SPEEDS.stop))
+)
+# F_x's constant entries, flat: d r/d r_dot = I and d pitch rate/dq = 1; and where -k_m goes.
+_UNIT_FRAME = torch.zeros(STATE_DIM * STATE_DIM, dtype=torch.float64)
+_UNIT_FRAME[[r * STATE_DIM + VELOCITY.start + r for r in range(3)]] = 1.0
+_UNIT_FRAME[(EULER.start + 1) * STATE_DIM + BODY_RATES.start + 1] = 1.0
+_MOTOR_FRAME = torch.zeros(STATE_DIM * STATE_DIM, dtype=torch.float64)
+_MOTOR_FRAME[[(MOTOR_SPEEDS.start + i) * (STATE_DIM + 1) for i in range(4)]] = 1.0
