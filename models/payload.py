@@ -28,7 +28,7 @@ import torch
 from torch import Tensor
 
 from torch_gtddp.core.checks import require_positive
-from torch_gtddp.models.quadrotor import VELOCITY, QuadrotorDynamics, rotation_matrix
+from torch_gtddp.models.quadrotor import VELOCITY, QuadrotorDynamics, body_z_axis
 
 CABLE = slice(16, 19)
 CABLE_RATE = slice(19, 22)
@@ -37,7 +37,7 @@ CABLE_RATE = slice(19, 22)
 def _thrust_acceleration(model: QuadrotorDynamics, x: Tensor) -> Tensor:
     """f R e3 / m_Q (..., 3): the rotors' acceleration of the bare vehicle."""
     thrust = model.wrench_from_motor_speeds(x[..., 12:16])[..., 0]
-    return rotation_matrix(x[..., 3:6])[..., :, 2] * (thrust / model.params.mass).unsqueeze(-1)
+    return body_z_axis(x[..., 3:6]) * (thrust / model.params.mass).unsqueeze(-1)
 
 
 @dataclass(frozen=True)
