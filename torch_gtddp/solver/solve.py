@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Callable
 
@@ -12,7 +13,7 @@ from torch_gtddp.core.method import Method
 from torch_gtddp.core.options import SolverOptions
 from torch_gtddp.core.problem import Problem
 from torch_gtddp.core.result import SolveResult
-from torch_gtddp.core.trajectory import Trajectory
+from torch_gtddp.core.trajectory import Policy, Trajectory
 from torch_gtddp.solver.damping import backward_with_saddle, damped_step, relax_after_step
 from torch_gtddp.solver.messages import describe_members
 from torch_gtddp.solver.methods import method_named
@@ -92,7 +93,8 @@ def solve(
 
     # The saddle-point check is on the game itself, without the regularisation; so are the
     # gains, except where only the regularisation gives the game a saddle point.
-    bare = method.backward(problem, state.nominal, problem.params, options)
+    bare = confirmed_escapes(method, problem, state.nominal,
+                             method.backward(problem, state.nominal, problem.params, options), options)
     final = bare
     if adaptive:
         # A member whose own game has a saddle point along the returned trajectory gets its
@@ -161,6 +163,32 @@ def _warm_start(problem: Problem, result: SolveResult, method: Method) -> tuple[
     K = resampled(torch.cat([result.K_u, result.K_v], dim=-2))
     x = result.x.to(dtype=problem.dtype, device=problem.device)
     return Trajectory(torch.cat([problem.x0[:, None], x[:, 1:]], dim=1), u, v), K
+
+
+def confirmed_escapes(
+    method: Method, problem: Problem, nominal: Trajectory, policy: Policy, options: SolverOptions
+) -> Policy:
+    """``policy``, a backward pass along ``nominal``, with each member whose pass is not finite
+    integrated again at a tolerance ten times tighter, and kept from there where it is finite.
+
+    A game's value that escapes to infinity marks a conjugate point: the game has no saddle
+    point there. An integrated pass (``method.cost_accuracy`` > 0) can also escape because the
+    integrator failed: on the continuous flip the undamped value ODEs have a boundary layer of
+    about 1e-9 s at t_f (Q_uu = R_u = 1e-4 against V_xx = 1e7), where at rtol = 1e-3 ode23s
+    accepts a spurious growth of 1.5x a step with error estimates at 0.98-0.99 of the
+    tolerance, and escapes to 3e15 within 0.5 ms; at rtol = 1e-4 the same ODEs stay below
+    1e7 along the same trajectory. Whether those estimates land below or above 1 is a matter
+    of the last bits, and so was the verdict. A true conjugate point escapes at any tolerance.
+    A pass exact to rounding (the discrete method's) is returned as it is.
+    """
+    failed = (~policy.finite).nonzero().flatten()
+    if failed.numel() == 0 or method.cost_accuracy(options) == 0:
+        return policy
+    tighter = dataclasses.replace(options, rtol=options.rtol / 10, atol=options.atol / 10)
+    params = None if problem.params is None else problem.params[failed]
+    again = method.backward(problem, nominal.select(failed), params, tighter)
+    kept = again.finite
+    return policy.scatter(failed[kept], again.select(kept))
 
 
 def _collect(stats: list[dict]) -> dict:
