@@ -28,7 +28,7 @@ the knots and smooth enough for the continuous method's intermediate times.
 from __future__ import annotations
 
 import math
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -38,13 +38,17 @@ from torch_gtddp.core.checks import require_choice, require_positive
 from torch_gtddp.core.problem import Problem
 from torch_gtddp.models.adversary import WithoutAdversary, model_m_v, quadrotor_dynamics
 from torch_gtddp.models.quadrotor import (
+    BODY_RATES,
     CONTROL_DIM,
     STATE_DIM,
+    VELOCITY,
     QuadrotorDynamics,
     QuadrotorParams,
+    wrapped_difference,
 )
 from torch_gtddp.models.starts import evenly_spread
 from torch_gtddp.models.vehicles import vehicle_params
+from torch_gtddp.mpc.task import Task
 
 OMEGA = 1.256  # rad/s, the paper's
 AMPLITUDE_X = 0.8  # m, alpha
@@ -80,10 +84,16 @@ def inclined_circle_position(t: Tensor, *, omega: float = CIRCLE_OMEGA) -> Tenso
                        dim=-1)
 
 
+def hover_position(t: Tensor, *, omega: float = 1.0) -> Tensor:
+    """Hover at [0, 0, HEIGHT] [m], (..., 3); ``omega`` only sets the nominal length 10 / omega s."""
+    return torch.stack((0.0 * t, 0.0 * t, 0.0 * t + HEIGHT), dim=-1)
+
+
 # The tracked paths: position function of (t, omega), its period in omega, the paper's omega.
 PATHS: dict[str, tuple[Callable[..., Tensor], Callable[[float], float], float]] = {
     "figure8": (figure8_position, figure8_period, OMEGA),
     "inclined_circle": (inclined_circle_position, lambda omega: 2.0 * math.pi / omega, CIRCLE_OMEGA),
+    "hover": (hover_position, lambda omega: 10.0 / omega, 1.0),
 }
 
 
@@ -200,6 +210,11 @@ def _quadratic(e: Tensor, W: Tensor) -> Tensor:
     return (e * (e @ W.mT)).sum(-1)
 
 
+def _symmetric_half(W: Tensor) -> Tensor:
+    # d(e'We / 2)/de = (W + W')e / 2: the weights need not be given symmetric.
+    return 0.5 * (W + W.mT)
+
+
 class TrackingRunningCost(nn.Module):
     """L = 1/2 [e' Q e + (u - u_ref)' R_u (u - u_ref) - v' R_v v], e = x - x_ref(t).
 
@@ -219,6 +234,14 @@ class TrackingRunningCost(nn.Module):
         x_ref, u_ref = self.reference(t)
         return 0.5 * (_quadratic(x - x_ref, self.Q) + _quadratic(u - u_ref, self.R_u) - _quadratic(v, self.R_v))
 
+    def expansion(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """L (M,), its gradient (M, nz) and its constant Hessian (nz, nz) in z = [x, u, v] at
+        x (M, n), u (M, m_u), v (M, m_v), t (M,), in closed form (the target depends on t only)."""
+        Q, R_u, R_v = (_symmetric_half(W) for W in (self.Q, self.R_u, self.R_v))
+        x_ref, u_ref = self.reference(t)
+        gradient = torch.cat([(x - x_ref) @ Q.mT, (u - u_ref) @ R_u.mT, -(v @ R_v.mT)], dim=-1)
+        return self.forward(x, u, v, t), gradient, torch.block_diag(Q, R_u, -R_v).to(x.dtype)
+
 
 class TrackingTerminalCost(nn.Module):
     """phi = 1/2 (x - x_goal)' Q_f (x - x_goal)."""
@@ -230,6 +253,29 @@ class TrackingTerminalCost(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         return 0.5 * _quadratic(x - self.x_goal, self.Q_f)
+
+    def expansion(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """phi (B,), its gradient (B, n) and its constant Hessian (n, n), in closed form."""
+        Q_f = _symmetric_half(self.Q_f)
+        return self.forward(x), (x - self.x_goal) @ Q_f.mT, Q_f.to(x.dtype)
+
+
+class ReferenceTerminalCost(nn.Module):
+    """phi(x, t) = 1/2 (x - x_ref(t))' Q_f (x - x_ref(t)): the terminal cost of a horizon that
+    ends at t, for a receding-horizon controller (`torch_gtddp.mpc.Task`)."""
+
+    def __init__(self, reference: ReferenceTable, Q_f: Tensor) -> None:
+        super().__init__()
+        self.reference = reference
+        self.register_buffer("Q_f", Q_f)
+
+    def forward(self, x: Tensor, t: Tensor) -> Tensor:
+        return 0.5 * _quadratic(x - self.reference(t)[0], self.Q_f)
+
+    def expansion(self, x: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """phi (B,), its gradient (B, n) and its constant Hessian (n, n) at the horizon's end t."""
+        Q_f = _symmetric_half(self.Q_f)
+        return self.forward(x, t), (x - self.reference(t)[0]) @ Q_f.mT, Q_f.to(x.dtype)
 
 
 def tracking_weights(dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu") -> tuple[Tensor, Tensor]:
@@ -312,6 +358,99 @@ def figure8_problem(
         a Problem with n = 16, m_u = 4, m_v = 4 (control), 3 (wind) or 0 (no adversary),
         ``u_init`` the flatness feedforward u_ref at the knots.
     """
+    if t_f is None:
+        require_choice("path", path, PATHS)
+        position, period, paper_omega = PATHS[path]
+        t_f = dt * math.floor(period(paper_omega if omega is None else omega) / dt + 1e-9)
+    require_positive("t_f", t_f)
+    game = _tracking_game(path, omega, t_f, dt, R_u, R_v, adversary, adversary_kind, vehicle, model, dtype, device)
+    factory = dict(dtype=dtype, device=device)
+    if start_errors is None:
+        start_errors = start_errors_on_a_line(batch, spread, **factory)
+    start_errors = torch.as_tensor(start_errors, **factory)
+    if start_errors.ndim == 1:
+        start_errors = start_errors.unsqueeze(0)
+    if start_errors.ndim != 2 or start_errors.shape[1] != 3:
+        raise ValueError(f"start_errors: expected shape (B, 3), got {tuple(start_errors.shape)}")
+
+    x_goal, _ = game.reference(torch.tensor(t_f, **factory))
+    terminal = TrackingTerminalCost(game.Q_f, x_goal)
+    num_steps = int(round(t_f / dt))
+    knots = dt * torch.arange(num_steps + 1, **factory)
+    x_knots, u_knots = game.reference(knots)
+    B = start_errors.shape[0]
+    x0 = x_knots[0].expand(B, STATE_DIM).clone()
+    x0[:, :3] += start_errors
+    u_init = u_knots[:-1].expand(B, num_steps, CONTROL_DIM).clone()
+    return Problem(
+        dynamics=game.dynamics,
+        running_cost=game.running_cost,
+        terminal_cost=terminal,
+        n=STATE_DIM,
+        m_u=CONTROL_DIM,
+        m_v=game.m_v,
+        t_f=t_f,
+        dt=dt,
+        x0=x0,
+        u_init=u_init,
+        batched=game.batched,
+    )
+
+
+def figure8_task(
+    *,
+    duration: float,
+    dt: float = 0.01,
+    R_u: float = 1.0,
+    R_v: float | None = None,
+    adversary: bool = True,
+    adversary_kind: str = "control",
+    omega: float | None = None,
+    path: str = "figure8",
+    dtype: torch.dtype = torch.float64,
+    device: str | torch.device = "cpu",
+    vehicle: str = "rotorpy-hummingbird",
+    model: nn.Module | None = None,
+) -> Task:
+    """The tracking game of `figure8_problem` as a receding-horizon task (`torch_gtddp.mpc.Task`).
+
+    The same dynamics, weights and flatness target; the terminal cost of a horizon ending at
+    t is 1/2 (x - x_ref(t))' Q_f (x - x_ref(t)), Q_f = 10 Q. The target is tabulated over
+    [0, duration]: a flight of length T under a horizon H needs duration >= T + H (beyond
+    it the target holds its last value). Euler-angle errors are wrapped to [-pi, pi); the
+    disturbance estimate acts on the translational and angular accelerations (rows 6-11).
+    """
+    require_positive("duration", duration)
+    game = _tracking_game(path, omega, duration, dt, R_u, R_v, adversary, adversary_kind, vehicle, model, dtype,
+                          device)
+    return Task(
+        dynamics=game.dynamics,
+        running_cost=game.running_cost,
+        terminal_cost=ReferenceTerminalCost(game.reference, game.Q_f),
+        n=STATE_DIM,
+        m_u=CONTROL_DIM,
+        m_v=game.m_v,
+        dt=dt,
+        reference=game.reference,
+        batched=game.batched,
+        state_difference=wrapped_difference,
+        disturbance_rows=tuple(range(VELOCITY.start, BODY_RATES.stop)),
+    )
+
+
+class _TrackingGame(NamedTuple):
+    dynamics: nn.Module
+    running_cost: TrackingRunningCost
+    reference: ReferenceTable
+    Q_f: Tensor
+    m_v: int
+    batched: bool
+
+
+def _tracking_game(path, omega, span, dt, R_u, R_v, adversary, adversary_kind, vehicle, model, dtype,
+                   device) -> _TrackingGame:
+    """What `figure8_problem` and `figure8_task` share: the dynamics, the running cost, the
+    flatness target tabulated over [0, span] at dt / 4, and Q_f."""
     require_positive("dt", dt)
     require_positive("R_u", R_u)
     require_choice("path", path, PATHS)
@@ -322,25 +461,14 @@ def figure8_problem(
         R_v = 20.0 if adversary_kind == "control" else 1.0
     require_positive("R_v", R_v)
     params = vehicle_params(vehicle)
-    if t_f is None:
-        t_f = dt * math.floor(period(omega) / dt + 1e-9)
-    require_positive("t_f", t_f)
     factory = dict(dtype=dtype, device=device)
 
     model = quadrotor_dynamics(model, vehicle, adversary_kind, **factory)
     m_v_model = model_m_v(model)
     m_v = m_v_model if adversary else 0
 
-    if start_errors is None:
-        start_errors = start_errors_on_a_line(batch, spread, **factory)
-    start_errors = torch.as_tensor(start_errors, **factory)
-    if start_errors.ndim == 1:
-        start_errors = start_errors.unsqueeze(0)
-    if start_errors.ndim != 2 or start_errors.shape[1] != 3:
-        raise ValueError(f"start_errors: expected shape (B, 3), got {tuple(start_errors.shape)}")
-
     spacing = dt / TABLE_SUBDIVISIONS
-    count = int(math.ceil(t_f / spacing - 1e-9)) + 1
+    count = int(math.ceil(span / spacing - 1e-9)) + 1
     table_times = spacing * torch.arange(count, dtype=torch.float64)
     x_table, u_table = flat_reference(lambda t: position(t, omega=omega), table_times, params)
     reference = ReferenceTable(x_table.to(**factory), u_table.to(**factory), spacing)
@@ -352,31 +480,8 @@ def figure8_problem(
     else:
         R_v_matrix = R_v * torch.eye(WIND_DIM, **factory)
     running = TrackingRunningCost(reference, torch.diag(q), R_u_matrix, R_v_matrix[:m_v, :m_v])
-    x_goal, _ = reference(torch.tensor(t_f, **factory))
-    terminal = TrackingTerminalCost(10.0 * torch.diag(q), x_goal)
-
-    num_steps = int(round(t_f / dt))
-    knots = dt * torch.arange(num_steps + 1, **factory)
-    x_knots, u_knots = reference(knots)
-    B = start_errors.shape[0]
-    x0 = x_knots[0].expand(B, STATE_DIM).clone()
-    x0[:, :3] += start_errors
-    u_init = u_knots[:-1].expand(B, num_steps, CONTROL_DIM).clone()
     dynamics = model if adversary else WithoutAdversary(model, m_v_model)
-    batched = _broadcasts(model)
-    return Problem(
-        dynamics=dynamics,
-        running_cost=running,
-        terminal_cost=terminal,
-        n=STATE_DIM,
-        m_u=CONTROL_DIM,
-        m_v=m_v,
-        t_f=t_f,
-        dt=dt,
-        x0=x0,
-        u_init=u_init,
-        batched=batched,
-    )
+    return _TrackingGame(dynamics, running, reference, 10.0 * torch.diag(q), m_v, _broadcasts(model))
 
 
 def _broadcasts(model) -> bool:

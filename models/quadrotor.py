@@ -392,6 +392,14 @@ def euler_rates(euler: Tensor, body_rates: Tensor) -> Tensor:
     return torch.stack((roll_rate, pitch_rate, yaw_part), dim=-1)
 
 
+def wrapped_difference(x: Tensor, x_bar: Tensor) -> Tensor:
+    """x - x_bar (..., 16) with the Euler entries wrapped to [-pi, pi): a measured attitude is
+    known only modulo 2 pi (the flip's nominal pitch runs to 2 pi)."""
+    dx = x - x_bar
+    return torch.cat((dx[..., :3], torch.remainder(dx[..., EULER] + math.pi, 2.0 * math.pi) - math.pi, dx[..., 6:]),
+                     dim=-1)
+
+
 class QuadrotorDynamics(torch.nn.Module):
     """Continuous-time quadrotor ``dx/dt = f(x) + G (u + v)`` (paper eq. 44).
 

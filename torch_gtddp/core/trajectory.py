@@ -96,7 +96,9 @@ class Policy:
         no_saddle: (B,) knots where Theta_vv was not negative definite.
         finite: (B,) False where the pass produced NaN or inf.
         stats: extra per-pass figures of a method (e.g. ODE function evaluations).
-        linearization: the (A, B_c) the pass used, kept for the linearised forward pass.
+        linearization: what the pass linearised about, for a forward pass that reuses it: (A, B_c)
+            in the discrete method's linearised forward pass, (F, defects) in the receding-horizon
+            iteration (`torch_gtddp.mpc.rti`).
         active_u, active_v: None, or with control bounds (B,) the knots where some bound of
             u / of v is active in the box-constrained local game.
         box_unsolved: None, or (B,) the knots whose box game's active sets did not settle.
@@ -110,7 +112,7 @@ class Policy:
     no_saddle: Tensor
     finite: Tensor
     stats: dict
-    linearization: tuple[Tensor, Tensor] | None = None
+    linearization: tuple[Tensor, ...] | None = None
     active_u: Tensor | None = None
     active_v: Tensor | None = None
     box_unsolved: Tensor | None = None

@@ -25,6 +25,7 @@ def knot_step(
     damping: tuple[Tensor, Tensor] | None = None,
     fused: bool = False,
     box: tuple[Tensor, Tensor] | None = None,
+    defect: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """One knot of the recursion: from V at t_{k+1} to the policy at t_k and V at t_k.
 
@@ -47,6 +48,9 @@ def knot_step(
         box: None, or the box (lower, upper), each (B, m), of the step c = [du, dv] (the
             control bounds minus the nominal controls): the local game is then solved on
             it (`box_saddle_point`). Not with ``fused``.
+        defect: None, or (B, n) the gap f(x_k, c_k) - x_{k+1} of a multiple-shooting nominal
+            (`torch_gtddp.mpc.rti`): the next state's deviation is then A dx + B dc + defect,
+            so V at t_{k+1} is read at it, V_x + V_xx defect, in the gradients (27a-c).
 
     Returns:
         l (B, m), K (B, m, n), dV (B,), V_x (B, n), V_xx (B, n, n) at t_k and the flags
@@ -55,6 +59,8 @@ def knot_step(
     """
     n = V_x.shape[-1]
     matmul = smallmat.matmul if fused else torch.matmul
+    if defect is not None:
+        V_x = V_x + (V_xx * defect.unsqueeze(-2)).sum(-1)
     Theta = cost_hess_k + matmul(F_k.mT, matmul(V_xx, F_k))  # (27d-j)
     theta = cost_grad_k + (F_k * V_x.unsqueeze(-1)).sum(-2)  # (27a-c)
     g_x, g_c = theta[:, :n], theta[:, n:]
@@ -95,6 +101,7 @@ def knot_chunk(
     damping: tuple[Tensor, Tensor] | None,
     fused: bool,
     box: tuple[Tensor, Tensor] | None = None,
+    defects: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """`knot_step` over a chunk of C knots, last to first, in one call (one compiled call
     a chunk with ``fused``; the whole horizon as one chunk without).
@@ -103,6 +110,7 @@ def knot_chunk(
         F: (B, C, n, n+m), cost_grad: (B, C, n+m), cost_hess: (B, C, n+m, n+m): the chunk's knots.
         V_x (B, n), V_xx (B, n, n): at the knot after the chunk.
         box: None, or the chunk's boxes (lower, upper), each (B, C, m); see `knot_step`.
+        defects: None, or the chunk's defects (B, C, n); see `knot_step`.
 
     Returns:
         l (B, C, m), K (B, C, m, n), dV (B,) summed over the chunk, V_x and V_xx at its first
@@ -111,8 +119,9 @@ def knot_chunk(
     ls, Ks, dVs, flags = [], [], [], []
     for k in reversed(range(F.shape[1])):
         box_k = None if box is None else (box[0][:, k], box[1][:, k])
+        defect = None if defects is None else defects[:, k]
         l, K, dV, V_x, V_xx, flag = knot_step(
-            F[:, k], cost_grad[:, k], cost_hess[:, k], V_x, V_xx, m_u, xi_u, xi_v, damping, fused, box_k
+            F[:, k], cost_grad[:, k], cost_hess[:, k], V_x, V_xx, m_u, xi_u, xi_v, damping, fused, box_k, defect
         )
         ls.append(l)
         Ks.append(K)
@@ -136,6 +145,7 @@ def backward_pass(
     fused: bool = False,
     bounds: tuple[Tensor, Tensor] | None = None,
     chunk: int = 1,
+    defects: Tensor | None = None,
 ) -> Policy:
     """Sweep eqs. (27) and (34)-(36) from t_N back to t_0.
 
@@ -154,6 +164,7 @@ def backward_pass(
         chunk: with ``fused``, knots per compiled call.
         bounds: None, or the box (lower, upper), each (B, N, m), of each knot's step
             c = [du, dv]; see `knot_step`. Not with ``fused``.
+        defects: None, or (B, N, n) the gaps of a multiple-shooting nominal; see `knot_step`.
 
     Returns:
         the policy at the N knots, with per-member regularisation counts (and, with
@@ -170,8 +181,9 @@ def backward_pass(
     ls, Ks, dVs, flags = [], [], [], []
     for start, end in chunks(N, chunk, reverse=True) if fused else [(0, N)]:
         box = None if bounds is None else (bounds[0][:, start:end], bounds[1][:, start:end])
+        gaps = None if defects is None else defects[:, start:end]
         l, K, dV, V_x, V_xx, flag = run_chunk(F[:, start:end], cost_grad[:, start:end], cost_hess[:, start:end],
-                                          V_x, V_xx, m_u, xi_u, xi_v, damping, fused, box)
+                                          V_x, V_xx, m_u, xi_u, xi_v, damping, fused, box, gaps)
         ls.append(l)
         Ks.append(K)
         dVs.append(dV)

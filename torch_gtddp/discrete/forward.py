@@ -109,6 +109,34 @@ def policy_rollout(
     return Trajectory(torch.cat(xs, dim=1), c[..., :m_u], c[..., m_u:], nominal.bounds)
 
 
+def linear_rollout(
+    A: Tensor, B_c: Tensor, l: Tensor, K: Tensor, dx0: Tensor, gamma: float,
+    defects: Tensor | None = None, box: tuple[Tensor, Tensor] | None = None,
+) -> tuple[Tensor, Tensor]:
+    """The linearised dynamics under the affine policy: dx_{k+1} = A_k dx_k + B_k dc_k (+ d_k),
+    dc_k = gamma l_k + K_k dx_k, from dx_0 = ``dx0``.
+
+    Args:
+        A: (B, N, n, n); B_c: (B, N, n, m); l: (B, N, m); K: (B, N, m, n); dx0: (B, n).
+        defects: None, or (B, N, n) the gaps of a multiple-shooting nominal.
+        box: None, or (lower, upper), each (B, N, m): each dc is clamped into it.
+
+    Returns:
+        dx (B, N+1, n) and dc (B, N, m).
+    """
+    dx, dxs, dcs = dx0, [dx0], []
+    for k in range(A.shape[1]):
+        dc = gamma * l[:, k] + (K[:, k] @ dx.unsqueeze(-1)).squeeze(-1)
+        if box is not None:
+            dc = torch.minimum(torch.maximum(dc, box[0][:, k]), box[1][:, k])
+        dx = (A[:, k] @ dx.unsqueeze(-1) + B_c[:, k] @ dc.unsqueeze(-1)).squeeze(-1)
+        if defects is not None:
+            dx = dx + defects[:, k]
+        dxs.append(dx)
+        dcs.append(dc)
+    return torch.stack(dxs, dim=1), torch.stack(dcs, dim=1)
+
+
 def linearized_update(nominal: Trajectory, policy: Policy, gamma: float) -> tuple[Tensor, Tensor]:
     """Algorithm 1, lines 8-10: propagate dx_{k+1} = A dx_k + B_c dc_k with dc = l + K dx.
 
@@ -118,16 +146,9 @@ def linearized_update(nominal: Trajectory, policy: Policy, gamma: float) -> tupl
     """
     A, B_c = policy.linearization
     m_u = nominal.u.shape[-1]
+    box = None
     if nominal.bounds is not None:
         c_bar = torch.cat([nominal.u, nominal.v], dim=-1)
-        lower, upper = nominal.bounds[0].unsqueeze(1) - c_bar, nominal.bounds[1].unsqueeze(1) - c_bar
-    dx = torch.zeros_like(nominal.x[:, 0])
-    dcs = []
-    for k in range(A.shape[1]):
-        dc = policy.l[:, k] + (policy.K[:, k] @ dx.unsqueeze(-1)).squeeze(-1)
-        if nominal.bounds is not None:
-            dc = torch.minimum(torch.maximum(dc, lower[:, k]), upper[:, k])
-        dx = (A[:, k] @ dx.unsqueeze(-1) + B_c[:, k] @ dc.unsqueeze(-1)).squeeze(-1)
-        dcs.append(dc)
-    dc = torch.stack(dcs, dim=1)
+        box = (nominal.bounds[0].unsqueeze(1) - c_bar, nominal.bounds[1].unsqueeze(1) - c_bar)
+    _, dc = linear_rollout(A, B_c, policy.l, policy.K, torch.zeros_like(nominal.x[:, 0]), 1.0, box=box)
     return nominal.u + gamma * dc[..., :m_u], nominal.v + gamma * dc[..., m_u:]

@@ -1,0 +1,265 @@
+"""`MPCController`: receding-horizon GT-DDP (DDP with m_v = 0) for R closed-loop runs at once.
+
+At each solve the previous solution is shifted by the knots that elapsed (trajectory,
+both players' controls and gains; the tail from the task's reference, or held), the horizon
+problem is moved to the measured states (`torch_gtddp.mpc.task.Horizon`, built once), and a
+budget of iterations runs from there: by default one real-time iteration
+(`torch_gtddp.mpc.rti`) of the discrete method, or `solve` with the shifted solution as its
+warm start for the continuous method. Between solves the controller plays the current
+solution's u* + K_u (x - x*). With an estimator (on by default) the horizon problem carries
+the disturbance estimate as a known input, which makes the tracking offset-free.
+
+Failure is per run: a run whose solve is not finite, or leaves ``max_state``, keeps flying
+its last policy, shifted, and is counted in ``failures``; the other runs are unaffected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import torch
+from torch import Tensor
+
+from torch_gtddp.core.result import SolveResult, Status
+from torch_gtddp.core.trajectory import Trajectory
+from torch_gtddp.mpc.estimator import DisturbanceEstimator
+from torch_gtddp.mpc.options import MPCOptions
+from torch_gtddp.mpc.rti import MultipleShooting, advance, uses_numba
+from torch_gtddp.mpc.task import Task, horizon_problem
+from torch_gtddp.solver.damping import backward_with_saddle, relax_after_step
+from torch_gtddp.solver.solve import solve
+
+
+class MPCController:
+    """Receding-horizon control of R runs of ``task``.
+
+    Call `reset` with the runs' first measured states, then `control` once per control
+    step, at the task's rate (t advancing by ``task.dt``).
+
+    Attributes:
+        task, options: as given.
+        horizon: the `Horizon` solved at every step (its Problem built once).
+        nominal: the current solution (x (R, N+1, n), u, v), from the last solve's start.
+        gains: (R, S, m_u + m_v, n) its feedback gains K, rows [u, v].
+        estimate: (R, n_d) the disturbance estimate, or None without an estimator.
+        failures: (R,) solves that kept the last policy (a non-finite pass or a state
+            beyond max_state).
+        latency_ms: the wall time of each solve step (shift, iterations, first control).
+        feedback_ms: the time from a measurement to its control at the solve steps when the
+            solution is already there (the feedback law alone): the floor of the latency
+            when solves run ahead of the measurement (preparation and feedback phases).
+    """
+
+    def __init__(self, task: Task, options: MPCOptions = MPCOptions(), *, runs: int = 1,
+                 dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu"):
+        if not isinstance(task, Task):
+            raise ValueError(f"task: expected a torch_gtddp.mpc.Task, got {type(task).__name__}")
+        if not isinstance(options, MPCOptions):
+            raise ValueError(f"options: expected MPCOptions, got {type(options).__name__}")
+        steps = options.horizon / task.dt
+        if abs(steps - round(steps)) > 1e-9 * max(1.0, steps) or round(steps) < 1:
+            raise ValueError(f"horizon: expected a whole multiple of the task's dt = {task.dt!r} s, "
+                             f"got {options.horizon!r} s")
+        if not isinstance(runs, int) or isinstance(runs, bool) or runs < 1:
+            raise ValueError(f"runs: expected an integer >= 1, got {runs!r}")
+        self.task, self.options, self.steps = task, options, int(round(steps))
+        factory = dict(dtype=dtype, device=device)
+        x_start = (torch.zeros(runs, task.n, **factory) if task.reference is None
+                   else task.reference(torch.zeros(1, **factory))[0].to(**factory).expand(runs, task.n))
+        self.horizon = horizon_problem(task, self.steps, x_start, estimate_disturbance=options.estimator is not None)
+        self.continuous = options.solver.method == "continuous"
+        self._numba = not self.continuous and uses_numba(options.kernel, self.horizon.problem, options.solver)
+        self._method = MultipleShooting(self._numba)
+        self._estimator = None
+        if options.estimator is not None:
+            self._estimator = DisturbanceEstimator(task, options.estimator, runs, task.dt, **factory)
+        self.runs = runs
+        self.nominal: Trajectory | None = None
+        self.gains: Tensor | None = None
+        self._result: SolveResult | None = None
+        self.failures = torch.zeros(runs, dtype=torch.long)
+        self.latency_ms: list[float] = []
+        self.feedback_ms: list[float] = []
+        self._mu = (torch.zeros(runs, **factory), torch.zeros(runs, **factory))
+
+    @property
+    def estimate(self) -> Tensor | None:
+        return None if self._estimator is None else self._estimator.estimate
+
+    # ------------------------------------------------------------------ the loop
+    def reset(self, t0: float, x: Tensor) -> None:
+        """Start the runs at time ``t0`` from measured states ``x`` (R, n): the first solve,
+        from the task's reference, with ``options.first_iterations``."""
+        x = self._states(x)
+        self.failures.zero_()
+        self.latency_ms.clear()
+        self.feedback_ms.clear()
+        for mu in self._mu:
+            mu.fill_(self.options.solver.mu_init if self.options.solver.regularization == "adaptive" else 0.0)
+        if self._estimator is not None:
+            self._estimator.estimate.zero_()
+        self.nominal = self._guess(t0, x)
+        samples, m = self.nominal.u.shape[1], self.task.m_u + self.task.m_v
+        self.gains = torch.zeros(self.runs, samples, m, self.task.n, dtype=x.dtype, device=x.device)
+        self._solved_at, self._last = t0, None
+        self._solve(t0, x, self.options.first_iterations, first=True)
+
+    def control(self, t: float, x: Tensor) -> Tensor:
+        """The controls u (R, m_u) at time ``t`` for the measured states ``x`` (R, n)."""
+        if self.nominal is None:
+            raise RuntimeError("control: call reset(t0, x0) first")
+        x = self._states(x)
+        started = time.perf_counter()
+        if self._last is not None and self._estimator is not None:
+            t_before, x_before, u_before = self._last
+            if abs((t - t_before) - self.task.dt) > 1e-6 * self.task.dt:
+                raise ValueError(f"t: the estimator expects a control step every dt = {self.task.dt} s, "
+                                 f"got {t - t_before!r} s since the last")
+            self._estimator.update(x_before, u_before, x, t_before)
+        index = int(round((t - self._solved_at) / self.task.dt))
+        if index < 0:
+            raise ValueError(f"t: {t!r} lies before the current solution's start {self._solved_at!r}")
+        solved = index >= self.options.resolve_every
+        if solved:
+            self._shift(index)
+            self._solve(t, x, self.options.iterations)
+            index = 0
+        tic = time.perf_counter()
+        u = self._feedback(index, x)
+        done = time.perf_counter()
+        if solved:
+            self.latency_ms.append(1e3 * (done - started))
+            self.feedback_ms.append(1e3 * (done - tic))
+        self._last = (t, x, u)
+        return u
+
+    # ----------------------------------------------------------------- its parts
+    def _states(self, x: Tensor) -> Tensor:
+        problem = self.horizon.problem
+        x = torch.as_tensor(x, dtype=problem.dtype, device=problem.device)
+        if x.shape != (self.runs, self.task.n):
+            raise ValueError(f"x: expected measured states of shape (R={self.runs}, n={self.task.n}), "
+                             f"got {tuple(x.shape)}")
+        return x
+
+    def _feedback(self, index: int, x: Tensor) -> Tensor:
+        m_u = self.task.m_u
+        dx = self.task.difference(x, self.nominal.x[:, index])
+        return self.nominal.u[:, index] + (self.gains[:, index, :m_u] @ dx.unsqueeze(-1)).squeeze(-1)
+
+    def _reference(self, times: Tensor, like: Tensor) -> tuple[Tensor, Tensor] | None:
+        """The task's x_ref (R, T, n) and u_ref (R, T, m_u) at ``times`` (T,), or None without one."""
+        if self.task.reference is None:
+            return None
+        x_ref, u_ref = self.task.reference(times)
+        R, T = self.runs, times.shape[0]
+        return (x_ref.to(like)[None].expand(R, T, self.task.n).clone(),
+                u_ref.to(like)[None].expand(R, T, self.task.m_u).clone())
+
+    def _guess(self, t0: float, x: Tensor) -> Trajectory:
+        """The first nominal: the reference from the measured states ``x`` (R, n) on, or ``x`` held
+        with zero controls; v = 0."""
+        samples = self.steps + 1 if self.continuous else self.steps
+        times = t0 + self.task.dt * torch.arange(self.steps + 1, dtype=x.dtype, device=x.device)
+        reference = self._reference(times, x)
+        if reference is None:
+            x_bar = x[:, None].expand(-1, self.steps + 1, -1).clone()
+            u_bar = torch.zeros(self.runs, samples, self.task.m_u, dtype=x.dtype, device=x.device)
+        else:
+            x_bar, u_bar = reference[0], reference[1][:, :samples]
+            x_bar[:, 0] = x
+        v_bar = torch.zeros(self.runs, samples, self.task.m_v, dtype=x.dtype, device=x.device)
+        return Trajectory(x_bar, u_bar, v_bar, self.horizon.problem.control_bounds())
+
+    def _shift(self, elapsed: int) -> None:
+        """Drop ``elapsed`` knots from the front of the solution and append as many at its end:
+        the reference's states and controls there (v = 0), or the last knot held; the gains'
+        tail holds the last gain."""
+        nominal, K, s = self.nominal, self.gains, min(elapsed, self.steps)
+        dt, samples = self.task.dt, nominal.u.shape[1]
+        t_end = self._solved_at + self.steps * dt
+        x_times = t_end + dt * torch.arange(1, s + 1, dtype=nominal.x.dtype, device=nominal.x.device)
+        # A discrete control sample k acts over [t_k, t_k+1); the continuous method's N+1 sit on the knots.
+        u_times = x_times if samples > self.steps else x_times - dt
+        reference = None if self.options.tail == "hold" else self._reference(x_times, nominal.x)
+        if reference is None:
+            x_tail, u_tail = nominal.x[:, -1:].expand(-1, s, -1), nominal.u[:, -1:].expand(-1, s, -1)
+        else:
+            x_tail, u_tail = reference[0], self._reference(u_times, nominal.x)[1]
+        v_tail = torch.zeros(self.runs, s, self.task.m_v, dtype=nominal.v.dtype, device=nominal.v.device)
+        self.nominal = Trajectory(torch.cat([nominal.x[:, s:], x_tail], dim=1),
+                                  torch.cat([nominal.u[:, s:], u_tail], dim=1),
+                                  torch.cat([nominal.v[:, s:], v_tail], dim=1), nominal.bounds)
+        self.gains = torch.cat([K[:, s:], K[:, -1:].expand(-1, s, -1, -1)], dim=1)
+        self._solved_at += s * dt
+
+    def _solve(self, t: float, x: Tensor, iterations: int | None, first: bool = False) -> None:
+        """Iterate from the (shifted) solution, the horizon moved to start at ``t`` from ``x``."""
+        self.horizon.move_to(t, x, self.estimate)
+        self._solved_at = t
+        if self.continuous:
+            self._solve_continuous(x, iterations, first)
+            return
+        problem, options = self.horizon.problem, self.options.solver
+        kept, kept_gains = self.nominal, self.gains
+        nominal, gains, ok = self.nominal, self.gains, torch.ones(self.runs, dtype=torch.bool)
+        budget = options.max_iter if iterations is None else iterations
+        everyone = torch.arange(self.runs)
+        for it in range(budget):
+            if options.regularization == "adaptive":
+                policy = backward_with_saddle(self._method, problem, nominal, problem.params, options, everyone,
+                                              *self._mu)
+            else:
+                policy = self._method.backward(problem, nominal, problem.params, options)
+            dx0 = self.task.difference(x, nominal.x[:, 0]) if it == 0 else torch.zeros_like(x)
+            new = advance(nominal, policy, dx0, options.gamma, self._numba)
+            sane = policy.finite & new.is_sane(options.max_state)
+            ok &= sane
+            if options.regularization == "adaptive":
+                relax_after_step(*self._mu, everyone, sane, torch.full_like(self._mu[0], options.gamma), options)
+            step = self._step_size(nominal, new)
+            nominal, gains = new, policy.K
+            if iterations is None and bool((step[ok] <= self.options.tol).all()):
+                break
+        # A run whose iteration failed flies its last policy on.
+        keep = ~ok
+        self.failures += keep.long()
+        if bool(keep.any()):
+            nominal = nominal.scatter(keep.nonzero().flatten(), kept.select(keep))
+            gains = torch.where(keep[:, None, None, None], kept_gains, gains)
+        self.nominal, self.gains = nominal, gains
+
+    @staticmethod
+    def _step_size(old: Trajectory, new: Trajectory) -> Tensor:
+        """(R,) the step's largest |dc| and |dx|, each relative to the nominal's size (plus 1)."""
+        c_old = torch.cat([old.u, old.v], dim=-1).flatten(1)
+        c_new = torch.cat([new.u, new.v], dim=-1).flatten(1)
+        dc = (c_new - c_old).abs().amax(1) / (1 + c_old.abs().amax(1))
+        dx = (new.x - old.x).flatten(1).abs().amax(1) / (1 + old.x.flatten(1).abs().amax(1))
+        return torch.nan_to_num(torch.maximum(dc, dx), nan=math.inf)
+
+    def _solve_continuous(self, x: Tensor, iterations: int | None, first: bool) -> None:
+        problem, options = self.horizon.problem, self.options.solver
+        budget = options.max_iter if iterations is None else iterations
+        options = dataclasses.replace(options, max_iter=budget)
+        if first:
+            problem = dataclasses.replace(problem, u_init=self.nominal.u[:, :-1].contiguous())
+            result = solve(problem, options=options)
+        else:
+            m_u = self.task.m_u
+            warm = dataclasses.replace(self._result, x=self.nominal.x, u=self.nominal.u, v=self.nominal.v,
+                                       K_u=self.gains[:, :, :m_u], K_v=self.gains[:, :, m_u:])
+            result = solve(problem, options=options, warm_start=warm)
+        ok = torch.tensor([s is not Status.DIVERGED for s in result.status])
+        if first and not bool(ok.all()):
+            raise ValueError(f"task: the first solve diverged for runs {(~ok).nonzero().flatten().tolist()}")
+        keep = ~ok
+        self.failures += keep.long()
+        fresh = Trajectory(result.x, result.u, result.v, self.nominal.bounds)
+        gains = torch.cat([result.K_u, result.K_v], dim=-2)
+        if bool(keep.any()):
+            fresh = fresh.scatter(keep.nonzero().flatten(), self.nominal.select(keep))
+            gains = torch.where(keep[:, None, None, None], self.gains, gains)
+        self.nominal, self.gains, self._result = fresh, gains, result

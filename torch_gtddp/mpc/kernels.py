@@ -1,0 +1,270 @@
+"""The real-time iteration's two recursions as numba kernels: the backward pass and the linear forward pass.
+
+They are the twins of `torch_gtddp.discrete.backward.knot_step` (with the multiple-shooting
+defects, Remark 2 and the state-space damping) and of the linearised rollout, for problems
+without control bounds, on the CPU. A receding-horizon step at B = 1 runs 100 knots of
+16 x 24 matrices one after another; in eager PyTorch each of a knot's dozen small products
+and solves is an overhead-bound kernel call of tens of microseconds, so the recursion alone
+takes tens of milliseconds. Compiled to machine code with every small product written as
+loops, a knot takes microseconds. ``cache=True`` keeps the machine code on disk (beside
+this file, or under numba's user cache where that is not writable), so the compile of
+about 15 s is paid once per installation and dtype, not per flight.
+
+Members are independent: the outer loop runs over them (in parallel threads when numba
+has more than one), each with its own arithmetic, so a member's result does not depend on
+the others or on the batch size. The tests compare both kernels with the PyTorch path
+(`torch_gtddp.mpc.rti`) to 1e-10.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+import torch
+from numba import njit, prange
+
+# Below this many members a thread pool costs more than it saves (and spins against other
+# work on a shared machine: 3.5 ms against 0.18 ms for a pendulum pass at B = 2 on 2 busy cores).
+PARALLEL_FROM = 16
+
+
+def use_threads(members: int) -> None:
+    """Run the kernels' member loop on torch's thread count for large batches, on one thread otherwise."""
+    numba.set_num_threads(1 if members < PARALLEL_FROM else max(1, min(torch.get_num_threads(),
+                                                                       numba.config.NUMBA_NUM_THREADS)))
+
+
+@njit(cache=True)
+def _cholesky_ok(M: np.ndarray, shift: float) -> bool:
+    """Whether the symmetric M (k, k) - shift I is positive definite (its Cholesky factor exists)."""
+    k = M.shape[0]
+    L = np.zeros((k, k), dtype=M.dtype)
+    for j in range(k):
+        s = M[j, j] - shift
+        for p in range(j):
+            s -= L[j, p] * L[j, p]
+        if not s > 0.0:  # NaN fails too
+            return False
+        L[j, j] = np.sqrt(s)
+        for i in range(j + 1, k):
+            s = M[i, j]
+            for p in range(j):
+                s -= L[i, p] * L[j, p]
+            L[i, j] = s / L[j, j]
+    return True
+
+
+@njit(cache=True)
+def _clamp_below(M: np.ndarray, floor: float) -> float:
+    """Raise the eigenvalues of the symmetric M (k, k) below ``floor`` to it, in place; returns the
+    smallest eigenvalue before (Remark 2, as `torch_gtddp.core.regularization.clamp_eigenvalues_below`).
+    A non-finite M is left as it is (NaN returned): its member is reported non-finite."""
+    k = M.shape[0]
+    for i in range(k):
+        for j in range(k):
+            if not np.isfinite(M[i, j]):
+                return np.nan
+    values, vectors = np.linalg.eigh(M)
+    for i in range(k):
+        for j in range(k):
+            s = 0.0
+            for p in range(k):
+                s += vectors[i, p] * max(values[p], floor) * vectors[j, p]
+            M[i, j] = s
+    return values[0]
+
+
+@njit(cache=True)
+def _solve_in_place(H: np.ndarray, R: np.ndarray) -> None:
+    """R <- H^-1 R for H (m, m), R (m, r), by LU with partial pivoting; H is overwritten.
+    A singular H gives non-finite values, which the caller reports, rather than an exception."""
+    m, r = H.shape[0], R.shape[1]
+    for j in range(m):
+        pivot = j
+        for i in range(j + 1, m):
+            if abs(H[i, j]) > abs(H[pivot, j]):
+                pivot = i
+        if pivot != j:
+            for c in range(m):
+                H[j, c], H[pivot, c] = H[pivot, c], H[j, c]
+            for c in range(r):
+                R[j, c], R[pivot, c] = R[pivot, c], R[j, c]
+        for i in range(j + 1, m):
+            factor = H[i, j] / H[j, j]
+            for c in range(j, m):
+                H[i, c] -= factor * H[j, c]
+            for c in range(r):
+                R[i, c] -= factor * R[j, c]
+    for j in range(m - 1, -1, -1):
+        for c in range(r):
+            s = R[j, c]
+            for p in range(j + 1, m):
+                s -= H[j, p] * R[p, c]
+            R[j, c] = s / H[j, j]
+
+
+@njit(cache=True)
+def _member_backward(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, l, K, flags):
+    """The backward pass of one member, from V at t_N to the policy at every knot.
+
+    F (N, n, n+m), d (N, n), g (N, n+m), H (N, n+m, n+m), V_x (n,), V_xx (n, n) (both
+    overwritten, ending at t_0); writes l (N, m), K (N, m, n) and flags (5,): the knots
+    where Remark 2 clamped Theta_uu, Theta_vv, where Theta_vv was not negative definite, the
+    expected change sum dV, and 1 if every value is finite.
+    """
+    N, n, nz = F.shape
+    m = nz - n
+    dtype = F.dtype
+    VF = np.empty((n, nz), dtype=dtype)
+    Theta = np.empty((nz, nz), dtype=dtype)
+    theta = np.empty(nz, dtype=dtype)
+    w = np.empty(n, dtype=dtype)
+    H_cc = np.empty((m, m), dtype=dtype)
+    rhs = np.empty((m, n + 1), dtype=dtype)
+    V_new = np.empty((n, n), dtype=dtype)
+    expected = 0.0
+    for k in range(N - 1, -1, -1):
+        Fk = F[k]
+        # V at t_{k+1} read at the defect's end: x_{k+1} = f(x_k, c_k) - d_k's gap closed.
+        for i in range(n):
+            s = V_x[i]
+            for j in range(n):
+                s += V_xx[i, j] * d[k, j]
+            w[i] = s
+        for i in range(n):
+            for c in range(nz):
+                s = 0.0
+                for j in range(n):
+                    s += V_xx[i, j] * Fk[j, c]
+                VF[i, c] = s
+        for a in range(nz):  # (27a-j): Theta = L_zz dt + F' V_xx F, theta = L_z dt + F' w
+            s = g[k, a]
+            for j in range(n):
+                s += Fk[j, a] * w[j]
+            theta[a] = s
+            for b in range(a, nz):
+                s = H[k, a, b]
+                for j in range(n):
+                    s += Fk[j, a] * VF[j, b]
+                Theta[a, b] = s
+                Theta[b, a] = s
+        if mu_u != 0.0 or mu_v != 0.0:  # state-space damping, as knot_step's: +-mu B_c' F on each player's rows
+            for i in range(m):
+                mu = mu_u if i < m_u else -mu_v
+                if mu == 0.0:
+                    continue
+                for c in range(nz):
+                    if c >= n and (i < m_u) != (c - n < m_u):
+                        continue  # the cross block Theta_uv is left alone
+                    s = 0.0
+                    for j in range(n):
+                        s += Fk[j, n + i] * Fk[j, c]
+                    Theta[n + i, c] += mu * s
+                    if c < n:
+                        Theta[c, n + i] = Theta[n + i, c]
+        for i in range(m):
+            for j in range(m):
+                H_cc[i, j] = Theta[n + i, n + j]
+        # Remark 2: clamp only where the block is not already definite beyond xi (same values).
+        H_uu = H_cc[:m_u, :m_u]
+        if not _cholesky_ok(H_uu, xi_u):
+            block = H_uu.copy()
+            if _clamp_below(block, xi_u) < xi_u:
+                flags[0] += 1.0
+            H_cc[:m_u, :m_u] = block
+        if m > m_u:
+            neg = -H_cc[m_u:, m_u:]
+            if not _cholesky_ok(neg, xi_v):
+                smallest = _clamp_below(neg, xi_v)
+                if smallest < xi_v:
+                    flags[1] += 1.0
+                if smallest <= 0.0:
+                    flags[2] += 1.0
+                H_cc[m_u:, m_u:] = -neg
+        for i in range(m):  # (29)-(33): H_cc [l, K] = -[g_c, H_cx]
+            rhs[i, 0] = -theta[n + i]
+            for j in range(n):
+                rhs[i, 1 + j] = -Theta[n + i, j]
+        _solve_in_place(H_cc, rhs)
+        dV = 0.0
+        for i in range(m):
+            l[k, i] = rhs[i, 0]
+            dV += rhs[i, 0] * theta[n + i]
+            for j in range(n):
+                K[k, i, j] = rhs[i, 1 + j]
+        expected += 0.5 * dV
+        for i in range(n):  # (34)-(36), collapsed as in value_expansion
+            s = theta[i]
+            for p in range(m):
+                s += Theta[n + p, i] * l[k, p]
+            V_x[i] = s
+            for j in range(n):
+                s = Theta[i, j]
+                for p in range(m):
+                    s += Theta[n + p, i] * K[k, p, j]
+                V_new[i, j] = s
+        for i in range(n):
+            for j in range(n):
+                V_xx[i, j] = 0.5 * (V_new[i, j] + V_new[j, i])
+    flags[3] = expected
+    finite = True
+    for k in range(N):
+        for i in range(m):
+            finite = finite and np.isfinite(l[k, i])
+            for j in range(n):
+                finite = finite and np.isfinite(K[k, i, j])
+    for i in range(n):
+        finite = finite and np.isfinite(V_x[i])
+        for j in range(n):
+            finite = finite and np.isfinite(V_xx[i, j])
+    flags[4] = 1.0 if finite else 0.0
+
+
+@njit(cache=True, parallel=True)
+def backward_pass(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, run):
+    """The backward pass of the members ``run`` (B,) bool, in parallel over members.
+
+    F (B, N, n, n+m), d (B, N, n), g (B, N, n+m), H (B, N, n+m, n+m), V_x (B, n),
+    V_xx (B, n, n), mu_u, mu_v (B,). Returns l (B, N, m), K (B, N, m, n) and the flags
+    (B, 5) of `_member_backward`; members not run get zeros.
+    """
+    B, N, n, nz = F.shape
+    m = nz - n
+    l = np.zeros((B, N, m), dtype=F.dtype)
+    K = np.zeros((B, N, m, n), dtype=F.dtype)
+    flags = np.zeros((B, 5), dtype=F.dtype)
+    for b in prange(B):
+        if run[b]:
+            _member_backward(F[b], d[b], g[b], H[b], V_x[b].copy(), V_xx[b].copy(), mu_u[b], mu_v[b], m_u, xi_u,
+                             xi_v, l[b], K[b], flags[b])
+    return l, K, flags
+
+
+@njit(cache=True, parallel=True)
+def linear_forward(F, d, l, K, dx0, gamma):
+    """dx_{k+1} = A_k dx_k + B_k dc_k + d_k under dc_k = gamma l_k + K_k dx_k, from dx_0 = ``dx0``.
+
+    F (B, N, n, n+m), d (B, N, n), l (B, N, m), K (B, N, m, n), dx0 (B, n). Returns
+    dx (B, N+1, n) and dc (B, N, m).
+    """
+    B, N, n, nz = F.shape
+    m = nz - n
+    dx = np.zeros((B, N + 1, n), dtype=F.dtype)
+    dc = np.zeros((B, N, m), dtype=F.dtype)
+    for b in prange(B):
+        for i in range(n):
+            dx[b, 0, i] = dx0[b, i]
+        for k in range(N):
+            for i in range(m):
+                s = gamma * l[b, k, i]
+                for j in range(n):
+                    s += K[b, k, i, j] * dx[b, k, j]
+                dc[b, k, i] = s
+            for i in range(n):
+                s = d[b, k, i]
+                for j in range(n):
+                    s += F[b, k, i, j] * dx[b, k, j]
+                for j in range(m):
+                    s += F[b, k, i, n + j] * dc[b, k, j]
+                dx[b, k + 1, i] = s
+    return dx, dc

@@ -1,0 +1,63 @@
+"""Options of the receding-horizon controller: one frozen dataclass, every knob with a default."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from torch_gtddp.core.checks import require_choice, require_int, require_positive
+from torch_gtddp.core.options import SolverOptions
+from torch_gtddp.mpc.estimator import EstimatorOptions
+from torch_gtddp.mpc.rti import KERNELS
+
+TAILS = ("reference", "hold")
+
+
+@dataclass(frozen=True)
+class MPCOptions:
+    """How `torch_gtddp.mpc.MPCController` re-plans.
+
+    Attributes:
+        horizon: the horizon [s], a whole multiple of the task's dt.
+        resolve_every: control steps between solves (1: every step); between solves the
+            controller plays the current solution's u* + K_u (x - x*).
+        iterations: iterations per solve from the shifted warm start: 1 is the real-time
+            iteration; None iterates to convergence (at most ``solver.max_iter``).
+        first_iterations: iterations of the first solve, from the task's reference (None:
+            to convergence, as a controller would be started from a converged plan).
+        tail: what fills the knots a shift leaves at the horizon's end: "reference" (the
+            task's x_ref, u_ref and v = 0) or "hold" (the last knot repeated).
+        kernel: the discrete iteration's recursions: "auto" (numba kernels on the CPU
+            without control bounds, PyTorch otherwise), "numba" or "torch".
+        estimator: the disturbance estimate fed to the horizon problem as a known input
+            (offset-free tracking), or None for none.
+        solver: the solver's options. The discrete method (the default) iterates by
+            `torch_gtddp.mpc.rti` (the step rule is the full step, ``gamma``); the
+            continuous method by ``solve`` with the shifted solution as ``warm_start``,
+            about a hundred times slower a step.
+        tol: convergence of an iteration run to convergence: the step's largest |dc| and
+            |dx|, relative to the nominal's largest |c| and |x| (plus 1).
+    """
+
+    horizon: float = 1.0
+    resolve_every: int = 1
+    iterations: int | None = 1
+    first_iterations: int | None = None
+    tail: str = "reference"
+    kernel: str = "auto"
+    estimator: EstimatorOptions | None = EstimatorOptions()
+    solver: SolverOptions = SolverOptions(gamma=1.0, integrator="rk4", regularization="adaptive", max_iter=30)
+    tol: float = 1e-8
+
+    def __post_init__(self) -> None:
+        require_positive("horizon", self.horizon)
+        require_int("resolve_every", self.resolve_every, 1)
+        for name in ("iterations", "first_iterations"):
+            if getattr(self, name) is not None:
+                require_int(name, getattr(self, name), 1)
+        require_choice("tail", self.tail, TAILS)
+        require_choice("kernel", self.kernel, KERNELS)
+        require_positive("tol", self.tol)
+        if self.estimator is not None and not isinstance(self.estimator, EstimatorOptions):
+            raise ValueError(f"estimator: expected EstimatorOptions or None, got {type(self.estimator).__name__}")
+        if not isinstance(self.solver, SolverOptions):
+            raise ValueError(f"solver: expected SolverOptions, got {type(self.solver).__name__}")

@@ -1,0 +1,163 @@
+"""One real-time iteration of discrete GT-DDP on a multiple-shooting nominal: the receding-horizon step.
+
+The nominal is a trajectory x_0..x_N with controls c_k = [u_k, v_k] that need not be a
+rollout: the gaps d_k = f(x_k, c_k) - x_{k+1} (the defects) are carried, as in multiple
+shooting (Diehl, Bock and Schlöder's real-time iteration; crocoddyl's feasibility-driven DDP
+keeps them the same way). One iteration is
+
+1. `linearize`: the step map's Jacobians [A_k, B_k], the defects, and the stage and terminal
+   cost expansions, for all members and knots in a few batched calls (no rollout);
+2. `backward`: the Theta recursion of eqs. (27)-(36) with V at t_{k+1} read at the defect
+   (`torch_gtddp.discrete.backward.knot_step`), giving l_k, K_k for both players;
+3. `advance`: the full step of the linearised dynamics, dx_{k+1} = A dx + B dc + d_k,
+   dc = l + K dx, from dx_0 = x_measured - x_0, so that the new nominal starts at the
+   measured state and closes the linearised gaps.
+
+Only steps 1's derivatives depend on the model; 2 and 3 are small linear algebra, run as
+numba kernels on the CPU without control bounds (`torch_gtddp.mpc.kernels`, about 100x
+faster at B = 1 than the same arithmetic in eager PyTorch) and in PyTorch otherwise (bounds,
+CUDA, or ``kernel="torch"``). Near the optimum of a horizon one iteration is a Newton step of
+the game, so from a shifted solution the iterate converges over the control steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from torch_gtddp.core.derivatives import cost_expansion, dynamics_jacobians, evaluate_at_knots, terminal_expansion
+from torch_gtddp.core.options import SolverOptions
+from torch_gtddp.core.problem import Problem
+from torch_gtddp.core.trajectory import Policy, Trajectory
+from torch_gtddp.discrete.backward import backward_pass, step_box
+from torch_gtddp.discrete.forward import linear_rollout
+from torch_gtddp.discrete.method import step_map
+
+KERNELS = ("auto", "numba", "torch")
+
+
+@dataclass(frozen=True)
+class Linearization:
+    """The local game along a multiple-shooting nominal of B members and N knots.
+
+    Attributes:
+        F: (B, N, n, n+m) the step map's Jacobians [A, B_u, B_v].
+        defects: (B, N, n) f(x_k, c_k) - x_{k+1}.
+        cost_grad: (B, N, n+m), cost_hess: (B, N, n+m, n+m): the stage cost L dt in z = [x, u, v].
+        V_x: (B, n), V_xx: (B, n, n): the terminal cost's gradient and Hessian.
+    """
+
+    F: Tensor
+    defects: Tensor
+    cost_grad: Tensor
+    cost_hess: Tensor
+    V_x: Tensor
+    V_xx: Tensor
+
+
+def linearize(problem: Problem, nominal: Trajectory, params: Tensor | None, options: SolverOptions) -> Linearization:
+    """Derivatives and defects along ``nominal`` (x (B, N+1, n), u (B, N, m_u), v (B, N, m_v))."""
+    t = problem.times[:-1]
+    x = nominal.x[:, :-1]
+    step = step_map(problem, options)
+    A, B_u, B_v = dynamics_jacobians(step, x, nominal.u, nominal.v, t, params)
+    defects = evaluate_at_knots(step, x, nominal.u, nominal.v, t, params) - nominal.x[:, 1:]
+    _, grad, hess = cost_expansion(problem.running_cost, x, nominal.u, nominal.v, t, params)
+    _, V_x, V_xx = terminal_expansion(problem.terminal_cost, nominal.x[:, -1], params)
+    return Linearization(torch.cat([A, B_u, B_v], dim=-1), defects, grad * problem.dt, hess * problem.dt, V_x, V_xx)
+
+
+def uses_numba(kernel: str, problem: Problem, options: SolverOptions) -> bool:
+    """Whether the recursions run as numba kernels: "auto" takes them on the CPU for problems
+    without control bounds and not compiled by torch, when numba imports."""
+    if kernel == "torch":
+        return False
+    possible = problem.device.type == "cpu" and problem.control_bounds() is None and not options.compile
+    if kernel == "numba" and not possible:
+        raise ValueError("kernel: 'numba' runs on the CPU, without control bounds and without compile=True; "
+                         "use kernel='torch' (or 'auto')")
+    if not possible:
+        return False
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        if kernel == "numba":
+            raise ValueError("kernel: 'numba' needs the numba package (pip install numba)") from None
+        return False
+    return True
+
+
+def _numpy(t: Tensor):
+    return t.detach().cpu().numpy()
+
+
+def backward(
+    problem: Problem,
+    nominal: Trajectory,
+    linearization: Linearization,
+    options: SolverOptions,
+    damping: tuple[Tensor, Tensor] | None,
+    numba: bool,
+) -> Policy:
+    """The policy of the local game along ``nominal``, eqs. (27)-(36) with the defects;
+    ``damping`` (mu_u, mu_v), each (B,), as `knot_step`'s state-space regularisation."""
+    lin, m_u, n = linearization, problem.m_u, problem.n
+    if not numba:
+        policy = backward_pass(
+            lin.F[..., :n], lin.F[..., n:], lin.cost_grad, lin.cost_hess, lin.V_x, lin.V_xx, m_u, options.xi_u,
+            options.xi_v, damping=damping, fused=options.compile, bounds=step_box(nominal),
+            chunk=options.compile_chunk, defects=lin.defects,
+        )
+        return dataclasses.replace(policy, linearization=(lin.F, lin.defects))
+    from torch_gtddp.mpc import kernels
+
+    B = lin.F.shape[0]
+    kernels.use_threads(B)
+    zeros = torch.zeros(B, dtype=lin.F.dtype)
+    mu_u, mu_v = (zeros, zeros) if damping is None else (d.to(lin.F.dtype).cpu() for d in damping)
+    l, K, flags = kernels.backward_pass(
+        _numpy(lin.F), _numpy(lin.defects), _numpy(lin.cost_grad), _numpy(lin.cost_hess), _numpy(lin.V_x),
+        _numpy(lin.V_xx), _numpy(mu_u), _numpy(mu_v), m_u, options.xi_u, options.xi_v,
+        torch.ones(B, dtype=torch.bool).numpy(),
+    )
+    flags = torch.from_numpy(flags)
+    counts = flags[:, :3].round().long()
+    return Policy(torch.from_numpy(l), torch.from_numpy(K), flags[:, 3], counts[:, 0], counts[:, 1], counts[:, 2],
+                  flags[:, 4] > 0, stats={}, linearization=(lin.F, lin.defects))
+
+
+def advance(nominal: Trajectory, policy: Policy, dx0: Tensor, gamma: float, numba: bool) -> Trajectory:
+    """The nominal after the linearised step from dx_0 = ``dx0`` (B, n): x + dx, c + dc,
+    with each dc clamped into the control box less the nominal."""
+    F, defects = policy.linearization
+    n, m_u = nominal.x.shape[-1], nominal.u.shape[-1]
+    c_bar = torch.cat([nominal.u, nominal.v], dim=-1)
+    if numba:
+        from torch_gtddp.mpc import kernels
+
+        kernels.use_threads(F.shape[0])
+        dx, dc = (torch.from_numpy(a) for a in kernels.linear_forward(
+            _numpy(F), _numpy(defects), _numpy(policy.l), _numpy(policy.K), _numpy(dx0), float(gamma)))
+    else:
+        box = step_box(nominal)
+        dx, dc = linear_rollout(F[..., :n], F[..., n:], policy.l, policy.K, dx0, gamma, defects, box)
+    c = c_bar + dc
+    return Trajectory(nominal.x + dx, c[..., :m_u], c[..., m_u:], nominal.bounds)
+
+
+class MultipleShooting:
+    """The backward pass of a multiple-shooting nominal, in the shape of `Method.backward`, so
+    that the solver's adaptive regularisation (`torch_gtddp.solver.damping.backward_with_saddle`)
+    raises mu_v for it as it does for a solve."""
+
+    def __init__(self, numba: bool):
+        self.numba = numba
+
+    def backward(
+        self, problem: Problem, nominal: Trajectory, params: Tensor | None, options: SolverOptions,
+        damping: tuple[Tensor, Tensor] | None = None,
+    ) -> Policy:
+        return backward(problem, nominal, linearize(problem, nominal, params, options), options, damping, self.numba)
