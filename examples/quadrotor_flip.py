@@ -45,6 +45,7 @@ import torch  # noqa: E402
 
 from torch_gtddp import SolverOptions, solve  # noqa: E402
 from torch_gtddp.continuous import method as continuous  # noqa: E402
+from torch_gtddp.continuous.value_odes import value_path  # noqa: E402
 from torch_gtddp.core.options import ODE_SOLVERS  # noqa: E402
 from torch_gtddp.discrete import method as discrete  # noqa: E402
 from torch_gtddp.models.quadrotor import QuadrotorParams, rotation_matrix  # noqa: E402
@@ -138,7 +139,7 @@ def hover_local_models(problem, continuous_options: SolverOptions) -> dict:
                      "backward_s": seconds, "nfe_backward": policy.stats.get("nfe_backward")}
         if name == "continuous":
             # Before t_f: there V_xx = Q_f, which weighs no motor speed, so G'V_xx G = 0.
-            V_xx = continuous.value_path(problem, nominal, None, options).V_xx[0, :-1]  # (N, n, n)
+            V_xx = value_path(problem, nominal, None, options).V_xx[0, :-1]  # (N, n, n)
             G = problem.dynamics.input_matrix(V_xx.dtype, V_xx.device)
             M = problem.dt * G.T @ V_xx @ G
             eigenvalues = torch.linalg.eigvalsh(0.5 * (M + M.mT))

@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from torch_gtddp import Problem, SolveResult, SolverOptions, Status, solve  # noqa: E402
-from torch_gtddp.continuous import method as continuous  # noqa: E402
+from torch_gtddp.continuous.value_odes import value_path  # noqa: E402
 from torch_gtddp.core.trajectory import Trajectory  # noqa: E402
 from torch_gtddp.models.pendulum import PendulumDynamics  # noqa: E402
 
@@ -66,7 +66,7 @@ def sweep_problem(R_v: np.ndarray, dt: float, R_u: float = 0.01) -> Problem:
 def largest_V_xx(problem: Problem, result: SolveResult, options: SolverOptions) -> list[float]:
     """max_t |V_xx(t)| along each returned trajectory, from the continuous value ODEs (17c)."""
     returned = Trajectory(result.x, result.u, result.v)
-    values = continuous.value_path(problem, returned, problem.params, options)
+    values = value_path(problem, returned, problem.params, options)
     big = values.V_xx.abs().flatten(1).amax(dim=1)
     return [math.inf if bool(f) else float(b) for f, b in zip(values.failed, big)]
 

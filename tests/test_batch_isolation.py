@@ -1,7 +1,7 @@
 """Continuous method: a batch member ends as it would alone, to the ODE tolerance.
 
 The batch shares one adaptive step, controlled by the worst member's scaled error
-(`continuous.method._worst_member_rms`), so a member in a batch takes steps no longer than
+(`continuous.integration._worst_member_rms`), so a member in a batch takes steps no longer than
 alone and each is integrated to rtol*|y| + atol per step: the two differ by the integration
 error of one solve. Remark 2 is switched per member, so a member whose L_cc is definite is
 solved unregularised whatever the others need.
@@ -14,7 +14,7 @@ import dataclasses
 import torch
 
 from torch_gtddp import SolverOptions, Status, solve
-from torch_gtddp.continuous.method import _LocalGame
+from torch_gtddp.continuous.value_odes import _LocalGame
 from torch_gtddp.models.pendulum import pendulum_problem
 
 F64 = torch.float64

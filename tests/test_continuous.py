@@ -14,7 +14,10 @@ from scipy.integrate import solve_ivp
 
 from torch_gtddp import Problem, SolverOptions, Status, solve
 from torch_gtddp.continuous import method as continuous
+from torch_gtddp.continuous.forward import policy_rollout, rollout
+from torch_gtddp.continuous.integration import _Field, _integrate
 from torch_gtddp.continuous.stages import StageCache
+from torch_gtddp.continuous.value_odes import value_path
 from torch_gtddp.models.pendulum import pendulum_problem
 
 DT = torch.float64
@@ -107,7 +110,7 @@ def test_value_odes_integrate_the_game_riccati_equation(game, ode_solver):
     problem = game.problem(dt=0.01)
     options = SolverOptions(method="continuous", ode_solver=ode_solver, **ODE_SOLVERS[ode_solver])
     nominal, nominal_cost = continuous.initial(problem, options)  # zero controls
-    values = continuous.value_path(problem, nominal, None, options)
+    values = value_path(problem, nominal, None, options)
     times = problem.times.numpy()
     P = np.stack([game.P(t) for t in times])
     x_bar = nominal.x.numpy()
@@ -275,8 +278,8 @@ def test_stage_cache_foresees_every_dopri5_stage(dtype, reverse):
         return -(1.0 + 5.0 * t) * y
 
     tolerances = dict(rtol=1e-8, atol=1e-10) if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-7)
-    field = continuous._Field(rates, torch.ones(2, 3, dtype=dtype), 1e8, cache=cache)
-    y = continuous._integrate(field, times, SolverOptions(method="continuous", **tolerances), reverse=reverse)
+    field = _Field(rates, torch.ones(2, 3, dtype=dtype), 1e8, cache=cache)
+    y = _integrate(field, times, SolverOptions(method="continuous", **tolerances), reverse=reverse)
     G = times + 2.5 * times**2  # dy/dt = -G'(t) y
     exact = torch.exp(G[-1] - G) if reverse else torch.exp(-G)
     torch.testing.assert_close(y[:, 0, 0], exact, rtol=1e-4, atol=0)
@@ -331,7 +334,7 @@ def test_warm_start_from_the_discrete_solution_reaches_the_continuous_one(contin
 
 
 # ---------------------------------------------------------------------------------------
-# Regularisation in the value ODEs (issue 10, item 1): L_uu + mu_u I and L_vv - mu_v I.
+# Regularisation in the value ODEs: L_uu + mu_u I and L_vv - mu_v I.
 # With L = x'Qx + u'R_u u - v'R_v v, L_uu = 2 R_u, so the damped game is the LQ game with
 # R_u + mu_u/2 I and R_v + mu_v/2 I, whose Riccati equation is solved here independently.
 # ---------------------------------------------------------------------------------------
@@ -362,7 +365,7 @@ def test_damping_in_the_value_odes_solves_the_regularised_game(game):
 
     mu_u, mu_v = torch.tensor([0.0, 0.6, 1.5], dtype=DT), torch.tensor([0.0, 2.0, 0.5], dtype=DT)
     damped = continuous.backward(problem, nominal, None, options, damping=(mu_u, mu_v))
-    values = continuous.value_path(problem, nominal, None, options, damping=(mu_u, mu_v))
+    values = value_path(problem, nominal, None, options, damping=(mu_u, mu_v))
     times = problem.times.numpy()
     for b in range(3):
         P, R_u = _regularised_riccati(game, float(mu_u[b]), float(mu_v[b]))
@@ -433,10 +436,10 @@ def test_the_forward_pass_leaves_the_nominal_its_own_controls_fly():
     options = SolverOptions(method="continuous")
     nominal, _ = continuous.initial(problem, options)
     policy = continuous.backward(problem, nominal, problem.params, options)
-    flown, _, _ = continuous.policy_rollout(problem, nominal, policy, problem.params, options)
+    flown, _, _ = policy_rollout(problem, nominal, policy, problem.params, options)
     new, cost = continuous.forward(problem, nominal, policy, problem.params, options)
     tight = dataclasses.replace(options, rtol=1e-12, atol=1e-14)
-    reference, reference_cost, _ = continuous.rollout(problem, problem.x0, new.u, new.v, problem.params, tight)
+    reference, reference_cost, _ = rollout(problem, problem.x0, new.u, new.v, problem.params, tight)
     torch.testing.assert_close(new.x, reference.x, rtol=0, atol=1e-6)
     torch.testing.assert_close(cost, reference_cost, rtol=1e-7, atol=0)
     assert torch.equal(new.u, flown.u) and torch.equal(new.v, flown.v)

@@ -1,4 +1,4 @@
-"""The continuous method's fast paths against slow references (issue 15, item 6).
+"""The continuous method's fast paths against slow references.
 
 - `value_rates` (the value ODEs (17) as one matrix Riccati equation in z = [1, dx]) against
   the local game solved term by term (`_LocalGame`, `saddle.value_expansion`).
@@ -15,7 +15,15 @@ import pytest
 import torch
 
 from torch_gtddp import SolverOptions, Status, solve
-from torch_gtddp.continuous import method as continuous
+from torch_gtddp.continuous.forward import _flow_and_cost, flow_jacobian
+from torch_gtddp.continuous.integration import _Field, _integrate, _Landing
+from torch_gtddp.continuous.value_odes import (
+    _LocalGame,
+    augmented,
+    value_coefficients,
+    value_rates,
+    value_rates_and_jacobian,
+)
 from torch_gtddp.core.derivatives import member_jacobian, over_members
 from torch_gtddp.models.pendulum import pendulum_problem
 from torch_gtddp.models.quadrotor_flip import quadrotor_flip_problem
@@ -48,12 +56,12 @@ def test_value_rates_equal_the_local_game_term_by_term(regularize):
     if not regularize:
         L_zz[-1] = L_zz[0]  # definite everywhere
     # The plain right-hand side: (10a-i), (12)-(16), (17) term by term.
-    _, _, dV, V_x_rate, V_xx_rate = continuous._LocalGame(n, m_u, flags, 1e-8, 1e-8)(F_x, F_c, L_z, L_zz, V_x, V_xx)
-    coefficients = continuous.value_coefficients(
+    _, _, dV, V_x_rate, V_xx_rate = _LocalGame(n, m_u, flags, 1e-8, 1e-8)(F_x, F_c, L_z, L_zz, V_x, V_xx)
+    coefficients = value_coefficients(
         F_x[:, None], F_c[:, None], L[:, None], L_z[:, None], L_zz[:, None], flags, m_u, 1e-8, 1e-8
     )
-    y = torch.cat([torch.zeros(B, 1, dtype=F64), continuous.augmented(V, V_x, V_xx).flatten(1)], -1)
-    rates = continuous.value_rates(*(c[:, 0] for c in coefficients), y)
+    y = torch.cat([torch.zeros(B, 1, dtype=F64), augmented(V, V_x, V_xx).flatten(1)], -1)
+    rates = value_rates(*(c[:, 0] for c in coefficients), y)
     E_rate, V_hat_rate = rates[:, 0], rates[:, 1:].reshape(B, n + 1, n + 1)
     for fused, plain in [
         (E_rate, -dV),
@@ -75,7 +83,7 @@ def test_value_jacobian_solves_the_shifted_systems_of_the_autodiff_jacobian(c, d
     B, n, m_u, m_v = 5, 3, 2, 2
     (F_x, F_c, L, L_z, L_zz), _ = _random_game(B, n, m_u, m_v)
     L_zz[-1] = L_zz[0]
-    coefficients = continuous.value_coefficients(
+    coefficients = value_coefficients(
         F_x[:, None], F_c[:, None], L[:, None], L_z[:, None], L_zz[:, None], None, m_u, 1e-8, 1e-8
     )
     coefficients = [c_[:, 0] for c_ in coefficients]
@@ -86,13 +94,13 @@ def test_value_jacobian_solves_the_shifted_systems_of_the_autodiff_jacobian(c, d
         return torch.cat([torch.randn(B, 1, dtype=F64, generator=g), (W + W.mT).flatten(1)], dim=-1)
 
     y = symmetric()
-    rates, jacobian = continuous.value_rates_and_jacobian(*coefficients, y)
-    reference_rates, reference = member_jacobian(lambda y_: continuous.value_rates(*coefficients, y_), y)
+    rates, jacobian = value_rates_and_jacobian(*coefficients, y)
+    reference_rates, reference = member_jacobian(lambda y_: value_rates(*coefficients, y_), y)
     torch.testing.assert_close(rates, reference_rates, rtol=0, atol=0)
     r = symmetric()
     expected = torch.linalg.solve(torch.eye(r.shape[1], dtype=F64) - c * reference, r)
     if dtype != F64:  # the same game in float32: the Schur form and the solves in single precision
-        jacobian = continuous.value_rates_and_jacobian(*[c_.to(dtype) for c_ in coefficients], y.to(dtype))[1]
+        jacobian = value_rates_and_jacobian(*[c_.to(dtype) for c_ in coefficients], y.to(dtype))[1]
     x = jacobian.shifted_solver(c)(r.to(dtype))
     assert x.dtype == dtype
     tolerance = 1e-10 if dtype == F64 else 1e-4
@@ -118,7 +126,7 @@ def test_flow_jacobian_equals_autodiff_through_the_control_law(problem, feedback
     offset = 10 * torch.randn(B, m, dtype=F64, generator=g)
     K = torch.randn(B, m, n, dtype=F64, generator=g) if feedback else torch.zeros(B, m, n, dtype=F64)
     t = torch.tensor(0.03, dtype=F64)
-    flow = over_members(continuous._flow_and_cost(problem), problem.params, problem.batched)
+    flow = over_members(_flow_and_cost(problem), problem.params, problem.batched)
 
     def rates(y):
         c = offset + (K @ y[:, :n, None]).squeeze(-1)
@@ -126,11 +134,11 @@ def test_flow_jacobian_equals_autodiff_through_the_control_law(problem, feedback
 
     _, reference = member_jacobian(rates, torch.cat([x, torch.zeros(B, 1, dtype=F64)], -1))
     c = offset + (K @ x[..., None]).squeeze(-1)
-    jacobian = continuous.flow_jacobian(problem, x, c, K if feedback else None, t, problem.params)
+    jacobian = flow_jacobian(problem, x, c, K if feedback else None, t, problem.params)
     torch.testing.assert_close(jacobian, reference, rtol=1e-10, atol=1e-12 * float(reference.abs().max()))
 
 
-class _Recording(continuous._Field):
+class _Recording(_Field):
     """A field that records each evaluation time with the start of the step it belongs to."""
 
     def __init__(self, *args, **kwargs):
@@ -140,7 +148,7 @@ class _Recording(continuous._Field):
     def callback_step(self, t0, y0, dt):
         try:
             super().callback_step(t0, y0, dt)
-        except continuous._Landing:
+        except _Landing:
             self.landings += 1
             raise
         self.step_start = float(t0)
@@ -163,7 +171,7 @@ def test_one_odeint_call_never_steps_over_a_grid_time(reverse, rtol):
 
     field = _Recording(rates, torch.ones(2, 3, dtype=F64), 1e8)
     options = SolverOptions(method="continuous", rtol=rtol, atol=rtol / 100)
-    y = continuous._integrate(field, times, options, reverse=reverse)
+    y = _integrate(field, times, options, reverse=reverse)
     # int_0^t |sin(pi s/dt)| ds = (2 dt/pi) per whole interval: the grid values are exact.
     G = 10.0 * (2 * dt / torch.pi) * torch.arange(N + 1, dtype=F64)
     exact = torch.exp(G[-1] - G) if reverse else torch.exp(-G)

@@ -7,7 +7,7 @@ import torch
 from torchdiffeq import odeint
 
 from torch_gtddp.continuous import rosenbrock
-from torch_gtddp.continuous.method import _Field, _worst_member_rms
+from torch_gtddp.continuous.integration import _Field, _worst_member_rms
 
 F64 = torch.float64
 RATES = torch.tensor([1.0, 1e3, 1e5], dtype=F64)  # one mild and two stiff members

@@ -1,1 +1,1 @@
-"""Continuous-time GT-DDP (Sec. II): the value ODEs and forward passes, integrated knot to knot."""
+"""Continuous-time GT-DDP (Sec. II): the value ODEs, the forward passes, and their batched integration."""

@@ -5,7 +5,7 @@ piecewise linear through their N+1 samples; the state is the cubic Hermite inter
 through x_k with slopes F(x_k, u_k, v_k, t_k), which is C^1 and, for a state that solves
 (1) under those controls, accurate to O(dt^4). Everything is continuous in t: the only
 irregularities are kinks at the grid times, where the integrators end their steps (see
-`continuous`). All functions take P query times at once and return (B, P, ...).
+`integration`). All functions take P query times at once and return (B, P, ...).
 
 Samples are held time-major, (N+1, B, ...), contiguous (`time_major`): the samples of all
 members at one grid time are then one block of memory, which ``index_select`` copies
@@ -18,6 +18,10 @@ from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
+
+from torch_gtddp.core.derivatives import evaluate_at_knots
+from torch_gtddp.core.problem import Problem
+from torch_gtddp.core.trajectory import Trajectory
 
 
 def time_major(samples: Tensor) -> Tensor:
@@ -95,3 +99,9 @@ class NominalPath:
     def at(self, k: Tensor, s: Tensor) -> tuple[Tensor, Tensor]:
         """x_bar (B, P, n) and c_bar (B, P, m) at the points (k, s) from `locate`."""
         return hermite(self._x, self._dxdt, k, s, self.dt), linear(self._c, k, s)
+
+
+def nominal_path(problem: Problem, nominal: Trajectory, params: Tensor | None) -> NominalPath:
+    """``nominal`` as functions of t: Hermite states with slopes F at the grid times."""
+    dxdt = evaluate_at_knots(problem.dynamics, nominal.x, nominal.u, nominal.v, problem.times, params)
+    return NominalPath(problem.dt, nominal.x, dxdt, torch.cat([nominal.u, nominal.v], dim=-1))

@@ -56,7 +56,7 @@ class DenseJacobian:
 
 
 class StiffField(Protocol):
-    """The right-hand side `integrate` drives (`continuous._Field` is one).
+    """The right-hand side `integrate` drives (`integration._Field` is one).
 
     ``y0`` (B, D) is the initial state; ``stopped`` (B,) bool marks members that are no longer
     integrated (their rates and Jacobian rows are zero).

@@ -9,10 +9,10 @@ times a step evaluates at are known when it starts: torchdiffeq reports each att
 spans one whole grid interval (the usual case once dopri5's step exceeds dt) has stage
 times known for the whole horizon in advance. `StageCache` replays that arithmetic bit for
 bit, evaluates a block of intervals (or one attempt's stages) in one call and serves the
-stages from it. It assumes what `continuous._integrate` does: one ``odeint`` call over the grid, every
+stages from it. It assumes what `integration._integrate` does: one ``odeint`` call over the grid, every
 grid time a ``step_t`` (dopri5 is FSAL: a step's first stage is the last one's end). A
 time it did not foresee (the first evaluation, the initial-step probe, the first
-evaluation of a restart after `continuous._Landing`) is evaluated on its own: a
+evaluation of a restart after `integration._Landing`) is evaluated on its own: a
 prediction that misses costs a call, never accuracy.
 """
 

@@ -53,7 +53,7 @@ class SolverOptions:
         regularization: "remark2" is the paper's (Remark 2 eigenvalue clamping only);
             "adaptive" adds per-member, per-player regularisation mu_u, mu_v (discrete:
             state-space, `backward.knot_step`; continuous: L_uu + mu_u I and L_vv - mu_v I
-            in the value ODEs, `continuous.method.damped`): mu_v is raised (x10, from
+            in the value ODEs, `continuous.value_odes.damped`): mu_v is raised (x10, from
             ``mu_min``) and the backward pass redone while Theta_vv is not negative definite;
             mu_u is raised when no step is accepted (needs ``step_rule="backtracking"`` to
             detect), and the step retried. mu_v is halved after an accepted step, mu_u after
