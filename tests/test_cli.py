@@ -40,6 +40,15 @@ def test_no_adversary_is_ddp_and_bad_values_are_reported(tmp_path, capsys):
     assert "t_f" in capsys.readouterr().err
 
 
+def test_compile_with_the_continuous_method_is_refused_by_name_before_solving(monkeypatch, capsys):
+    def never(problem, *, options, progress=None):
+        raise AssertionError("solve was called")
+
+    monkeypatch.setattr("torch_gtddp.cli.solve.solve", never)
+    assert main(["solve", "pendulum", "--dt", "0.05", "--method", "continuous", "--compile", "--quiet"]) == 2
+    assert "compile: True is not available with method='continuous'" in capsys.readouterr().err
+
+
 def test_module_entry_point_runs():
     done = subprocess.run(
         [sys.executable, "-m", "torch_gtddp", "solve", "pendulum", "--dt", "0.05", "--quiet", "--dtype", "float32"],

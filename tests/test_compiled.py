@@ -81,8 +81,9 @@ def test_compiled_chunks_of_knots_equal_the_plain_path():
 
 
 def test_compile_is_refused_with_the_continuous_method():
+    options = SolverOptions(method="continuous", compile=True)
     with pytest.raises(ValueError, match="compile"):
-        SolverOptions(method="continuous", compile=True)
+        solve(pendulum_problem(dt=0.05), options=options)
 
 
 def test_compiled_adaptive_regularisation_equals_the_plain_path():

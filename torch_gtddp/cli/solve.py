@@ -11,6 +11,7 @@ from pathlib import Path
 
 import torch
 
+from torch_gtddp.core.method import require_supported
 from torch_gtddp.core.options import (
     FORWARD_PASSES,
     INTEGRATORS,
@@ -167,7 +168,9 @@ def build_options(spec: ProblemSpec, args: argparse.Namespace) -> SolverOptions:
             chosen[name] = method.fixed_settings[name]
         else:
             chosen[name] = defaults.get(name, getattr(plain, name))
-    return SolverOptions(**chosen)
+    options = SolverOptions(**chosen)
+    require_supported(method, options)  # refused by name here, before any solving
+    return options
 
 
 def run(args: argparse.Namespace) -> int:

@@ -11,6 +11,8 @@ FORWARD_PASSES = ("nonlinear", "linearized")
 INTEGRATORS = ("euler", "rk4")
 REGULARIZATIONS = ("remark2", "adaptive")
 ODE_SOLVERS = ("dopri5", "rosenbrock23")
+# The formulations `solver.methods.METHODS` registers, by name (tests/test_structure.py checks they agree).
+METHOD_NAMES = ("discrete", "continuous")
 
 @dataclass(frozen=True)
 class SolverOptions:
@@ -127,9 +129,6 @@ class SolverOptions:
         if not (in_range or self.mu_init == 0):
             raise ValueError(f"mu_init: expected 0 or a number in [mu_min, mu_max] = [{self.mu_min!r}, "
                              f"{self.mu_max!r}], got {self.mu_init!r}")
-        # Each formulation declares what it supports; they live above this module, which
-        # they import, hence the import here.
-        from torch_gtddp.core.method import require_supported
-        from torch_gtddp.solver.methods import method_named
-
-        require_supported(method_named(self.method), self)
+        # The name only: the settings a method supports are checked where options meet a
+        # method (`solve` and the command line, by `core.method.require_supported`).
+        require_choice("method", self.method, METHOD_NAMES)

@@ -9,7 +9,7 @@ from typing import Callable
 import torch
 from torch import Tensor
 
-from torch_gtddp.core.method import Method
+from torch_gtddp.core.method import Method, require_supported
 from torch_gtddp.core.options import SolverOptions
 from torch_gtddp.core.problem import Problem
 from torch_gtddp.core.result import SolveResult
@@ -46,6 +46,7 @@ def solve(
     (the discrete flip's controls replayed in continuous time miss the goal by 5.9 m).
     """
     method = method_named(options.method)
+    require_supported(method, options)  # before any work: a refused setting costs nothing
     if options.compile and problem.control_bounds() is not None:
         # Before any compilation starts: the refusal should not cost a compile.
         raise ValueError(
