@@ -1,7 +1,7 @@
 """Continuous against discrete GT-DDP per iteration on the pendulum, and the continuous answer's accuracy.
 
     python benchmarks/continuous_speed.py [--sizes 1,16] [--repeats 3] [--rtols 1e-8,1e-7,1e-6]
-        [--threads 1] [--out DIR]
+        [--threads 1] [--out DIR] [--overwrite]
 
 For the paper's pendulum game at dt = 0.01 (B members spread over pi +- 0.25; B = 1: pi):
 
@@ -14,22 +14,21 @@ For the paper's pendulum game at dt = 0.01 (B members spread over pi +- 0.25; B 
 2. The continuous answer at each ``--rtols`` (atol = rtol / 100, the default's ratio)
    against a tight solve (rtol 1e-10, atol 1e-12): J relative to the tight J, the feedback
    gains K_u at the grid times relative to the tight gains' largest entry, and J against
-   the default before issue 15 item 6 (`TODAY`: one torchdiffeq dopri5 call per grid
-   interval and the term-by-term value rates, commits 973a964 to 5ab86ab).
+   `TODAY`, the default options' J with one torchdiffeq dopri5 call per grid interval and
+   the term-by-term value rates (commits 973a964 to 5ab86ab).
 
 Prints a table and the load average before and after; ``--out`` also writes
-continuous_speed.json there.
+continuous_speed.json there (an existing one is kept unless ``--overwrite``).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import time
-from pathlib import Path
 
+import timing
 import torch
 
 from torch_gtddp import SolverOptions, solve
@@ -46,13 +45,6 @@ TODAY = {
     ],
 }
 TIGHT = dict(rtol=1e-10, atol=1e-12)
-
-
-def _load() -> str:
-    try:
-        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
-    except OSError:
-        return "n/a"
 
 
 def _per_iteration(result) -> float:
@@ -122,25 +114,29 @@ def accuracy(problem, rtols: list[float], today: list[float] | None) -> dict:
     return {"J_tight": J_tight.tolist(), "rows": rows}
 
 
-def main() -> None:
+def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sizes", type=lambda s: [int(b) for b in s.split(",")], default=[1, 16])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--rtols", type=lambda s: [float(r) for r in s.split(",")], default=[1e-8, 1e-7, 1e-6])
     parser.add_argument("--threads", type=int, default=1, help="torch threads (and OMP_NUM_THREADS)")
     parser.add_argument("--out", default=None, help="folder for continuous_speed.json")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing continuous_speed.json")
     args = parser.parse_args()
+    path = None if args.out is None else timing.output_path(args.out, "continuous_speed.json", args.overwrite)
+    if args.out is not None and path is None:
+        return 2
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
     torch.set_num_threads(args.threads)
 
-    report = {"load_before": _load(), "sizes": {}}
+    report = {"load_before": timing.load_average(), "sizes": {}}
     print(f"load average before: {report['load_before']}")
     solve(pendulum_problem(dt=0.01), options=SolverOptions(method="continuous", max_iter=1))  # warm up
     for B in args.sizes:
         problem = pendulum_problem(dt=0.01, batch=B, spread=0.5)
         speed = timings(problem, args.repeats)
         report["sizes"][B] = {"speed": speed, "accuracy": accuracy(problem, args.rtols, TODAY.get(B))}
-    report["load_after"] = _load()
+    report["load_after"] = timing.load_average()
 
     print("\npendulum dt = 0.01, default options, time per iteration (best / median of "
           f"{args.repeats}, alternating)")
@@ -165,11 +161,11 @@ def main() -> None:
                   f"| {row['nfe_backward']:.0f} / {row['nfe_forward']:.0f} "
                   f"| {row['J_vs_tight_rel']:.1e} | {row['K_u_vs_tight_rel']:.1e} | {today} |")
     print(f"\nload average after: {report['load_after']}")
-    if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "continuous_speed.json").write_text(json.dumps(report, indent=2))
+    if path is not None:
+        timing.write_json(path, report)
+        print(f"wrote {path}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -1,6 +1,6 @@
-"""Continuous against discrete GT-DDP per iteration on the quadrotor flip (issue 10's aim: under 3x).
+"""Continuous against discrete GT-DDP per iteration on the quadrotor flip (the aim: under 3x).
 
-    python benchmarks/flip_iteration.py [--iterations 8] [--dt 0.01] [--batch 1] [--threads 1] [--out DIR]
+    python benchmarks/flip_iteration.py [--iterations 8] [--dt 0.01] [--batch 1] [--threads 1] [--out DIR] [--overwrite]
 
 Both methods solve the flip from hover with the registry's settings for the quadrotor
 (`torch_gtddp.models.registry.PROBLEMS["quadrotor"]`: backtracking, adaptive regularisation,
@@ -10,30 +10,24 @@ B = 1 (``--batch B``: B starts spread as the registry spreads them, 0.5), for
 (all, and the median after the first two, where the continuous method's mu still climbs),
 the worst member's distance from the loop's goal (pitch 2 pi, the origin), their ratio,
 the continuous method's right-hand-side evaluations per iteration, and the load average
-before and after; ``--out`` also writes flip_iteration.json there.
+before and after; ``--out`` also writes flip_iteration.json there (an existing one is kept
+unless ``--overwrite``).
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
-import json
 import math
 import statistics
 from pathlib import Path
 
+import timing
 import torch
 
 from torch_gtddp import solve
 from torch_gtddp.models.quadrotor_flip import quadrotor_flip_problem
 from torch_gtddp.models.registry import PROBLEMS
-
-
-def _load() -> str:
-    try:
-        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
-    except OSError:
-        return "n/a"
 
 
 def _span(values: torch.Tensor) -> str:
@@ -53,11 +47,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing flip_iteration.json")
     args = parser.parse_args(argv)
+    path = None if args.out is None else timing.output_path(args.out, "flip_iteration.json", args.overwrite)
+    if args.out is not None and path is None:
+        return 2
     torch.set_num_threads(args.threads)
     spread = PROBLEMS["quadrotor"].defaults["spread"]
     problem = quadrotor_flip_problem(dt=args.dt, batch=args.batch, spread=spread)
-    figures = {"load_before": _load(), "dt": args.dt, "iterations": args.iterations, "batch": args.batch,
+    figures = {"load_before": timing.load_average(), "dt": args.dt, "iterations": args.iterations, "batch": args.batch,
                "threads": args.threads}
     for method in ("discrete", "continuous"):
         options = PROBLEMS["quadrotor"].solver_options(method, {"dt": args.dt}, max_iter=args.iterations)
@@ -80,17 +78,12 @@ def main(argv: list[str] | None = None) -> int:
               f"{_statuses(result.status)}; worst |pitch - 2 pi| {figures[method]['worst_pitch_error_rad']:.3f} rad, "
               f"worst position error {figures[method]['worst_position_error_m'] * 1e3:.0f} mm", flush=True)
     ratio = figures["continuous"]["median_after_two_s"] / figures["discrete"]["median_after_two_s"]
-    figures["ratio"], figures["load_after"] = ratio, _load()
+    figures["ratio"], figures["load_after"] = ratio, timing.load_average()
     print(f"continuous / discrete per iteration: {ratio:.1f}x (aim: under 3x); right-hand-side evaluations per "
           f"continuous iteration: {figures['continuous']['nfe_per_iteration']}")
     print(f"load average before {figures['load_before']}, after {figures['load_after']}")
-    if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
-        path = args.out / "flip_iteration.json"
-        if path.exists():
-            print(f"error: would overwrite {path}")
-            return 2
-        path.write_text(json.dumps(figures, indent=2))
+    if path is not None:
+        timing.write_json(path, figures)
         print(f"wrote {path}")
     return 0
 

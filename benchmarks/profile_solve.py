@@ -29,19 +29,13 @@ from collections import defaultdict
 from contextlib import contextmanager
 
 import torch
+from timing import DTYPES, sync
 from torch.profiler import ProfilerActivity, profile, record_function
 
 from torch_gtddp import SolverOptions, solve
 from torch_gtddp.core.trajectory import Trajectory
 from torch_gtddp.discrete import method as discrete
 from torch_gtddp.models.pendulum import pendulum_problem
-
-DTYPES = {"float64": torch.float64, "float32": torch.float32}
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def _helpers() -> dict[str, object]:
@@ -88,12 +82,12 @@ class InclusiveTimer:
         def call(*args, **kwargs):
             self.stack.append(name)
             path = "/".join(self.stack)
-            _sync(self.device)
+            sync(self.device)
             tic = time.perf_counter()
             try:
                 return fn(*args, **kwargs)
             finally:
-                _sync(self.device)
+                sync(self.device)
                 self.total[path] += time.perf_counter() - tic
                 self.calls[path] += 1
                 self.stack.pop()
@@ -127,14 +121,14 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.dtype}, {device}, torch {torch.__version__}, {torch.get_num_threads()} threads")
 
     solve(problem, options=dataclasses.replace(options, max_iter=2))  # warm-up: first-call overheads
-    _sync(device)
+    sync(device)
 
     # 1. the profiled solve
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
     with wrapped(_ranged), profile(activities=activities) as prof:
         tic = time.perf_counter()
         result = solve(problem, options=options)
-        _sync(device)
+        sync(device)
         profiled_s = time.perf_counter() - tic
     iterations = int(result.iterations.max())
     print(f"\nprofiled solve: {profiled_s:.3f} s, {iterations} iterations "
@@ -163,14 +157,14 @@ def main(argv: list[str] | None = None) -> int:
     back_s, fwd_s = [], []
     with wrapped(timer.wrap):
         for _ in range(args.repeats):
-            _sync(device)
+            sync(device)
             tic = time.perf_counter()
             policy = discrete.backward(problem, nominal, problem.params, options)
-            _sync(device)
+            sync(device)
             back_s.append(time.perf_counter() - tic)
             tic = time.perf_counter()
             discrete.forward(problem, nominal, policy, problem.params, options)
-            _sync(device)
+            sync(device)
             fwd_s.append(time.perf_counter() - tic)
     reference = solve(problem, options=dataclasses.replace(options, max_iter=3))
     iteration_s = statistics.median(reference.stats["iteration_time_s"])
