@@ -1,5 +1,7 @@
-"""The paper's tracking games (Sec. V.B): the figure-eight [0.8 cos(w t / 2), 0.6 sin(w t), 1.0],
-w = 1.256 rad/s, and the inclined circle [0.9 cos(w t), 0.8 sin(w t), 0.45 cos(w t) + 2], w = 0.98.
+"""The paper's tracking games (Sec. V.B): a quadrotor following a figure-eight or an inclined circle.
+
+The figure-eight is [0.8 cos(w t / 2), 0.6 sin(w t), 1.0], w = 1.256 rad/s, and the inclined
+circle [0.9 cos(w t), 0.8 sin(w t), 0.45 cos(w t) + 2], w = 0.98.
 
 The target is a full state and input trajectory, not only a path: the path is a flat output
 of the quadrotor (position and yaw, Mellinger and Kumar; the paper's ref. [38] uses the same

@@ -167,3 +167,10 @@ def test_importing_the_package_leaves_the_matplotlib_backend_alone():
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "svg"
+
+
+def test_every_module_says_in_its_first_line_what_it_is_for():
+    from layout_table import layout_table, modules
+
+    table = layout_table(ROOT)  # raises, naming the file, for a module without a one-line summary
+    assert len(table.splitlines()) == 2 + len(modules(ROOT)) > 70

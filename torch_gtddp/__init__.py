@@ -1,4 +1,4 @@
-"""torch_gtddp: batched min-max (game-theoretic) differential dynamic programming in PyTorch."""
+"""Batched min-max (game-theoretic) DDP in PyTorch: the public names, `Problem`, `SolverOptions` and `solve`."""
 
 from torch_gtddp.core.options import SolverOptions
 from torch_gtddp.core.problem import Problem
