@@ -7,7 +7,9 @@ from torch import Tensor, nn
 
 
 def _quadratic(e: Tensor, W: Tensor) -> Tensor:
-    return (e * (e @ W.mT)).sum(-1)
+    # e'We as (eW)e: with W itself, not a transposed view, whose one-row product takes another
+    # BLAS path than a batch's (a member would round differently alone than in a batch).
+    return (e * (e @ W)).sum(-1)
 
 
 def _symmetric(W: Tensor) -> Tensor:
@@ -42,7 +44,7 @@ class QuadraticRunningCost(nn.Module):
         instead of differentiating L there (`torch_gtddp.core.derivatives.cost_expansion`)."""
         Q, R_u, R_v = _symmetric(self.Q), _symmetric(self.R_u), _symmetric(self.R_v)
         e = x - self.x_goal
-        gradient = self.scale * torch.cat([e @ Q.mT, u @ R_u.mT, -(v @ R_v.mT)], dim=-1)
+        gradient = self.scale * torch.cat([e @ Q, u @ R_u, -(v @ R_v)], dim=-1)  # Q, R symmetric
         hessian = self.scale * torch.block_diag(Q, R_u, -R_v)
         return self.forward(x, u, v, t), gradient, hessian.to(x.dtype)
 
@@ -62,4 +64,4 @@ class QuadraticTerminalCost(nn.Module):
     def expansion(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """phi (...,), its gradient (..., n) and its constant Hessian (n, n) in closed form."""
         Q_f = _symmetric(self.Q_f)
-        return self.forward(x), self.scale * ((x - self.x_goal) @ Q_f.mT), (self.scale * Q_f).to(x.dtype)
+        return self.forward(x), self.scale * ((x - self.x_goal) @ Q_f), (self.scale * Q_f).to(x.dtype)

@@ -42,6 +42,7 @@ from torch_gtddp.models.adversary import WithoutAdversary, model_m_v, quadrotor_
 from torch_gtddp.models.quadrotor import (
     BODY_RATES,
     CONTROL_DIM,
+    POSITION,
     STATE_DIM,
     VELOCITY,
     QuadrotorDynamics,
@@ -209,7 +210,7 @@ def _rows(table: Tensor, k: Tensor) -> Tensor:
 
 
 def _quadratic(e: Tensor, W: Tensor) -> Tensor:
-    return (e * (e @ W.mT)).sum(-1)
+    return (e * (e @ W)).sum(-1)  # e'We as (eW)e, W untransposed: see models/costs.py
 
 
 def _symmetric_half(W: Tensor) -> Tensor:
@@ -241,7 +242,7 @@ class TrackingRunningCost(nn.Module):
         x (M, n), u (M, m_u), v (M, m_v), t (M,), in closed form (the target depends on t only)."""
         Q, R_u, R_v = (_symmetric_half(W) for W in (self.Q, self.R_u, self.R_v))
         x_ref, u_ref = self.reference(t)
-        gradient = torch.cat([(x - x_ref) @ Q.mT, (u - u_ref) @ R_u.mT, -(v @ R_v.mT)], dim=-1)
+        gradient = torch.cat([(x - x_ref) @ Q, (u - u_ref) @ R_u, -(v @ R_v)], dim=-1)  # symmetric
         return self.forward(x, u, v, t), gradient, torch.block_diag(Q, R_u, -R_v).to(x.dtype)
 
 
@@ -259,7 +260,7 @@ class TrackingTerminalCost(nn.Module):
     def expansion(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """phi (B,), its gradient (B, n) and its constant Hessian (n, n), in closed form."""
         Q_f = _symmetric_half(self.Q_f)
-        return self.forward(x), (x - self.x_goal) @ Q_f.mT, Q_f.to(x.dtype)
+        return self.forward(x), (x - self.x_goal) @ Q_f, Q_f.to(x.dtype)
 
 
 class ReferenceTerminalCost(nn.Module):
@@ -277,7 +278,7 @@ class ReferenceTerminalCost(nn.Module):
     def expansion(self, x: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """phi (B,), its gradient (B, n) and its constant Hessian (n, n) at the horizon's end t."""
         Q_f = _symmetric_half(self.Q_f)
-        return self.forward(x, t), (x - self.reference(t)[0]) @ Q_f.mT, Q_f.to(x.dtype)
+        return self.forward(x, t), (x - self.reference(t)[0]) @ Q_f, Q_f.to(x.dtype)
 
 
 def tracking_weights(dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu") -> tuple[Tensor, Tensor]:
@@ -420,7 +421,8 @@ def figure8_task(
     t is 1/2 (x - x_ref(t))' Q_f (x - x_ref(t)), Q_f = 10 Q. The target is tabulated over
     [0, duration]: a flight of length T under a horizon H needs duration >= T + H (beyond
     it the target holds its last value). Euler-angle errors are wrapped to [-pi, pi); the
-    disturbance estimate acts on the translational and angular accelerations (rows 6-11).
+    disturbance estimate acts on the translational and angular accelerations (rows 6-11), and
+    its target holds the position (rows 0-2) on the path.
     """
     require_positive("duration", duration)
     game = _tracking_game(path, omega, duration, dt, R_u, R_v, adversary, adversary_kind, vehicle, model, dtype,
@@ -437,6 +439,7 @@ def figure8_task(
         batched=game.batched,
         state_difference=wrapped_difference,
         disturbance_rows=tuple(range(VELOCITY.start, BODY_RATES.stop)),
+        tracked_rows=tuple(range(POSITION.start, POSITION.stop)),
     )
 
 

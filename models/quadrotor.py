@@ -447,6 +447,11 @@ class QuadrotorDynamics(torch.nn.Module):
         # per (dtype, device) instead of rebuilding it (a host-to-device copy on GPU) at every call.
         self._constant_values = {
             "input_matrix": tuple((0.0,) * CONTROL_DIM for _ in range(12)) + self._motor_input_gain,
+            # G' stored as its own (contiguous) tensor: x @ G.mT on a transposed view takes
+            # another BLAS path for one row than for several, and a run would then round
+            # differently alone than in a batch.
+            "input_matrix_transposed": tuple(zip(*(tuple((0.0,) * CONTROL_DIM for _ in range(12))
+                                                   + self._motor_input_gain))),
             "mixer_transposed": tuple(zip(*self._mixer)),
             "inertia": (params.inertia_xx, params.inertia_yy, params.inertia_zz),
             "gravity": (0.0, 0.0, params.gravity),
@@ -610,8 +615,7 @@ class QuadrotorDynamics(torch.nn.Module):
         """
         _check_last_dim("u", u, CONTROL_DIM)
         _check_last_dim("v", v, CONTROL_DIM)
-        g = self.input_matrix(x.dtype, x.device)
-        return self.drift(x) + (u + v) @ g.transpose(0, 1)
+        return self.drift(x) + (u + v) @ self._constant("input_matrix_transposed", x.dtype, x.device)
 
 
 def _inverse_rows(rows: tuple[tuple[float, ...], ...]) -> tuple[tuple[float, ...], ...]:

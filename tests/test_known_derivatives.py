@@ -65,7 +65,7 @@ def test_quadrotor_jacobians_equal_torch_func(vehicle, integrator):
     x = x * torch.tensor([1.0] * 12 + [0.0] * 4, dtype=F64) + model.hover_state() * (1 + 0.1 * x.tanh())
     x[..., 3:6] *= 2.0
     supplied = functools.partial(quadrotor_jacobians, model)
-    flat = derivatives._flatten_knots(x, u, v, t, None)
+    flat = derivatives.flatten_knots(x, u, v, t, None)
     for got, want in zip(supplied(*flat), derivatives.dynamics_jacobians(_plain(model), x, u, v, t)):
         torch.testing.assert_close(got.reshape(want.shape), want, **TOL)
     with_own = QuadrotorDynamics(vehicle_params(vehicle))

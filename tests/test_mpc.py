@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -9,10 +11,14 @@ import torch
 
 from torch_gtddp import Problem, SolverOptions, solve
 from torch_gtddp.discrete.backward import backward_pass
+from torch_gtddp.discrete.discretization import rk4_step
 from torch_gtddp.discrete.forward import linear_rollout
 from torch_gtddp.models.costs import QuadraticRunningCost, QuadraticTerminalCost
+from torch_gtddp.models.figure8 import figure8_task
 from torch_gtddp.models.pendulum import PendulumDynamics
-from torch_gtddp.mpc import AnyTime, MPCController, MPCOptions, Task, kernels
+from torch_gtddp.models.quadrotor import QuadrotorDynamics
+from torch_gtddp.models.vehicles import vehicle_params
+from torch_gtddp.mpc import AnyTime, EstimatorOptions, MPCController, MPCOptions, Task, kernels
 
 F64 = torch.float64
 
@@ -151,9 +157,9 @@ def test_lq_mpc_with_the_tasks_horizon_reproduces_the_offline_closed_loop(game):
     assert int(controller.failures.sum()) == 0
 
 
-def test_the_first_solve_to_convergence_is_the_solvers_optimum_with_and_without_bounds():
+def test_the_real_time_iteration_converges_to_the_solvers_saddle_point_with_and_without_bounds():
     # The real-time iteration's fixed point is the horizon's saddle point: from the same
-    # problem, iterated to convergence, it lands where `solve` does.
+    # first guess, iterated in place, it lands where `solve` does.
     dt, N = 0.02, 40
     dynamics = PendulumDynamics()
     running = QuadraticRunningCost(torch.diag(torch.tensor([1.0, 0.1], dtype=F64)), torch.full((1, 1), 0.01, dtype=F64),
@@ -168,10 +174,109 @@ def test_the_first_solve_to_convergence_is_the_solvers_optimum_with_and_without_
         reference = solve(Problem(dynamics, running, terminal, n=2, m_u=1, m_v=1, t_f=N * dt, dt=dt, x0=x0,
                                   batched=True, u_bounds=u_bounds, v_bounds=v_bounds), options=solver)
         assert all(s.value == "converged" for s in reference.status), reference.messages
-        controller = MPCController(task, MPCOptions(horizon=N * dt, estimator=None, solver=solver, tol=1e-12),
-                                   runs=2)
+        controller = MPCController(task, MPCOptions(horizon=N * dt, estimator=None, solver=solver,
+                                                    first_iterations=40), runs=2)
         controller.reset(0.0, x0)
         torch.testing.assert_close(controller.nominal.u, reference.u, rtol=1e-7, atol=1e-8)
         torch.testing.assert_close(controller.nominal.x, reference.x, rtol=1e-7, atol=1e-8)
         if u_bounds is not None:
             assert float(reference.u.abs().max()) == pytest.approx(2.0)  # the bound binds
+
+
+# ------------------------------------------------------------------ the quadrotor
+def _hover_task(**kwargs) -> Task:
+    return figure8_task(path="hover", duration=4.0, dt=0.01, **kwargs)
+
+
+def _plant(dt, push=None):
+    """Our quadrotor model as the plant (RK4 over the control interval, input held), with an
+    optional constant acceleration ``push`` (16,) on its rate rows."""
+    model = QuadrotorDynamics(vehicle_params("rotorpy-hummingbird"))
+    pushed = model if push is None else (lambda x, u, v, t: model(x, u, v, t) + push)
+    step = rk4_step(pushed, dt)
+
+    def advance(x, u):
+        return step(x, u, torch.zeros_like(u), torch.zeros((), dtype=F64))
+
+    return advance
+
+
+@pytest.mark.parametrize("adversary", [True, False])
+def test_the_shifted_warm_start_of_a_converged_solution_is_converged_after_one_iteration(adversary):
+    # The figure-eight flown on its target by the undisturbed model. The target is not a
+    # trajectory of the RK4 step exactly (its commands are held over each step), so the new
+    # tail moves the optimum a little (5e-5 relative); one iteration is a Newton step from
+    # there, after which a second moves nothing beyond 1e-8, and `solve` from the shifted
+    # solution has its final cost after its first iteration. A shift off by a knot, or a
+    # clock or tail at the wrong time, would leave far more to do.
+    task = figure8_task(duration=3.0, dt=0.01, adversary=adversary)
+    controller = MPCController(task, MPCOptions(horizon=1.0, estimator=None), runs=2)
+    x0 = task.reference(torch.zeros(1, dtype=F64))[0].expand(2, 16).clone()
+    controller.reset(0.0, x0)
+    x = _plant(task.dt)(x0, controller.control(0.0, x0))
+    controller._shift(1)
+    shifted = controller.nominal
+    controller._solve(task.dt, x, 1)
+    first = MPCController._step_size(shifted, controller.nominal)
+    once = controller.nominal
+    controller._solve(task.dt, x, 1)
+    second = MPCController._step_size(once, controller.nominal)
+    assert bool((second < 1e-8).all()) and bool((second < 1e-3 * first).all()), (first, second)
+    controller.nominal = shifted
+    controller._solve(task.dt, x, None)
+    history = controller._result.cost_history
+    torch.testing.assert_close(history[:, 1], controller._result.cost, rtol=1e-10, atol=0)
+    assert all(s.value == "converged" for s in controller._result.status)
+
+
+def test_the_estimate_makes_the_tracking_offset_free_under_a_constant_force():
+    # A constant 0.8 m/s^2 push along x and 0.4 along z, unknown to the model: with the
+    # estimate the hover ends on its target, without it the MPC holds a steady offset.
+    push = torch.zeros(16, dtype=F64)
+    push[6], push[8] = 0.8, 0.4
+    ends = {}
+    for estimator in (EstimatorOptions(bandwidth=4.0), None):
+        task = _hover_task(adversary=False)
+        controller = MPCController(task, MPCOptions(horizon=0.6, estimator=estimator), runs=1)
+        plant = _plant(task.dt, push)
+        x = task.reference(torch.zeros(1, dtype=F64))[0].clone()
+        controller.reset(0.0, x)
+        for k in range(300):  # 3 s, twelve time constants of the estimate
+            x = plant(x, controller.control(k * task.dt, x))
+        ends[estimator is not None] = float((x[0, :3] - torch.tensor([0.0, 0.0, 1.0], dtype=F64)).norm())
+        if estimator is not None:
+            torch.testing.assert_close(controller.estimate[0, :3], push[6:9], rtol=0, atol=1e-4)
+    assert ends[True] < 1e-4, ends
+    assert ends[False] > 1e-2, ends
+
+
+@pytest.mark.parametrize("kernel", ["numba", "torch"])
+def test_a_batched_mpc_equals_its_runs_one_at_a_time_and_a_failed_run_leaves_the_others(kernel):
+    task = _hover_task()
+    options = MPCOptions(horizon=0.4, kernel=kernel)
+    starts = task.reference(torch.zeros(1, dtype=F64))[0].expand(3, 16).clone()
+    starts[:, :3] += torch.tensor([[0.1, 0.0, 0.0], [0.0, -0.1, 0.05], [-0.05, 0.05, 0.0]], dtype=F64)
+    plant = _plant(task.dt)
+
+    def fly(x, poison=None):
+        controller = MPCController(task, options, runs=x.shape[0])
+        controller.reset(0.0, x)
+        us = []
+        for k in range(8):
+            measured = x.clone()
+            if poison is not None and k == 4:
+                measured[poison] = math.nan  # a glitch: that run's solve is not finite
+            u = controller.control(k * task.dt, measured)
+            us.append(u)
+            x = plant(x, torch.nan_to_num(u))
+        return torch.stack(us, 1), controller.failures
+
+    batched, failures = fly(starts)
+    assert int(failures.sum()) == 0
+    for r in range(3):
+        alone, _ = fly(starts[r:r + 1])
+        assert torch.equal(alone[0], batched[r]), r
+    poisoned, failures = fly(starts, poison=1)
+    assert failures.tolist() == [0, 1, 0]
+    for r in (0, 2):
+        assert torch.equal(poisoned[r], batched[r]), r

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -13,10 +14,13 @@ FOLDERS = {"torch_gtddp": "torch_gtddp", "models": "torch_gtddp/models", "traini
 
 
 def test_the_wheel_holds_every_module_under_the_torch_gtddp_namespace(tmp_path):
+    had_build = (ROOT / "build").exists()  # setuptools builds in the tree; leave it as it was
     done = subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path),
          str(ROOT)], capture_output=True, text=True, timeout=300,
     )
+    if not had_build:
+        shutil.rmtree(ROOT / "build", ignore_errors=True)
     assert done.returncode == 0, done.stderr
     (wheel,) = tmp_path.glob("torch_gtddp-*.whl")
     shipped = {n for n in zipfile.ZipFile(wheel).namelist() if n.endswith(".py")}

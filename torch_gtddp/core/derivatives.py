@@ -59,7 +59,7 @@ def over_members(fn: Callable, params: Tensor | None = None, batched: bool = Fal
     return lambda x, u, v, t: batched(x, u, v, t, params)
 
 
-def _flatten_knots(x: Tensor, u: Tensor, v: Tensor, t: Tensor, params: Tensor | None) -> tuple:
+def flatten_knots(x: Tensor, u: Tensor, v: Tensor, t: Tensor, params: Tensor | None) -> tuple:
     """(B, N, .) tensors to (B*N, .), with t (N,) and params (B, P) expanded to match."""
     B, N = x.shape[:2]
     flat = (
@@ -78,7 +78,7 @@ def evaluate_at_knots(
 ) -> Tensor:
     """``fn(x_k, u_k, v_k, t_k[, p])`` at every member and knot: (B, N, ...)."""
     B, N = x.shape[:2]
-    out = vmap(fn)(*_flatten_knots(x, u, v, t, params))
+    out = vmap(fn)(*flatten_knots(x, u, v, t, params))
     return out.reshape(B, N, *out.shape[1:])
 
 
@@ -100,11 +100,11 @@ def dynamics_jacobians(
     B, N = x.shape[:2]
     own = supplied(fn, "jacobians")
     if own is not None:
-        jac = own(*_flatten_knots(x, u, v, t, params))
+        jac = own(*flatten_knots(x, u, v, t, params))
         return _as(x.dtype, *(j.reshape(B, N, *j.shape[1:]) for j in jac))
     # Reverse mode, although F is square-ish: torch 2.13's forward-mode AD runs Python
     # decompositions and measured 2-3x slower here (pendulum and quadrotor, benchmarks/).
-    jac = vmap(jacrev(fn, argnums=(0, 1, 2)))(*_flatten_knots(x, u, v, t, params))
+    jac = vmap(jacrev(fn, argnums=(0, 1, 2)))(*flatten_knots(x, u, v, t, params))
     return _as(x.dtype, *(j.reshape(B, N, *j.shape[1:]) for j in jac))
 
 
@@ -113,22 +113,29 @@ def dynamics_jacobians(
 _STAGES = {"euler": ((0.0,), (1.0,)), "rk4": ((0.0, 0.5, 0.5, 1.0), (1 / 6, 1 / 3, 1 / 3, 1 / 6))}
 
 
-def step_jacobians(dynamics: Callable, integrator: str, dt: float) -> Callable | None:
+def step_jacobians(
+    dynamics: Callable, integrator: str, dt: float, *, with_value: bool = False, batched: bool = False
+) -> Callable | None:
     """The batched ``jacobians`` of the step map ``integrator`` ("euler" or "rk4") of
     ``dynamics``, from the dynamics' own `jacobians` by the chain rule through the stages;
     None when ``dynamics`` supplies none (torch.func then differentiates the step map).
 
     The returned function maps x (M, n), u (M, m_u), v (M, m_v), t (M,)[, p (M, P)] to
-    A (M, n, n), B_u (M, n, m_u), B_v (M, n, m_v) of x_{k+1} = step(x_k, u_k, v_k, t_k).
+    A (M, n, n), B_u (M, n, m_u), B_v (M, n, m_v) of x_{k+1} = step(x_k, u_k, v_k, t_k);
+    with ``with_value`` to (x_{k+1} (M, n), A, B_u, B_v): the stages the chain rule needs
+    are most of the step's own (a multiple-shooting nominal's defects come with them).
+    ``batched``: ``dynamics`` broadcasts over the leading dim (a per-point t included), so
+    the stage values are direct calls rather than vmapped ones.
     """
     own = supplied(dynamics, "jacobians")
     if own is None:
         return None
     nodes, weights = _STAGES[integrator]
+    rate = dynamics if batched else vmap(dynamics)
 
-    def jacobians(x: Tensor, u: Tensor, v: Tensor, t: Tensor, *p: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def jacobians(x: Tensor, u: Tensor, v: Tensor, t: Tensor, *p: Tensor) -> tuple[Tensor, ...]:
         eye = torch.eye(x.shape[-1], dtype=x.dtype, device=x.device).expand(*x.shape, x.shape[-1])
-        total = k = dk = None
+        total = k = dk = slope = None
         for i, (c, w) in enumerate(zip(nodes, weights)):
             # x_i = x + c_i dt k_{i-1} and its derivative in (x, u, v); k_i = F(x_i, u, v).
             x_i = x if i == 0 else x + (c * dt) * k
@@ -139,9 +146,11 @@ def step_jacobians(dynamics: Callable, integrator: str, dt: float) -> Callable |
                 dk = (F_x @ (eye + (c * dt) * dk[0]), F_x @ ((c * dt) * dk[1]) + F_u,
                       F_x @ ((c * dt) * dk[2]) + F_v)
             total = tuple(w * d for d in dk) if total is None else tuple(a + w * d for a, d in zip(total, dk))
-            if i + 1 < len(nodes):  # the stage value, needed only between the stages of rk4
-                k = vmap(dynamics)(x_i, u, v, t + c * dt, *p)
-        return eye + dt * total[0], dt * total[1], dt * total[2]
+            if i + 1 < len(nodes) or with_value:  # stage values: between rk4's stages, and for the step's value
+                k = rate(x_i, u, v, t + c * dt, *p)
+                slope = w * k if slope is None else slope + w * k
+        jac = (eye + dt * total[0], dt * total[1], dt * total[2])
+        return (x + dt * slope, *jac) if with_value else jac
 
     return jacobians
 
@@ -166,7 +175,7 @@ def cost_expansion(
     m_u = u.shape[-1]
     own = supplied(fn, "expansion")
     if own is not None:
-        value, grad, hess = own(*_flatten_knots(x, u, v, t, params))
+        value, grad, hess = own(*flatten_knots(x, u, v, t, params))
         nz = grad.shape[-1]
         hess = hess.expand(B, N, nz, nz) if hess.ndim == 2 else hess.reshape(B, N, nz, nz)
         return _as(x.dtype, value.reshape(B, N), grad.reshape(B, N, nz), hess)
@@ -178,7 +187,7 @@ def cost_expansion(
         g, value = grad_and_value(stacked)(z, *rest)
         return g, (g, value)
 
-    flat = _flatten_knots(x, u, v, t, params)
+    flat = flatten_knots(x, u, v, t, params)
     z = torch.cat(flat[:3], dim=-1)
     hess, (grad, value) = vmap(jacrev(gradient, has_aux=True))(z, *flat[3:])
     nz = z.shape[-1]

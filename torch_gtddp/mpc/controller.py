@@ -27,6 +27,7 @@ from torch_gtddp.core.trajectory import Trajectory
 from torch_gtddp.mpc.estimator import DisturbanceEstimator
 from torch_gtddp.mpc.options import MPCOptions
 from torch_gtddp.mpc.rti import MultipleShooting, advance, uses_numba
+from torch_gtddp.mpc.target import SteadyTarget
 from torch_gtddp.mpc.task import Task, horizon_problem
 from torch_gtddp.solver.damping import backward_with_saddle, relax_after_step
 from torch_gtddp.solver.solve import solve
@@ -72,9 +73,11 @@ class MPCController:
         self.continuous = options.solver.method == "continuous"
         self._numba = not self.continuous and uses_numba(options.kernel, self.horizon.problem, options.solver)
         self._method = MultipleShooting(self._numba)
-        self._estimator = None
+        self._estimator = self._target = None
         if options.estimator is not None:
             self._estimator = DisturbanceEstimator(task, options.estimator, runs, task.dt, **factory)
+            if task.tracked_rows:
+                self._target = SteadyTarget(task, runs, **factory)
         self.runs = runs
         self.nominal: Trajectory | None = None
         self.gains: Tensor | None = None
@@ -100,10 +103,12 @@ class MPCController:
             mu.fill_(self.options.solver.mu_init if self.options.solver.regularization == "adaptive" else 0.0)
         if self._estimator is not None:
             self._estimator.estimate.zero_()
+        if self._target is not None:
+            self._target.reset()
         self.nominal = self._guess(t0, x)
         samples, m = self.nominal.u.shape[1], self.task.m_u + self.task.m_v
         self.gains = torch.zeros(self.runs, samples, m, self.task.n, dtype=x.dtype, device=x.device)
-        self._solved_at, self._last = t0, None
+        self._solved_at, self._last, self._result = t0, None, None
         self._solve(t0, x, self.options.first_iterations, first=True)
 
     def control(self, t: float, x: Tensor) -> Tensor:
@@ -196,18 +201,32 @@ class MPCController:
         self._solved_at += s * dt
 
     def _solve(self, t: float, x: Tensor, iterations: int | None, first: bool = False) -> None:
-        """Iterate from the (shifted) solution, the horizon moved to start at ``t`` from ``x``."""
-        self.horizon.move_to(t, x, self.estimate)
+        """Iterate from the (shifted) solution, the horizon moved to start at ``t`` from ``x``:
+        ``iterations`` real-time iterations, or (None, and always for the continuous method)
+        `solve` to convergence with the solution as its warm start."""
+        target = None if self._target is None else self._target.update(t, self.estimate, 3 if first else 1)
+        self.horizon.move_to(t, x, self.estimate, target)
         self._solved_at = t
-        if self.continuous:
-            self._solve_continuous(x, iterations, first)
-            return
-        problem, options = self.horizon.problem, self.options.solver
         kept, kept_gains = self.nominal, self.gains
+        if self.continuous or iterations is None:
+            nominal, gains, ok = self._solve_by_solver(iterations, first)
+        else:
+            nominal, gains, ok = self._real_time_iterations(x, iterations)
+        # A run whose iteration failed flies its last policy on.
+        keep = ~ok
+        self.failures += keep.long()
+        if bool(keep.any()):
+            nominal = nominal.scatter(keep.nonzero().flatten(), kept.select(keep))
+            gains = torch.where(keep[:, None, None, None], kept_gains, gains)
+        self.nominal, self.gains = nominal, gains
+
+    def _real_time_iterations(self, x: Tensor, iterations: int) -> tuple[Trajectory, Tensor, Tensor]:
+        """``iterations`` full steps of `torch_gtddp.mpc.rti` from the solution; the first closes the
+        gap to the measured states ``x``. Returns the new solution, its gains and which runs stayed sane."""
+        problem, options = self.horizon.problem, self.options.solver
         nominal, gains, ok = self.nominal, self.gains, torch.ones(self.runs, dtype=torch.bool)
-        budget = options.max_iter if iterations is None else iterations
         everyone = torch.arange(self.runs)
-        for it in range(budget):
+        for it in range(iterations):
             if options.regularization == "adaptive":
                 policy = backward_with_saddle(self._method, problem, nominal, problem.params, options, everyone,
                                               *self._mu)
@@ -219,17 +238,27 @@ class MPCController:
             ok &= sane
             if options.regularization == "adaptive":
                 relax_after_step(*self._mu, everyone, sane, torch.full_like(self._mu[0], options.gamma), options)
-            step = self._step_size(nominal, new)
             nominal, gains = new, policy.K
-            if iterations is None and bool((step[ok] <= self.options.tol).all()):
-                break
-        # A run whose iteration failed flies its last policy on.
-        keep = ~ok
-        self.failures += keep.long()
-        if bool(keep.any()):
-            nominal = nominal.scatter(keep.nonzero().flatten(), kept.select(keep))
-            gains = torch.where(keep[:, None, None, None], kept_gains, gains)
-        self.nominal, self.gains = nominal, gains
+        return nominal, gains, ok
+
+    def _solve_by_solver(self, iterations: int | None, first: bool) -> tuple[Trajectory, Tensor, Tensor]:
+        """`solve` on the horizon: from the first guess's controls, or warm-started from the solution
+        (tracked from the measured states by its gains). Returns as `_real_time_iterations`."""
+        problem, options = self.horizon.problem, self.options.solver
+        if iterations is not None:
+            options = dataclasses.replace(options, max_iter=iterations)
+        if first or self._result is None:
+            controls = self.nominal.u[:, :self.steps].contiguous()
+            result = solve(dataclasses.replace(problem, u_init=controls), options=options)
+        else:
+            m_u = self.task.m_u
+            warm = dataclasses.replace(self._result, x=self.nominal.x, u=self.nominal.u, v=self.nominal.v,
+                                       K_u=self.gains[:, :, :m_u], K_v=self.gains[:, :, m_u:])
+            result = solve(problem, options=options, warm_start=warm)
+        self._result = result
+        ok = torch.tensor([s is not Status.DIVERGED for s in result.status])
+        return (Trajectory(result.x, result.u, result.v, self.nominal.bounds),
+                torch.cat([result.K_u, result.K_v], dim=-2), ok)
 
     @staticmethod
     def _step_size(old: Trajectory, new: Trajectory) -> Tensor:
@@ -239,27 +268,3 @@ class MPCController:
         dc = (c_new - c_old).abs().amax(1) / (1 + c_old.abs().amax(1))
         dx = (new.x - old.x).flatten(1).abs().amax(1) / (1 + old.x.flatten(1).abs().amax(1))
         return torch.nan_to_num(torch.maximum(dc, dx), nan=math.inf)
-
-    def _solve_continuous(self, x: Tensor, iterations: int | None, first: bool) -> None:
-        problem, options = self.horizon.problem, self.options.solver
-        budget = options.max_iter if iterations is None else iterations
-        options = dataclasses.replace(options, max_iter=budget)
-        if first:
-            problem = dataclasses.replace(problem, u_init=self.nominal.u[:, :-1].contiguous())
-            result = solve(problem, options=options)
-        else:
-            m_u = self.task.m_u
-            warm = dataclasses.replace(self._result, x=self.nominal.x, u=self.nominal.u, v=self.nominal.v,
-                                       K_u=self.gains[:, :, :m_u], K_v=self.gains[:, :, m_u:])
-            result = solve(problem, options=options, warm_start=warm)
-        ok = torch.tensor([s is not Status.DIVERGED for s in result.status])
-        if first and not bool(ok.all()):
-            raise ValueError(f"task: the first solve diverged for runs {(~ok).nonzero().flatten().tolist()}")
-        keep = ~ok
-        self.failures += keep.long()
-        fresh = Trajectory(result.x, result.u, result.v, self.nominal.bounds)
-        gains = torch.cat([result.K_u, result.K_v], dim=-2)
-        if bool(keep.any()):
-            fresh = fresh.scatter(keep.nonzero().flatten(), self.nominal.select(keep))
-            gains = torch.where(keep[:, None, None, None], self.gains, gains)
-        self.nominal, self.gains, self._result = fresh, gains, result

@@ -18,20 +18,21 @@ the others or on the batch size. The tests compare both kernels with the PyTorch
 
 from __future__ import annotations
 
+import os
+
 import numba
 import numpy as np
 import torch
 from numba import njit, prange
 
-# Below this many members a thread pool costs more than it saves (and spins against other
-# work on a shared machine: 3.5 ms against 0.18 ms for a pendulum pass at B = 2 on 2 busy cores).
+# Numba's own thread pool rather than OpenMP's: OpenMP's workers spin after each parallel
+# region and starve the PyTorch work between the kernels (a figure-eight step at B = 1 took
+# 142 ms with them spinning, 50 ms without, on 2 shared cores).
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    numba.config.THREADING_LAYER = "workqueue"
+# Below this many members a thread pool costs more than it saves (3.5 ms against 0.18 ms for
+# a pendulum pass at B = 2 on 2 busy cores): the serial compilation runs them.
 PARALLEL_FROM = 16
-
-
-def use_threads(members: int) -> None:
-    """Run the kernels' member loop on torch's thread count for large batches, on one thread otherwise."""
-    numba.set_num_threads(1 if members < PARALLEL_FROM else max(1, min(torch.get_num_threads(),
-                                                                       numba.config.NUMBA_NUM_THREADS)))
 
 
 @njit(cache=True)
@@ -131,23 +132,24 @@ def _member_backward(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, l, K, f
             for j in range(n):
                 s += V_xx[i, j] * d[k, j]
             w[i] = s
+        # The products with the contiguous index innermost, so that they vectorise.
+        VF[:, :] = 0.0
         for i in range(n):
-            for c in range(nz):
-                s = 0.0
-                for j in range(n):
-                    s += V_xx[i, j] * Fk[j, c]
-                VF[i, c] = s
-        for a in range(nz):  # (27a-j): Theta = L_zz dt + F' V_xx F, theta = L_z dt + F' w
-            s = g[k, a]
             for j in range(n):
-                s += Fk[j, a] * w[j]
-            theta[a] = s
-            for b in range(a, nz):
-                s = H[k, a, b]
-                for j in range(n):
-                    s += Fk[j, a] * VF[j, b]
-                Theta[a, b] = s
-                Theta[b, a] = s
+                a = V_xx[i, j]
+                for c in range(nz):
+                    VF[i, c] += a * Fk[j, c]
+        for a in range(nz):  # (27a-j): Theta = L_zz dt + F' V_xx F, theta = L_z dt + F' w
+            theta[a] = g[k, a]
+            for b in range(nz):
+                Theta[a, b] = H[k, a, b]
+        for j in range(n):
+            wj = w[j]
+            for a in range(nz):
+                fa = Fk[j, a]
+                theta[a] += fa * wj
+                for b in range(nz):
+                    Theta[a, b] += fa * VF[j, b]
         if mu_u != 0.0 or mu_v != 0.0:  # state-space damping, as knot_step's: +-mu B_c' F on each player's rows
             for i in range(m):
                 mu = mu_u if i < m_u else -mu_v
@@ -199,10 +201,11 @@ def _member_backward(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, l, K, f
                 s += Theta[n + p, i] * l[k, p]
             V_x[i] = s
             for j in range(n):
-                s = Theta[i, j]
-                for p in range(m):
-                    s += Theta[n + p, i] * K[k, p, j]
-                V_new[i, j] = s
+                V_new[i, j] = Theta[i, j]
+            for p in range(m):
+                a = Theta[n + p, i]
+                for j in range(n):
+                    V_new[i, j] += a * K[k, p, j]
         for i in range(n):
             for j in range(n):
                 V_xx[i, j] = 0.5 * (V_new[i, j] + V_new[j, i])
@@ -220,8 +223,7 @@ def _member_backward(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, l, K, f
     flags[4] = 1.0 if finite else 0.0
 
 
-@njit(cache=True, parallel=True)
-def backward_pass(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, run):
+def _backward_members(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, run):
     """The backward pass of the members ``run`` (B,) bool, in parallel over members.
 
     F (B, N, n, n+m), d (B, N, n), g (B, N, n+m), H (B, N, n+m, n+m), V_x (B, n),
@@ -240,8 +242,7 @@ def backward_pass(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, run):
     return l, K, flags
 
 
-@njit(cache=True, parallel=True)
-def linear_forward(F, d, l, K, dx0, gamma):
+def _linear_forward_members(F, d, l, K, dx0, gamma):
     """dx_{k+1} = A_k dx_k + B_k dc_k + d_k under dc_k = gamma l_k + K_k dx_k, from dx_0 = ``dx0``.
 
     F (B, N, n, n+m), d (B, N, n), l (B, N, m), K (B, N, m, n), dx0 (B, n). Returns
@@ -268,3 +269,28 @@ def linear_forward(F, d, l, K, dx0, gamma):
                     s += F[b, k, i, n + j] * dc[b, k, j]
                 dx[b, k + 1, i] = s
     return dx, dc
+
+
+_SERIAL = (njit(cache=True)(_backward_members), njit(cache=True)(_linear_forward_members))
+_PARALLEL = (njit(cache=True, parallel=True)(_backward_members),
+             njit(cache=True, parallel=True)(_linear_forward_members))
+
+
+def _compiled(members: int) -> tuple:
+    """The serial compilations for small batches; the parallel ones, on torch's thread count, from
+    `PARALLEL_FROM` members."""
+    threads = min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)
+    if members < PARALLEL_FROM or threads < 2:
+        return _SERIAL
+    numba.set_num_threads(threads)
+    return _PARALLEL
+
+
+def backward_pass(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, run):
+    """The backward pass of the members ``run`` (B,) bool (see `_backward_members`)."""
+    return _compiled(F.shape[0])[0](F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, run)
+
+
+def linear_forward(F, d, l, K, dx0, gamma):
+    """The linearised step of every member (see `_linear_forward_members`)."""
+    return _compiled(F.shape[0])[1](F, d, l, K, dx0, gamma)

@@ -20,10 +20,13 @@ class MPCOptions:
         horizon: the horizon [s], a whole multiple of the task's dt.
         resolve_every: control steps between solves (1: every step); between solves the
             controller plays the current solution's u* + K_u (x - x*).
-        iterations: iterations per solve from the shifted warm start: 1 is the real-time
-            iteration; None iterates to convergence (at most ``solver.max_iter``).
-        first_iterations: iterations of the first solve, from the task's reference (None:
-            to convergence, as a controller would be started from a converged plan).
+        iterations: real-time iterations per solve from the shifted warm start (1: the
+            real-time iteration); None runs `solve` to convergence from it (at most
+            ``solver.max_iter`` iterations of its line-searched single-shooting iteration).
+        first_iterations: the same for the first solve, from the task's reference (None, the
+            default: to convergence, as a controller is started from a converged plan; the
+            full steps of the real-time iteration need a start near the solution: on the
+            figure-eight 5 cm off the path they oscillate, 5 mm off they converge).
         tail: what fills the knots a shift leaves at the horizon's end: "reference" (the
             task's x_ref, u_ref and v = 0) or "hold" (the last knot repeated).
         kernel: the discrete iteration's recursions: "auto" (numba kernels on the CPU
@@ -31,11 +34,9 @@ class MPCOptions:
         estimator: the disturbance estimate fed to the horizon problem as a known input
             (offset-free tracking), or None for none.
         solver: the solver's options. The discrete method (the default) iterates by
-            `torch_gtddp.mpc.rti` (the step rule is the full step, ``gamma``); the
-            continuous method by ``solve`` with the shifted solution as ``warm_start``,
-            about a hundred times slower a step.
-        tol: convergence of an iteration run to convergence: the step's largest |dc| and
-            |dx|, relative to the nominal's largest |c| and |x| (plus 1).
+            `torch_gtddp.mpc.rti` (the step is ``gamma`` of the feed-forward, no line
+            search); the continuous method always by ``solve`` with the shifted solution as
+            ``warm_start``, about a hundred times slower a step.
     """
 
     horizon: float = 1.0
@@ -45,8 +46,8 @@ class MPCOptions:
     tail: str = "reference"
     kernel: str = "auto"
     estimator: EstimatorOptions | None = EstimatorOptions()
-    solver: SolverOptions = SolverOptions(gamma=1.0, integrator="rk4", regularization="adaptive", max_iter=30)
-    tol: float = 1e-8
+    solver: SolverOptions = SolverOptions(gamma=1.0, step_rule="backtracking", tol_expected=1e-10, integrator="rk4",
+                                          regularization="adaptive", max_iter=30)
 
     def __post_init__(self) -> None:
         require_positive("horizon", self.horizon)
@@ -56,7 +57,6 @@ class MPCOptions:
                 require_int(name, getattr(self, name), 1)
         require_choice("tail", self.tail, TAILS)
         require_choice("kernel", self.kernel, KERNELS)
-        require_positive("tol", self.tol)
         if self.estimator is not None and not isinstance(self.estimator, EstimatorOptions):
             raise ValueError(f"estimator: expected EstimatorOptions or None, got {type(self.estimator).__name__}")
         if not isinstance(self.solver, SolverOptions):

@@ -28,13 +28,21 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from torch_gtddp.core.derivatives import cost_expansion, dynamics_jacobians, evaluate_at_knots, terminal_expansion
+from torch_gtddp.core.derivatives import (
+    cost_expansion,
+    dynamics_jacobians,
+    evaluate_at_knots,
+    flatten_knots,
+    step_jacobians,
+    terminal_expansion,
+)
 from torch_gtddp.core.options import SolverOptions
 from torch_gtddp.core.problem import Problem
 from torch_gtddp.core.trajectory import Policy, Trajectory
 from torch_gtddp.discrete.backward import backward_pass, step_box
+from torch_gtddp.discrete.compiled import compiled
+from torch_gtddp.discrete.discretization import STEP_MAPS
 from torch_gtddp.discrete.forward import linear_rollout
-from torch_gtddp.discrete.method import step_map
 
 KERNELS = ("auto", "numba", "torch")
 
@@ -59,26 +67,39 @@ class Linearization:
 
 
 def linearize(problem: Problem, nominal: Trajectory, params: Tensor | None, options: SolverOptions) -> Linearization:
-    """Derivatives and defects along ``nominal`` (x (B, N+1, n), u (B, N, m_u), v (B, N, m_v))."""
+    """Derivatives and defects along ``nominal`` (x (B, N+1, n), u (B, N, m_u), v (B, N, m_v));
+    with ``options.compile`` as one torch.compile graph (the horizon's shapes never change, so
+    it compiles once; inductor's on-disk cache keeps it across processes)."""
+    terms = (compiled(_linearization) if options.compile else _linearization)(
+        problem, nominal.x, nominal.u, nominal.v, params, options.integrator)
+    return Linearization(*terms)
+
+
+def _linearization(problem: Problem, x_bar: Tensor, u: Tensor, v: Tensor, params: Tensor | None,
+                   integrator: str) -> tuple[Tensor, ...]:
     t = problem.times[:-1]
-    x = nominal.x[:, :-1]
-    step = step_map(problem, options)
-    A, B_u, B_v = dynamics_jacobians(step, x, nominal.u, nominal.v, t, params)
-    defects = evaluate_at_knots(step, x, nominal.u, nominal.v, t, params) - nominal.x[:, 1:]
-    _, grad, hess = cost_expansion(problem.running_cost, x, nominal.u, nominal.v, t, params)
-    _, V_x, V_xx = terminal_expansion(problem.terminal_cost, nominal.x[:, -1], params)
-    return Linearization(torch.cat([A, B_u, B_v], dim=-1), defects, grad * problem.dt, hess * problem.dt, V_x, V_xx)
+    x = x_bar[:, :-1]
+    chain = step_jacobians(problem.dynamics, integrator, problem.dt, with_value=True)
+    if chain is None:
+        step = STEP_MAPS[integrator](problem.dynamics, problem.dt)
+        A, B_u, B_v = dynamics_jacobians(step, x, u, v, t, params)
+        x_next = evaluate_at_knots(step, x, u, v, t, params)
+    else:  # the model's own Jacobians, and the step's value from the same stages
+        B, N = x.shape[:2]
+        x_next, A, B_u, B_v = (a.reshape(B, N, *a.shape[1:]) for a in chain(*flatten_knots(x, u, v, t, params)))
+    _, grad, hess = cost_expansion(problem.running_cost, x, u, v, t, params)
+    _, V_x, V_xx = terminal_expansion(problem.terminal_cost, x_bar[:, -1], params)
+    return torch.cat([A, B_u, B_v], dim=-1), x_next - x_bar[:, 1:], grad * problem.dt, hess * problem.dt, V_x, V_xx
 
 
 def uses_numba(kernel: str, problem: Problem, options: SolverOptions) -> bool:
     """Whether the recursions run as numba kernels: "auto" takes them on the CPU for problems
-    without control bounds and not compiled by torch, when numba imports."""
+    without control bounds, when numba imports (``compile`` then applies to the derivatives)."""
     if kernel == "torch":
         return False
-    possible = problem.device.type == "cpu" and problem.control_bounds() is None and not options.compile
+    possible = problem.device.type == "cpu" and problem.control_bounds() is None
     if kernel == "numba" and not possible:
-        raise ValueError("kernel: 'numba' runs on the CPU, without control bounds and without compile=True; "
-                         "use kernel='torch' (or 'auto')")
+        raise ValueError("kernel: 'numba' runs on the CPU and without control bounds; use kernel='torch' (or 'auto')")
     if not possible:
         return False
     try:
@@ -115,7 +136,6 @@ def backward(
     from torch_gtddp.mpc import kernels
 
     B = lin.F.shape[0]
-    kernels.use_threads(B)
     zeros = torch.zeros(B, dtype=lin.F.dtype)
     mu_u, mu_v = (zeros, zeros) if damping is None else (d.to(lin.F.dtype).cpu() for d in damping)
     l, K, flags = kernels.backward_pass(
@@ -138,7 +158,6 @@ def advance(nominal: Trajectory, policy: Policy, dx0: Tensor, gamma: float, numb
     if numba:
         from torch_gtddp.mpc import kernels
 
-        kernels.use_threads(F.shape[0])
         dx, dc = (torch.from_numpy(a) for a in kernels.linear_forward(
             _numpy(F), _numpy(defects), _numpy(policy.l), _numpy(policy.K), _numpy(dx0), float(gamma)))
     else:

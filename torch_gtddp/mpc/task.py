@@ -35,6 +35,10 @@ class Task:
             to an equivalence (angles modulo 2 pi); None: plain subtraction.
         disturbance_rows: the state rows a disturbance estimate acts on as a rate (the
             accelerations of a mechanical system), for `torch_gtddp.mpc.estimator`.
+        tracked_rows: the state rows held on the reference despite the estimated disturbance
+            (the position of a vehicle): the controller moves the cost's target to the
+            steady state that does so (`torch_gtddp.mpc.target`); () for none. Needs a
+            reference.
     """
 
     dynamics: Callable[..., Tensor]
@@ -50,15 +54,19 @@ class Task:
     v_bounds: tuple | None = None
     state_difference: Callable[[Tensor, Tensor], Tensor] | None = None
     disturbance_rows: tuple[int, ...] = ()
+    tracked_rows: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         for name in ("n", "m_u", "m_v"):
             require_int(name, getattr(self, name), 0 if name == "m_v" else 1)
         require_positive("dt", self.dt)
-        rows = tuple(self.disturbance_rows)
-        if not all(isinstance(r, int) and 0 <= r < self.n for r in rows) or len(set(rows)) != len(rows):
-            raise ValueError(f"disturbance_rows: expected distinct state indices in [0, {self.n}), got {rows!r}")
-        object.__setattr__(self, "disturbance_rows", rows)
+        for name in ("disturbance_rows", "tracked_rows"):
+            rows = tuple(getattr(self, name))
+            if not all(isinstance(r, int) and 0 <= r < self.n for r in rows) or len(set(rows)) != len(rows):
+                raise ValueError(f"{name}: expected distinct state indices in [0, {self.n}), got {rows!r}")
+            object.__setattr__(self, name, rows)
+        if self.tracked_rows and self.reference is None:
+            raise ValueError("tracked_rows: a task without a reference has no target to hold them on")
 
     def difference(self, x: Tensor, x_bar: Tensor) -> Tensor:
         """x - x_bar (..., n), through ``state_difference`` when the task has one."""
@@ -80,42 +88,88 @@ class AnyTime(nn.Module):
         return self.terminal_cost(x)
 
 
-class _AtClock(nn.Module):
-    """``fn(x, u, v, t + clock)``: a task function read on a horizon that starts at ``clock``.
+@dataclass(frozen=True)
+class _Layout:
+    """Where a horizon member's params (P,) keep what the controller moves in place: the
+    disturbance estimate d, and the target's deviation (dx, du) from the reference."""
 
-    The derivative methods the solver looks for (``jacobians``, ``expansion``) are passed on
-    when ``fn`` has them, shifted alike. With ``disturbance`` (n_d, n), the dynamics' rows it
-    selects gain the member's estimate d, the Problem's params: F + d E (whose Jacobians
-    are F's: d is a known input).
-    """
+    disturbance: slice
+    target_x: slice
+    target_u: slice
 
-    def __init__(self, fn: Callable, clock: Tensor, disturbance: Tensor | None = None):
+    @staticmethod
+    def of(task: Task, estimate: bool) -> _Layout | None:
+        if not estimate:
+            return None
+        n_d = len(task.disturbance_rows)
+        n_target = task.n if task.tracked_rows else 0
+        m_target = task.m_u if task.tracked_rows else 0
+        return _Layout(slice(0, n_d), slice(n_d, n_d + n_target), slice(n_d + n_target, n_d + n_target + m_target))
+
+    @property
+    def size(self) -> int:
+        return self.target_u.stop
+
+
+class _Dynamics(nn.Module):
+    """``F(x, u, v, t + clock) + d E``: the task's dynamics on a horizon that starts at ``clock``,
+    with the member's disturbance estimate d on the rows ``selection`` (n_d, n) picks. The
+    Jacobians are F's (d is a known input); the model's own are passed on, shifted alike."""
+
+    def __init__(self, fn: Callable, clock: Tensor, layout: _Layout | None, selection: Tensor | None):
         super().__init__()
-        self.fn, self.clock, self.disturbance = fn, clock, disturbance
-        for name in ("jacobians", "expansion"):
-            own = supplied(fn, name)
-            if own is not None:
-                setattr(self, name, lambda x, u, v, t, *p, own=own: own(x, u, v, t + self.clock))
+        self.fn, self.clock, self.layout, self.selection = fn, clock, layout, selection
+        own = supplied(fn, "jacobians")
+        if own is not None:
+            self.jacobians = lambda x, u, v, t, *p: own(x, u, v, t + self.clock)
 
     def forward(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor, *p: Tensor) -> Tensor:
         out = self.fn(x, u, v, t + self.clock)
-        if self.disturbance is not None:
-            out = out + p[0] @ self.disturbance.to(out.dtype)
+        if self.layout is not None:
+            out = out + p[0][..., self.layout.disturbance] @ self.selection.to(out.dtype)
         return out
 
 
-class _TerminalAtClock(nn.Module):
-    """``phi(x, clock + span)``: the task's terminal cost at the end of a horizon of ``span`` seconds."""
+class _RunningCost(nn.Module):
+    """``L(x - dx, u - du, v, t + clock)``: the task's running cost on a horizon that starts at
+    ``clock``, about the member's target (the reference moved by (dx, du), zero without one)."""
 
-    def __init__(self, fn: Callable, clock: Tensor, span: float):
+    def __init__(self, fn: Callable, clock: Tensor, layout: _Layout | None):
         super().__init__()
-        self.fn, self.clock, self.span = fn, clock, span
+        self.fn, self.clock, self.layout = fn, clock, layout
         own = supplied(fn, "expansion")
         if own is not None:
-            self.expansion = lambda x, *p: own(x, self.clock + self.span)
+            self.expansion = lambda x, u, v, t, *p: own(*self._about_target(x, u, p), v, t + self.clock)
+
+    def _about_target(self, x: Tensor, u: Tensor, p: tuple) -> tuple[Tensor, Tensor]:
+        layout = self.layout
+        if layout is None or layout.target_x.stop == layout.target_x.start:
+            return x, u
+        return x - p[0][..., layout.target_x], u - p[0][..., layout.target_u]
+
+    def forward(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor, *p: Tensor) -> Tensor:
+        return self.fn(*self._about_target(x, u, p), v, t + self.clock)
+
+
+class _TerminalCost(nn.Module):
+    """``phi(x - dx, clock + span)``: the task's terminal cost at the end of a horizon of ``span``
+    seconds, about the member's target."""
+
+    def __init__(self, fn: Callable, clock: Tensor, span: float, layout: _Layout | None):
+        super().__init__()
+        self.fn, self.clock, self.span, self.layout = fn, clock, span, layout
+        own = supplied(fn, "expansion")
+        if own is not None:
+            self.expansion = lambda x, *p: own(self._about_target(x, p), self.clock + self.span)
+
+    def _about_target(self, x: Tensor, p: tuple) -> Tensor:
+        layout = self.layout
+        if layout is None or layout.target_x.stop == layout.target_x.start:
+            return x
+        return x - p[0][..., layout.target_x]
 
     def forward(self, x: Tensor, *p: Tensor) -> Tensor:
-        return self.fn(x, self.clock + self.span)
+        return self.fn(self._about_target(x, p), self.clock + self.span)
 
 
 @dataclass(frozen=True, eq=False)
@@ -123,26 +177,30 @@ class Horizon:
     """A fixed-size horizon problem over [clock, clock + steps dt], updated in place as it slides.
 
     The Problem is built once: every step moves its start (``x0``), its time offset
-    (``clock``) and, with a disturbance estimate, the estimate (``params``), so that the
-    same shapes and functions are solved at every step.
+    (``clock``) and, with a disturbance estimate, the estimate and the target it implies
+    (the Problem's ``params``), so that the same shapes and functions are solved at every step.
 
     Attributes:
         problem: the horizon Problem (B members, ``steps`` knots, t_f = steps dt).
         clock: 0-d tensor, the absolute time of the horizon's first knot.
-        disturbance_rows: the rows the estimate acts on (the trailing ``len`` params).
+        layout: where the params keep the estimate and the target (None without an estimate).
     """
 
     problem: Problem
     clock: Tensor
-    disturbance_rows: tuple[int, ...]
+    layout: _Layout | None
 
-    def move_to(self, t0: float, x0: Tensor, disturbance: Tensor | None = None) -> None:
-        """Slide the horizon to start at ``t0`` from states ``x0`` (B, n), with the
-        disturbance estimate (B, n_d) when the horizon has one."""
+    def move_to(self, t0: float, x0: Tensor, disturbance: Tensor | None = None,
+                target: tuple[Tensor, Tensor] | None = None) -> None:
+        """Slide the horizon to start at ``t0`` from states ``x0`` (B, n), with the disturbance
+        estimate (B, n_d) and the target's deviation (dx (B, n), du (B, m_u)) where it has them."""
         self.clock.fill_(t0)
         self.problem.x0.copy_(x0)
         if disturbance is not None:
-            self.problem.params.copy_(disturbance)
+            self.problem.params[:, self.layout.disturbance] = disturbance
+        if target is not None:
+            self.problem.params[:, self.layout.target_x] = target[0]
+            self.problem.params[:, self.layout.target_u] = target[1]
 
     @property
     def times(self) -> Tensor:
@@ -163,12 +221,13 @@ def horizon_problem(task: Task, steps: int, x0: Tensor, *, estimate_disturbance:
         x0 = x0.unsqueeze(0)
     factory = dict(dtype=x0.dtype, device=x0.device)
     clock = torch.zeros((), **factory)
-    rows = task.disturbance_rows if estimate_disturbance else ()
-    if estimate_disturbance and not rows:
+    if estimate_disturbance and not task.disturbance_rows:
         raise ValueError("estimate_disturbance: the task names no disturbance_rows to estimate on")
+    layout = _Layout.of(task, estimate_disturbance)
     params, selection = None, None
-    if rows:
-        params = torch.zeros(x0.shape[0], len(rows), **factory)
+    if layout is not None:
+        rows = task.disturbance_rows
+        params = torch.zeros(x0.shape[0], layout.size, **factory)
         selection = torch.zeros(len(rows), task.n, **factory)
         selection[torch.arange(len(rows)), torch.tensor(rows)] = 1.0
     u_init = None
@@ -176,10 +235,10 @@ def horizon_problem(task: Task, steps: int, x0: Tensor, *, estimate_disturbance:
         _, u_ref = task.reference(task.dt * torch.arange(steps, **factory))
         u_init = u_ref.to(**factory).expand(x0.shape[0], steps, task.m_u).clone()
     problem = Problem(
-        dynamics=_AtClock(task.dynamics, clock, selection),
-        running_cost=_AtClock(task.running_cost, clock),
-        terminal_cost=_TerminalAtClock(task.terminal_cost, clock, steps * task.dt),
+        dynamics=_Dynamics(task.dynamics, clock, layout, selection),
+        running_cost=_RunningCost(task.running_cost, clock, layout),
+        terminal_cost=_TerminalCost(task.terminal_cost, clock, steps * task.dt, layout),
         n=task.n, m_u=task.m_u, m_v=task.m_v, t_f=steps * task.dt, dt=task.dt, x0=x0.clone(),
         u_init=u_init, params=params, batched=task.batched, u_bounds=task.u_bounds, v_bounds=task.v_bounds,
     )
-    return Horizon(problem, clock, rows)
+    return Horizon(problem, clock, layout)
