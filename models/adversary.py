@@ -14,7 +14,7 @@ import dataclasses
 import torch
 from torch import Tensor, nn
 
-from torch_gtddp.models.quadrotor import CONTROL_DIM, QuadrotorDynamics
+from torch_gtddp.models.quadrotor import CONTROL_DIM, STATE_DIM, QuadrotorDynamics
 from torch_gtddp.models.vehicles import vehicle_params
 
 ADVERSARY_KINDS = ("control", "wind")
@@ -75,14 +75,18 @@ def quadrotor_dynamics(
     *,
     dtype: torch.dtype = torch.float64,
     device: str | torch.device = "cpu",
+    task: str = "this problem",
     **analytic_options,
 ) -> nn.Module:
     """The dynamics a quadrotor problem solves on: ``model`` (e.g. a learned one) with its
     maximiser in the channel ``adversary_kind``, or the vehicle's analytic model.
 
+    ``task`` names the caller in the message that refuses a model without the 16 states
+    (such as a translational one, `torch_gtddp.models.translational`).
+
     Raises:
-        ValueError: an unknown kind, "wind" without a wind-input model, or a model built for
-            another vehicle.
+        ValueError: an unknown kind, "wind" without a wind-input model, a model that is not a
+            16-state one, or a model built for another vehicle.
     """
     if adversary_kind not in ADVERSARY_KINDS:
         raise ValueError(f"adversary_kind: expected one of {ADVERSARY_KINDS}, got {adversary_kind!r}")
@@ -93,6 +97,15 @@ def quadrotor_dynamics(
         return QuadrotorDynamics(vehicle_params(vehicle), **analytic_options)
     if not callable(model):
         raise ValueError(f"model: expected a dynamics module F(x, u, v, t), got {type(model).__name__}")
+    state_dim = getattr(model, "state_dim", STATE_DIM)
+    if state_dim != STATE_DIM:
+        kind = getattr(model, "kind", type(model).__name__)
+        raise ValueError(
+            f"model: {task} needs the 16-state quadrotor model (rotational dynamics and rotors), got a {kind} "
+            f"model with state_dim {state_dim}"
+            + (" (pos, vel; inputs specific thrust, roll, pitch, yaw): solve it on a translational tracking "
+               "problem, figure8_translational or inclined_circle_translational" if kind == "translational" else "")
+        )
     if analytic_options:
         raise ValueError(f"model: a given model takes none of {sorted(analytic_options)}")
     model_vehicle = getattr(getattr(model, "config", None), "vehicle", vehicle)

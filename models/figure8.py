@@ -327,7 +327,8 @@ def figure8_problem(
     require_positive("t_f", t_f)
     factory = dict(dtype=dtype, device=device)
 
-    model = quadrotor_dynamics(model, vehicle, adversary_kind, **factory)
+    model = quadrotor_dynamics(model, vehicle, adversary_kind, task=f"figure8_problem(path={path!r}, model=...)",
+                               **factory)
     m_v_model = model_m_v(model)
     m_v = m_v_model if adversary else 0
 

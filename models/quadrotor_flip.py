@@ -156,6 +156,7 @@ def quadrotor_flip_problem(
     if rotor_limits and input != "rotor_speeds":
         raise ValueError("rotor_limits: rotor-speed limits are a box only with input='rotor_speeds'")
     dynamics = quadrotor_dynamics(model, vehicle, adversary_kind, dtype=dtype, device=device,
+                                  task="quadrotor_flip_problem(model=...)",
                                   **({} if input == "wrench" else {"input": input}))
     model = QuadrotorDynamics(vehicle_params(vehicle), input=input)  # hover, goal and rotor box
     x0 = model.hover_state(dtype=dtype, device=device).expand(start_positions.shape[0], STATE_DIM).clone()

@@ -13,6 +13,8 @@ from torch_gtddp.models.figure8 import figure8_problem
 from torch_gtddp.models.pendulum import pendulum_problem
 from torch_gtddp.models.quadrotor_flip import STATE_NAMES as QUADROTOR_STATE_NAMES
 from torch_gtddp.models.quadrotor_flip import quadrotor_flip_problem
+from torch_gtddp.models.translational import STATE_NAMES as TRANSLATIONAL_STATE_NAMES
+from torch_gtddp.models.translational_tracking import translational_tracking_problem
 from torch_gtddp.models.vehicles import vehicle_params
 
 SOLVER_FIELDS = tuple(f.name for f in dataclasses.fields(SolverOptions))
@@ -126,6 +128,30 @@ PROBLEMS: dict[str, ProblemSpec] = {
                       ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6),
         describe_member=_quadrotor_member,
         derived_defaults=_stable_integrator("rotorpy-hummingbird"),
+    ),
+    # The tracking paths on the translational model (state pos, vel; input thrust and attitude),
+    # which a learned model from logs without rotor speeds can fly. No motors: dt = 0.02 s
+    # with RK4 is far inside its stability range. The maximiser's weight: at R_v = 20 and 100
+    # (20 on the 16-state eight) the discrete game on 2 s of the eight has a knot without a
+    # saddle point; at 500 it converges in 3 iterations. The inputs are angles [rad] and
+    # m/s^2, so a control step of 1e-4 is converged.
+    "figure8_translational": ProblemSpec(
+        factory=translational_tracking_problem,
+        state_names=TRANSLATIONAL_STATE_NAMES,
+        defaults=dict(dt=0.02, t_f=10.0, R_v=500.0, spread=0.2, gamma=1.0, max_iter=30, integrator="rk4",
+                      tol_control=1e-4,
+                      step_rule="backtracking", regularization="adaptive",
+                      ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6),
+        describe_member=_quadrotor_member,
+    ),
+    "inclined_circle_translational": ProblemSpec(
+        factory=functools.partial(translational_tracking_problem, path="inclined_circle"),
+        state_names=TRANSLATIONAL_STATE_NAMES,
+        defaults=dict(dt=0.02, t_f=6.4, R_v=500.0, spread=0.2, gamma=1.0, max_iter=30, integrator="rk4",
+                      tol_control=1e-4,
+                      step_rule="backtracking", regularization="adaptive",
+                      ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6),
+        describe_member=_quadrotor_member,
     ),
 }
 

@@ -6,11 +6,14 @@ The file is a ``torch.save`` of a plain dict, read back with ``torch.load(weight
     {"format": "torch_gtddp.learned_quadrotor", "version": 1,
      "metadata": "<JSON text>", "state_dict": {name: tensor}}
 
-The JSON metadata holds the model config (enough to rebuild the module), the feature
-names and normalisation, whatever the caller adds (training options, split, losses), a
-sha256 fingerprint of the training files and the package versions. `load_model` rebuilds
-the module from the config and refuses a file that is truncated or corrupt, carries
-another format marker or version, or whose tensors do not fit the config.
+The JSON metadata holds the model's kind ("quadrotor", the 16-state
+`LearnedQuadrotorDynamics`, or "translational", `LearnedTranslationalDynamics` with its
+thrust map), its config (enough to rebuild the module), the feature names and
+normalisation, whatever the caller adds (training options, split, losses), a sha256
+fingerprint of the training files and the package versions. A file without a kind is a
+16-state model (checkpoints written before the translational model existed). `load_model`
+rebuilds the module from the config and refuses a file that is truncated or corrupt,
+carries another format marker or version, or whose tensors do not fit the config.
 """
 
 from __future__ import annotations
@@ -26,8 +29,14 @@ from pathlib import Path
 
 import torch
 
-from torch_gtddp.training.features import FEATURE_NAMES
+from torch_gtddp.training.features import feature_names
 from torch_gtddp.training.model import LearnedModelConfig, LearnedQuadrotorDynamics, freeze
+from torch_gtddp.training.thrust_map import ThrustMap
+from torch_gtddp.training.translational import FEATURE_NAMES as TRANSLATIONAL_FEATURES
+from torch_gtddp.training.translational import KIND as TRANSLATIONAL
+from torch_gtddp.training.translational import LearnedTranslationalDynamics, TranslationalConfig
+
+MODELS = (LearnedQuadrotorDynamics, LearnedTranslationalDynamics)
 
 FORMAT = "torch_gtddp.learned_quadrotor"
 FORMAT_VERSION = 1
@@ -60,17 +69,29 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
-def model_metadata(model: LearnedQuadrotorDynamics) -> dict:
-    """The model's own part of the metadata: config, features, normalisation."""
+def model_metadata(model: LearnedQuadrotorDynamics | LearnedTranslationalDynamics) -> dict:
+    """The model's own part of the metadata: kind, config, features, normalisation (and thrust map)."""
+    normalization = {
+        name: getattr(model, name).detach().cpu().double().tolist()
+        for name in ("feature_mean", "feature_scale", "output_mean", "output_scale")
+    }
+    if isinstance(model, LearnedTranslationalDynamics):
+        return {
+            "kind": TRANSLATIONAL,
+            "config": model.config.to_dict(),
+            "vehicle": None,
+            "m_v": model.m_v,
+            "features": list(TRANSLATIONAL_FEATURES),
+            "normalization": normalization,
+            "thrust_map": None if model.thrust_map is None else model.thrust_map.to_dict(),
+        }
     return {
+        "kind": "quadrotor",
         "config": model.config.to_dict(),
         "vehicle": model.config.vehicle,
         "m_v": model.m_v,
-        "features": list(FEATURE_NAMES),
-        "normalization": {
-            name: getattr(model, name).detach().cpu().double().tolist()
-            for name in ("feature_mean", "feature_scale", "output_mean", "output_scale")
-        },
+        "features": list(feature_names(model.config.features)),
+        "normalization": normalization,
     }
 
 
@@ -89,8 +110,10 @@ def save_model(
     Returns:
         The path written.
     """
-    if not isinstance(model, LearnedQuadrotorDynamics):
-        raise ValueError(f"model: expected a LearnedQuadrotorDynamics, got {type(model).__name__}")
+    if not isinstance(model, MODELS):
+        raise ValueError(
+            f"model: expected a LearnedQuadrotorDynamics or LearnedTranslationalDynamics, got {type(model).__name__}"
+        )
     path = Path(path)
     if path.exists() and not overwrite:
         raise ValueError(f"path: {path} exists; pass overwrite=True to replace it")
@@ -119,7 +142,7 @@ def save_model(
     return path
 
 
-def load_checkpoint(path: str | Path) -> tuple[LearnedQuadrotorDynamics, dict]:
+def load_checkpoint(path: str | Path) -> tuple[LearnedQuadrotorDynamics | LearnedTranslationalDynamics, dict]:
     """Read a checkpoint: (model in float64, eval mode, frozen; the metadata dict).
 
     Raises:
@@ -142,15 +165,28 @@ def load_checkpoint(path: str | Path) -> tuple[LearnedQuadrotorDynamics, dict]:
         )
     try:
         metadata = json.loads(payload["metadata"])
-        config = LearnedModelConfig.from_dict(metadata["model"]["config"])
+        kind = metadata["model"].get("kind", "quadrotor")
+        if kind == TRANSLATIONAL:
+            config = TranslationalConfig.from_dict(metadata["model"]["config"])
+            thrust = metadata["model"].get("thrust_map")
+            thrust_map = None if thrust is None else ThrustMap.from_dict(thrust)
+            expected_features = list(TRANSLATIONAL_FEATURES)
+        elif kind == "quadrotor":
+            config = LearnedModelConfig.from_dict(metadata["model"]["config"])
+            expected_features = list(feature_names(config.features))
+        else:
+            raise ValueError(f"unknown model kind {kind!r}")
         state_dict = payload["state_dict"]
     except (KeyError, TypeError, ValueError) as error:
         raise ValueError(f"{path}: metadata missing or invalid: {error}") from error
-    if metadata["model"].get("features") != list(FEATURE_NAMES):
+    if metadata["model"].get("features") != expected_features:
         raise ValueError(
-            f"{path}: features {metadata['model'].get('features')} differ from this code's {list(FEATURE_NAMES)}"
+            f"{path}: features {metadata['model'].get('features')} differ from this code's {expected_features}"
         )
-    model = LearnedQuadrotorDynamics(config)
+    if kind == TRANSLATIONAL:
+        model = LearnedTranslationalDynamics(config, thrust_map)
+    else:
+        model = LearnedQuadrotorDynamics(config)
     expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
     found = {k: tuple(v.shape) for k, v in state_dict.items()} if isinstance(state_dict, dict) else {}
     if expected != found:
@@ -162,7 +198,7 @@ def load_checkpoint(path: str | Path) -> tuple[LearnedQuadrotorDynamics, dict]:
     return freeze(model), metadata
 
 
-def load_model(path: str | Path) -> LearnedQuadrotorDynamics:
+def load_model(path: str | Path) -> LearnedQuadrotorDynamics | LearnedTranslationalDynamics:
     """Restore a saved model in one call (float64, CPU, eval mode, frozen); see `load_checkpoint`."""
     return load_checkpoint(path)[0]
 

@@ -12,6 +12,12 @@ Two measures, each for both models on the same samples:
   percentile over the start points, all start points of all flights in one batch.
 
 ``cut_percent = 100 (1 - learned / analytic)`` for every figure.
+
+A translational model (`training.translational`, for logs without rotor speeds) is scored
+on what such a log can check: the translational one-step error and the open-loop position
+error, against the analytic translational model with the same identified thrust map; the
+attitude, body rates and thrust come from the log as inputs (each step's midpoint). There
+is no angular row: the model has no rotational dynamics to score.
 """
 
 from __future__ import annotations
@@ -30,6 +36,8 @@ from torch_gtddp.training.dataset import FlightTensors, flight_tensors
 from torch_gtddp.training.logs import FlightLog
 from torch_gtddp.training.model import LearnedQuadrotorDynamics
 from torch_gtddp.training.rollout import analytic_derivative, rollout_held_inputs
+from torch_gtddp.training.translational import LearnedTranslationalDynamics, analytic_rollout_derivative
+from torch_gtddp.training.translational_fit import TranslationalFlight, translational_flight
 
 MODELS = ("analytic", "learned")
 
@@ -59,19 +67,21 @@ class EvaluationOptions:
             raise ValueError(f"substeps: expected a positive int, got {self.substeps!r}")
 
 
-def one_step_errors(derivative, flight: FlightTensors) -> tuple[Tensor, Tensor]:
+def one_step_errors(derivative, flight: FlightTensors | TranslationalFlight) -> tuple[Tensor, Tensor | None]:
     """Model minus central-difference accelerations at the interior samples.
 
     Args:
-        derivative: ``(x (S, 16), u (S, 4), wind (S, 3)) -> (S, 16)``.
-        flight: the flight.
+        derivative: ``(x (S, n), u (S, m), wind (S, 3)) -> (S, n)``, n = 16 or 6.
+        flight: the flight (`FlightTensors`, or a `TranslationalFlight` for n = 6).
 
     Returns:
-        ((S, 3) translational error [m/s^2, world], (S, 3) angular error [rad/s^2, body]),
-        S = T - 2.
+        ((S, 3) translational error [m/s^2, world], (S, 3) angular error [rad/s^2, body] or
+        None for a translational flight), S = T - 2.
     """
     with torch.no_grad():
         dx = derivative(flight.x[1:-1], flight.u[1:-1], flight.wind[1:-1])
+    if isinstance(flight, TranslationalFlight):
+        return dx[:, 3:6] - flight.accel, None
     return dx[:, 6:9] - flight.accel, dx[:, 9:12] - flight.angular_accel
 
 
@@ -120,27 +130,25 @@ def evaluate_models(
         "flights"}: per model ``accel_rmse``, ``angular_accel_rmse``, ``position_error_<h>s``
         (median) and ``position_error_<h>s_p90`` for each horizon h.
     """
-    if not isinstance(model, LearnedQuadrotorDynamics):
-        raise ValueError(f"model: expected a LearnedQuadrotorDynamics, got {type(model).__name__}")
+    if not isinstance(model, (LearnedQuadrotorDynamics, LearnedTranslationalDynamics)):
+        raise ValueError(
+            f"model: expected a LearnedQuadrotorDynamics or LearnedTranslationalDynamics, got {type(model).__name__}"
+        )
     if not logs or not all(isinstance(log, FlightLog) for log in logs):
         raise ValueError("logs: expected a non-empty list of FlightLog")
     if model.config.wind_input and any(log.wind is None for log in logs):
         raise ValueError("logs: the model takes the wind as input, but some logs have no wind")
     model = model.to(torch.float64).eval()
-    analytic = QuadrotorDynamics(vehicle_params(model.config.vehicle))
-    flights = [flight_tensors(log, analytic) for log in logs]
-    derivatives = {"analytic": analytic_derivative(analytic), "learned": model.state_derivative}
+    flights, rollout_flights, derivatives = _scored(logs, model)
     results: dict = {}
     for name, derivative in derivatives.items():
         errors = [one_step_errors(derivative, f) for f in flights]
         translational = torch.cat([e[0] for e in errors])
-        angular = torch.cat([e[1] for e in errors])
-        figures = {
-            "accel_rmse": _rms_norm(translational),
-            "angular_accel_rmse": _rms_norm(angular),
-        }
+        figures = {"accel_rmse": _rms_norm(translational)}
+        if errors[0][1] is not None:
+            figures["angular_accel_rmse"] = _rms_norm(torch.cat([e[1] for e in errors]))
         positions = open_loop_position_errors(
-            derivative, flights, options.horizons, options.start_stride, options.substeps
+            derivative, rollout_flights, options.horizons, options.start_stride, options.substeps
         )
         for h, error in positions.items():
             figures[f"position_error_{h}s"] = float(error.median())
@@ -154,7 +162,33 @@ def evaluate_models(
     results["num_starts"] = int(positions[options.horizons[0]].numel())
     results["flights"] = [log.source for log in logs]
     results["model"] = model.config.to_dict()
+    results["kind"] = getattr(model, "kind", "quadrotor")
     return results
+
+
+@dataclass(frozen=True)
+class _RolloutView:
+    """A translational flight with the per-step inputs in ``u``, as `open_loop_position_errors` slices it."""
+
+    x: Tensor
+    u: Tensor
+    wind: Tensor
+    dt: float
+
+
+def _scored(logs: list[FlightLog], model) -> tuple[list, list, dict]:
+    """(one-step flights, rollout flights, {"analytic", "learned"}: derivative) for a model of either kind."""
+    if isinstance(model, LearnedTranslationalDynamics):
+        if model.thrust_map is None:
+            raise ValueError("model: a translational model needs its thrust map to read a log's command")
+        flights = [translational_flight(log, model.thrust_map, model.config.gravity) for log in logs]
+        views = [_RolloutView(f.x, f.u_step, f.wind, f.dt) for f in flights]
+        derivatives = {"analytic": analytic_rollout_derivative(model.config.gravity),
+                       "learned": model.rollout_derivative}  # fmt: skip
+        return flights, views, derivatives
+    analytic = QuadrotorDynamics(vehicle_params(model.config.vehicle))
+    flights = [flight_tensors(log, analytic) for log in logs]
+    return flights, flights, {"analytic": analytic_derivative(analytic), "learned": model.state_derivative}
 
 
 def format_table(results: dict) -> str:
@@ -174,26 +208,27 @@ def format_table(results: dict) -> str:
 
 
 # ------------------------------------------------------------------------- figures
-def acceleration_figure(log: FlightLog, model: LearnedQuadrotorDynamics) -> Figure:
-    """Logged (central differences), analytic and learned accelerations over one flight."""
+def acceleration_figure(log: FlightLog, model) -> Figure:
+    """Logged (central differences), analytic and learned accelerations over one flight
+    (translational only for a translational model)."""
     model = model.to(torch.float64).eval()
-    analytic = QuadrotorDynamics(vehicle_params(model.config.vehicle))
-    flight = flight_tensors(log, analytic)
+    flights, _, derivatives = _scored([log], model)
+    flight = flights[0]
     t = log.t[1:-1]
+    translational_only = isinstance(flight, TranslationalFlight)
+    first = 3 if translational_only else 6
     with torch.no_grad():
-        predicted = {
-            "analytic": analytic_derivative(analytic)(flight.x[1:-1], flight.u[1:-1], flight.wind[1:-1]),
-            "learned": model.state_derivative(flight.x[1:-1], flight.u[1:-1], flight.wind[1:-1]),
-        }
-    logged = torch.cat((flight.accel, flight.angular_accel), dim=-1)
-    figure = Figure(figsize=(10, 7), layout="constrained")
-    axes = figure.subplots(3, 2, sharex=True)
+        predicted = {name: d(flight.x[1:-1], flight.u[1:-1], flight.wind[1:-1]) for name, d in derivatives.items()}
+    logged = flight.accel if translational_only else torch.cat((flight.accel, flight.angular_accel), dim=-1)
+    columns = 1 if translational_only else 2
+    figure = Figure(figsize=(5 * columns, 7), layout="constrained")
+    axes = figure.subplots(3, columns, sharex=True, squeeze=False)
     labels = ("a_x [m/s^2]", "a_y [m/s^2]", "a_z [m/s^2]", "p_dot [rad/s^2]", "q_dot [rad/s^2]", "r_dot [rad/s^2]")
-    for j in range(6):
+    for j in range(3 * columns):
         ax = axes[j % 3, j // 3]
         ax.plot(t, logged[:, j], color="k", linewidth=1.0, label="logged (central diff.)")
-        ax.plot(t, predicted["analytic"][:, 6 + j], linewidth=0.8, label="analytic")
-        ax.plot(t, predicted["learned"][:, 6 + j], linewidth=0.8, label="learned")
+        ax.plot(t, predicted["analytic"][:, first + j], linewidth=0.8, label="analytic")
+        ax.plot(t, predicted["learned"][:, first + j], linewidth=0.8, label="learned")
         ax.set_ylabel(labels[j])
     for ax in axes[-1]:
         ax.set_xlabel("t [s]")
@@ -202,29 +237,28 @@ def acceleration_figure(log: FlightLog, model: LearnedQuadrotorDynamics) -> Figu
     return figure
 
 
-def error_histogram_figure(
-    logs: list[FlightLog], model: LearnedQuadrotorDynamics, options: EvaluationOptions = EvaluationOptions()
-) -> Figure:
+def error_histogram_figure(logs: list[FlightLog], model, options: EvaluationOptions = EvaluationOptions()) -> Figure:
     """Histograms of one-step error norms and of the longest-horizon position error, both models."""
     model = model.to(torch.float64).eval()
-    analytic = QuadrotorDynamics(vehicle_params(model.config.vehicle))
-    flights = [flight_tensors(log, analytic) for log in logs]
-    derivatives = {"analytic": analytic_derivative(analytic), "learned": model.state_derivative}
+    flights, rollout_flights, derivatives = _scored(logs, model)
+    translational_only = isinstance(flights[0], TranslationalFlight)
     horizon = max(options.horizons)
-    figure = Figure(figsize=(12, 3.8), layout="constrained")
-    axes = figure.subplots(1, 3)
+    figure = Figure(figsize=(8 if translational_only else 12, 3.8), layout="constrained")
+    axes = figure.subplots(1, 2 if translational_only else 3)
     for name, derivative in derivatives.items():
         errors = [one_step_errors(derivative, f) for f in flights]
-        translational = torch.linalg.vector_norm(torch.cat([e[0] for e in errors]), dim=-1)
-        angular = torch.linalg.vector_norm(torch.cat([e[1] for e in errors]), dim=-1)
-        position = open_loop_position_errors(
-            derivative, flights, (horizon,), options.start_stride, options.substeps
-        )[horizon]
-        for ax, values in zip(axes, (translational, angular, position)):
+        panels = [torch.linalg.vector_norm(torch.cat([e[0] for e in errors]), dim=-1)]
+        if not translational_only:
+            panels.append(torch.linalg.vector_norm(torch.cat([e[1] for e in errors]), dim=-1))
+        panels.append(open_loop_position_errors(
+            derivative, rollout_flights, (horizon,), options.start_stride, options.substeps
+        )[horizon])  # fmt: skip
+        for ax, values in zip(axes, panels):
             ax.hist(values.numpy(), bins=50, alpha=0.6, label=name)
     axes[0].set_xlabel("|translational accel error| [m/s^2]")
-    axes[1].set_xlabel("|angular accel error| [rad/s^2]")
-    axes[2].set_xlabel(f"position error after {horizon} s [m]")
+    if not translational_only:
+        axes[1].set_xlabel("|angular accel error| [rad/s^2]")
+    axes[-1].set_xlabel(f"position error after {horizon} s [m]")
     for ax in axes:
         ax.set_ylabel("count")
         ax.legend()

@@ -47,6 +47,32 @@ FEATURE_NAMES = (
 FEATURE_DIM = len(FEATURE_NAMES)
 INPUT_DIM = 4
 WIND_DIM = 3
+# Named groups of features, in the order of FEATURE_NAMES: a model may read a subset.
+FEATURE_GROUPS = {
+    "airspeed_body": slice(0, 3),
+    "gravity_body": slice(3, 6),
+    "body_rates": slice(6, 9),
+    "rotor_speeds": slice(9, 13),
+    "input": slice(13, 17),
+}
+ALL_FEATURE_GROUPS = tuple(FEATURE_GROUPS)
+
+
+def feature_columns(groups: tuple[str, ...]) -> tuple[int, ...]:
+    """Indices into `FEATURE_NAMES` of these groups, in `FEATURE_NAMES` order.
+
+    Raises:
+        ValueError: an unknown group, or none.
+    """
+    unknown = [g for g in groups if g not in FEATURE_GROUPS]
+    if unknown or not groups:
+        raise ValueError(f"features: expected a non-empty subset of {ALL_FEATURE_GROUPS}, got {groups!r}")
+    return tuple(i for name in ALL_FEATURE_GROUPS if name in groups for i in range(FEATURE_DIM)[FEATURE_GROUPS[name]])
+
+
+def feature_names(groups: tuple[str, ...]) -> tuple[str, ...]:
+    """The names of `feature_columns`."""
+    return tuple(FEATURE_NAMES[i] for i in feature_columns(groups))
 
 
 def body_frame_features(x: Tensor, u: Tensor, wind: Tensor) -> Tensor:

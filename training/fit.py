@@ -24,6 +24,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import torch
 from matplotlib.figure import Figure
@@ -39,12 +40,12 @@ from torch_gtddp.training.dataset import (
     rollout_windows,
     split_flights,
 )
-from torch_gtddp.training.features import body_frame_features
 from torch_gtddp.training.logs import FlightLog
 from torch_gtddp.training.model import LearnedModelConfig, LearnedQuadrotorDynamics, freeze
 from torch_gtddp.training.rollout import analytic_derivative, rollout_held_inputs
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
+SELECTIONS = ("total", "one_step", "last")
 # State groups of the rollout loss: (name, slice of the 16-vector). Rotor speeds are left
 # out: their rows are analytic and exact in both forms, the network cannot change them.
 ROLLOUT_GROUPS = (
@@ -85,6 +86,9 @@ class TrainingOptions:
             and 12 stopped 32-flight runs at epoch 30-35, before the cosine schedule's low
             learning rates (held-out translational cut 89.3 %, against 91.8 % run to the end).
             The returned weights are the best validation epoch's either way.
+        selection: which epoch's weights are returned: "total" (the lowest validation loss,
+            one-step plus weighted multi-step), "one_step" (the lowest validation one-step
+            loss) or "last" (the final epoch; patience is then moot).
         validation_fraction, test_fraction: of the flights, split by flight.
         seed: seeds the split, the initial weights and the batches.
         device: "cpu" or "cuda".
@@ -108,6 +112,7 @@ class TrainingOptions:
     rollout_batch_size: int = 64
     rollout_substeps: int = 2
     patience: int = 60
+    selection: str = "total"
     validation_fraction: float = 0.15
     test_fraction: float = 0.15
     seed: int = 0
@@ -142,6 +147,8 @@ class TrainingOptions:
             raise ValueError(
                 f"final_learning_rate_ratio: expected a number in (0, 1], got {self.final_learning_rate_ratio!r}"
             )
+        if self.selection not in SELECTIONS:
+            raise ValueError(f"selection: expected one of {SELECTIONS}, got {self.selection!r}")
         if self.dtype not in DTYPES:
             raise ValueError(f"dtype: expected one of {tuple(DTYPES)}, got {self.dtype!r}")
         if not isinstance(self.device, str) or self.device.split(":")[0] not in ("cpu", "cuda"):
@@ -205,7 +212,7 @@ def fit_normalization(model: LearnedQuadrotorDynamics, samples: OneStepSamples, 
     scale 1, so it passes through unscaled instead of being divided by zero.
     """
     wind = samples.wind if model.config.wind_input else torch.zeros_like(samples.wind)
-    features = body_frame_features(samples.x, samples.u, wind)
+    features = model.features(samples.x, samples.u, wind)
     feature_scale = features.std(dim=0)
     varies = feature_scale > 1e-8 * (1 + features.abs().amax(0))
     feature_scale = torch.where(varies, feature_scale, torch.ones_like(feature_scale))
@@ -284,10 +291,38 @@ def train_model(
         torch.set_num_threads(previous_threads)
 
 
+@dataclass(frozen=True)
+class PreparedData:
+    """What the optimiser loop trains on, for any model kind.
+
+    Attributes:
+        train_samples, val_samples: one-step sample dataclasses (tensor fields, first dim S).
+        train_targets, val_targets: (S, k) network targets.
+        train_windows, val_windows: rollout windows (tensor fields, first dim W), or None.
+        scales: the rollout loss's per-group scales.
+    """
+
+    train_samples: object
+    val_samples: object
+    train_targets: Tensor
+    val_targets: Tensor
+    train_windows: object | None
+    val_windows: object | None
+    scales: dict
+
+
+@dataclass(frozen=True)
+class LossTerms:
+    """A model kind's two losses: ``one_step(model, samples, targets)`` and
+    ``rollout(model, windows, scales, substeps)`` (None: no multi-step loss)."""
+
+    one_step: Callable
+    rollout: Callable | None
+
+
 def _train(logs: list[FlightLog], config: LearnedModelConfig, options: TrainingOptions):
     start_time = time.perf_counter()
     torch.manual_seed(options.seed)
-    generator = torch.Generator().manual_seed(options.seed)
     split = split_flights(
         len(logs), validation=options.validation_fraction, test=options.test_fraction, seed=options.seed
     )
@@ -302,20 +337,38 @@ def _train(logs: list[FlightLog], config: LearnedModelConfig, options: TrainingO
     train_targets = body_frame_targets(model, train_samples)
     val_targets = body_frame_targets(model, val_samples)
     fit_normalization(model, train_samples, train_targets)
-    use_rollout = options.rollout_weight > 0
-    if use_rollout:
+    train_windows = val_windows = None
+    scales: dict = {}
+    if options.rollout_weight > 0:
         train_windows = rollout_windows(train_flights, options.window_duration, options.window_stride)
         val_windows = rollout_windows(val_flights, options.window_duration, options.window_stride)
         scales = analytic_rollout_scales(model.analytic, train_windows, options.rollout_substeps)
-    else:
-        scales = {}
+    data = PreparedData(train_samples, val_samples, train_targets, val_targets, train_windows, val_windows, scales)
+    history, best_epoch, stopped_early = optimise(model, data, LossTerms(one_step_loss, rollout_loss), options)
+    report = training_report(history, best_epoch, stopped_early, start_time, split, logs, scales, options)
+    return model, report
 
+
+def optimise(model, data: PreparedData, terms: LossTerms, options: TrainingOptions) -> tuple[dict, int, bool]:
+    """The optimiser loop: AdamW on ``model.network``, cosine schedule, gradient clipping, the
+    model's best validation epoch kept (`TrainingOptions.selection`).
+
+    The model is left on the CPU in float64, in eval mode with frozen parameters, holding the
+    selected epoch's weights.
+
+    Returns:
+        (history {"train", "val", "val_one", "val_roll"}: per-epoch lists, the selected epoch,
+        whether patience ran out).
+    """
+    generator = torch.Generator().manual_seed(options.seed)
     dtype, device = DTYPES[options.dtype], torch.device(options.device)
     model.to(device=device, dtype=dtype)
-    train_samples, val_samples = _to(train_samples, device, dtype), _to(val_samples, device, dtype)
-    train_targets, val_targets = train_targets.to(device, dtype), val_targets.to(device, dtype)
+    train_samples, val_samples = _to(data.train_samples, device, dtype), _to(data.val_samples, device, dtype)
+    train_targets, val_targets = data.train_targets.to(device, dtype), data.val_targets.to(device, dtype)
+    use_rollout = terms.rollout is not None and options.rollout_weight > 0 and data.train_windows is not None
     if use_rollout:
-        train_windows, val_windows = _to(train_windows, device, dtype), _to(val_windows, device, dtype)
+        train_windows = _to(data.train_windows, device, dtype)
+        val_windows = _to(data.val_windows, device, dtype)
 
     # AdamW: decoupled decay pulls every weight toward zero at the same rate whatever its
     # gradient scale; in residual form zero last-layer weights are the analytic model.
@@ -341,12 +394,12 @@ def _train(logs: list[FlightLog], config: LearnedModelConfig, options: TrainingO
         epoch_loss = 0.0
         for step in range(steps):
             idx = sample_order[step * sample_batch : (step + 1) * sample_batch]
-            loss = one_step_loss(model, _take(train_samples, idx), train_targets[idx])
+            loss = terms.one_step(model, _take(train_samples, idx), train_targets[idx])
             if step in rollout_steps:
                 count = min(options.rollout_batch_size, len(train_windows))
                 widx = torch.randperm(len(train_windows), generator=generator)[:count].to(device)
-                loss = loss + options.rollout_weight * rollout_loss(
-                    model, _take(train_windows, widx), scales, options.rollout_substeps
+                loss = loss + options.rollout_weight * terms.rollout(
+                    model, _take(train_windows, widx), data.scales, options.rollout_substeps
                 )
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -358,14 +411,17 @@ def _train(logs: list[FlightLog], config: LearnedModelConfig, options: TrainingO
 
         model.eval()
         with torch.no_grad():
-            val_one = float(one_step_loss(model, val_samples, val_targets))
-            val_roll = float(rollout_loss(model, val_windows, scales, options.rollout_substeps)) if use_rollout else 0.0
+            val_one = float(terms.one_step(model, val_samples, val_targets))
+            val_roll = (
+                float(terms.rollout(model, val_windows, data.scales, options.rollout_substeps)) if use_rollout else 0.0
+            )
         val_total = val_one + options.rollout_weight * val_roll
         for key, value in (("train", epoch_loss), ("val", val_total), ("val_one", val_one), ("val_roll", val_roll)):
             history[key].append(value)
         bar.set_postfix(train=f"{epoch_loss:.3g}", val=f"{val_total:.3g}")
-        if val_total < best[0]:
-            best = (val_total, epoch, {k: v.detach().clone() for k, v in model.state_dict().items()})
+        score = {"total": val_total, "one_step": val_one, "last": -epoch}[options.selection]
+        if score < best[0]:
+            best = (score, epoch, {k: v.detach().clone() for k, v in model.state_dict().items()})
         elif epoch - best[1] >= options.patience:
             stopped_early = True
             break
@@ -374,12 +430,17 @@ def _train(logs: list[FlightLog], config: LearnedModelConfig, options: TrainingO
     model.load_state_dict(best[2])
     model.to(device="cpu", dtype=torch.float64)
     freeze(model)
-    report = TrainingReport(
+    return history, best[1], stopped_early
+
+
+def training_report(history, best_epoch, stopped_early, start_time, split, logs, scales, options) -> TrainingReport:
+    """The `TrainingReport` of a run of `optimise`."""
+    return TrainingReport(
         train_loss=tuple(history["train"]),
         validation_loss=tuple(history["val"]),
         validation_one_step=tuple(history["val_one"]),
         validation_rollout=tuple(history["val_roll"]),
-        best_epoch=best[1],
+        best_epoch=best_epoch,
         epochs_run=len(history["train"]),
         stopped_early=stopped_early,
         wall_time_s=time.perf_counter() - start_time,
@@ -388,7 +449,6 @@ def _train(logs: list[FlightLog], config: LearnedModelConfig, options: TrainingO
         rollout_scales=scales,
         options=vars(options).copy(),
     )
-    return model, report
 
 
 def _to(data, device: torch.device, dtype: torch.dtype):

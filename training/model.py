@@ -47,7 +47,13 @@ from torch_gtddp.models.quadrotor import (
     rotation_matrix,
 )
 from torch_gtddp.models.vehicles import vehicle_params
-from torch_gtddp.training.features import FEATURE_DIM, INPUT_DIM, WIND_DIM, body_frame_features
+from torch_gtddp.training.features import (
+    ALL_FEATURE_GROUPS,
+    INPUT_DIM,
+    WIND_DIM,
+    body_frame_features,
+    feature_columns,
+)
 
 FORMS = ("residual", "full")
 ACTIVATIONS = {"silu": nn.SiLU, "tanh": nn.Tanh, "softplus": nn.Softplus}
@@ -70,6 +76,7 @@ class LearnedModelConfig:
         wind_input: the features see the airspeed R^T (vel - wind) rather than R^T vel.
         adversary: "control" (v (4,) adds to u) or "wind" (v (3,) is the wind, m/s,
             world frame; needs wind_input).
+        features: the feature groups the network reads (`training.features.FEATURE_GROUPS`).
     """
 
     vehicle: str = "rotorpy-hummingbird"
@@ -78,6 +85,7 @@ class LearnedModelConfig:
     activation: str = "silu"
     wind_input: bool = False
     adversary: str = "control"
+    features: tuple[str, ...] = ALL_FEATURE_GROUPS
 
     def __post_init__(self) -> None:
         if self.form not in FORMS:
@@ -94,6 +102,9 @@ class LearnedModelConfig:
         if not sizes or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in sizes):
             raise ValueError(f"hidden_sizes: expected a non-empty tuple of positive ints, got {self.hidden_sizes!r}")
         object.__setattr__(self, "hidden_sizes", sizes)
+        groups = tuple(self.features)
+        feature_columns(groups)  # raises ValueError naming an unknown group
+        object.__setattr__(self, "features", tuple(g for g in ALL_FEATURE_GROUPS if g in groups))
         if not isinstance(self.wind_input, bool):
             raise ValueError(f"wind_input: expected a bool, got {self.wind_input!r}")
         vehicle_params(self.vehicle)  # raises ValueError naming an unknown vehicle
@@ -102,12 +113,15 @@ class LearnedModelConfig:
         """JSON-ready dict; `LearnedModelConfig(**d)` rebuilds it."""
         d = asdict(self)
         d["hidden_sizes"] = list(self.hidden_sizes)
+        d["features"] = list(self.features)
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "LearnedModelConfig":
         d = dict(d)
         d["hidden_sizes"] = tuple(d.get("hidden_sizes", ()))
+        # Checkpoints written before the feature groups existed read every feature.
+        d["features"] = tuple(d.get("features", ALL_FEATURE_GROUPS))
         return cls(**d)
 
 
@@ -135,8 +149,11 @@ class LearnedQuadrotorDynamics(nn.Module):
             raise ValueError(f"config: expected a LearnedModelConfig, got {type(config).__name__}")
         self.config = config
         self.analytic = QuadrotorDynamics(vehicle_params(config.vehicle))
+        columns = feature_columns(config.features)
+        self.register_buffer("feature_index", torch.tensor(columns, dtype=torch.long), persistent=False)
+        feature_dim = len(columns)
         layers: list[nn.Module] = []
-        width = FEATURE_DIM
+        width = feature_dim
         for size in config.hidden_sizes:
             layers += [nn.Linear(width, size, dtype=torch.float64), ACTIVATIONS[config.activation]()]
             width = size
@@ -146,8 +163,8 @@ class LearnedQuadrotorDynamics(nn.Module):
             nn.init.zeros_(last.weight)
             nn.init.zeros_(last.bias)
         self.network = nn.Sequential(*layers, last)
-        self.register_buffer("feature_mean", torch.zeros(FEATURE_DIM, dtype=torch.float64))
-        self.register_buffer("feature_scale", torch.ones(FEATURE_DIM, dtype=torch.float64))
+        self.register_buffer("feature_mean", torch.zeros(feature_dim, dtype=torch.float64))
+        self.register_buffer("feature_scale", torch.ones(feature_dim, dtype=torch.float64))
         self.register_buffer("output_mean", torch.zeros(OUTPUT_DIM, dtype=torch.float64))
         self.register_buffer("output_scale", torch.ones(OUTPUT_DIM, dtype=torch.float64))
         self.register_buffer("wind", torch.zeros(WIND_DIM, dtype=torch.float64), persistent=False)
@@ -165,12 +182,13 @@ class LearnedQuadrotorDynamics(nn.Module):
         """Set the buffers: network input = (features - mean) / scale, output = net * scale + mean.
 
         Args:
-            feature_mean, feature_scale: (17,); scales > 0.
+            feature_mean, feature_scale: (F,), F the number of features read (17 for all); scales > 0.
             output_mean, output_scale: (6,) body-frame (accel, angular accel); scales > 0.
         """
+        feature_dim = self.feature_mean.shape[0]
         for name, value, size in (
-            ("feature_mean", feature_mean, FEATURE_DIM),
-            ("feature_scale", feature_scale, FEATURE_DIM),
+            ("feature_mean", feature_mean, feature_dim),
+            ("feature_scale", feature_scale, feature_dim),
             ("output_mean", output_mean, OUTPUT_DIM),
             ("output_scale", output_scale, OUTPUT_DIM),
         ):
@@ -198,6 +216,13 @@ class LearnedQuadrotorDynamics(nn.Module):
         return other
 
     # ------------------------------------------------------------------ dynamics
+    def features(self, x: Tensor, u_in: Tensor, wind: Tensor) -> Tensor:
+        """The features the network reads (the config's groups), before normalisation. (..., F)."""
+        features = body_frame_features(x, u_in, wind)
+        if self.feature_index.shape[0] == features.shape[-1]:
+            return features
+        return features.index_select(-1, self.feature_index)
+
     def learned_accelerations(self, x: Tensor, u_in: Tensor, wind: Tensor) -> Tensor:
         """The network's output in physical units: (..., 6) = body-frame (accel, angular accel).
 
@@ -206,7 +231,7 @@ class LearnedQuadrotorDynamics(nn.Module):
         """
         if not self.config.wind_input:
             wind = torch.zeros_like(wind)  # the model was built blind to the wind
-        features = body_frame_features(x, u_in, wind)
+        features = self.features(x, u_in, wind)
         normalised = (features - self.feature_mean) / self.feature_scale
         return self.network(normalised) * self.output_scale + self.output_mean
 

@@ -11,7 +11,14 @@ flown by its stock ``SE3Control`` along a reference path drawn from the seed:
 Wind (``rotorpy.wind``): ``none``; ``constant`` (0.5-4 m/s horizontal, random direction,
 +-0.3 m/s vertical); ``dryden`` (``DrydenGust``: mean 0-3 m/s horizontal, gust standard
 deviation 0.3-1.5 m/s horizontal and 0.1-0.5 m/s vertical); ``mixed`` draws one of the three
-per flight. Two facts about ``DrydenGust`` shape its use here: its filter is driven by
+per flight, ``windy`` one of constant and dryden.
+
+`SimulationEnvelope` widens these draws for a user's envelope: faster paths (``max_speed``,
+then a path's top speed, minimum-snap paths included), other constant-wind speeds
+(``wind_speed``, any heading) and MIL-F-8785C light, moderate or severe gusts on a mean wind
+of that speed range (``gusts``); its defaults draw exactly the flights above.
+
+Two facts about ``DrydenGust`` shape its use here: its filter is driven by
 uniform noise that is not scaled with dt, so ``sig_wind`` is not the standard deviation one
 gets; `dryden_unit_std` computes the realised standard deviation per unit ``sig_wind`` at the
 simulation step from the filter's impulse response, and ``sig_wind`` is scaled by it. And its
@@ -38,6 +45,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 
@@ -46,7 +54,7 @@ import numpy as np
 from torch_gtddp.models.vehicles import VEHICLES, vehicle_params
 from torch_gtddp.training.logs import FlightLog, log_from_arrays, save_log
 
-WIND_KINDS = ("none", "constant", "dryden", "mixed")
+WIND_KINDS = ("none", "constant", "dryden", "mixed", "windy")
 PATH_KINDS = ("circle", "figure_eight", "minsnap", "hover")
 FILE_FORMATS = ("npz", "csv")
 MAX_ATTEMPTS = 10
@@ -55,6 +63,72 @@ DRYDEN_ALTITUDE = 2.0  # m, sets the Dryden length scales
 SPEED_LIMIT = 20.0  # m/s per axis, rotorpy's safety_exit
 SPIN_LIMIT = 100.0  # rad/s per axis, rotorpy's safety_exit
 SETTINGS_FILE = "settings.json"
+GUST_KINDS = ("default", "light", "moderate", "severe", "light-moderate")
+# MIL-F-8785C (MIL-HDBK-1797) low-altitude turbulence: the wind speed at 20 ft, W20, per
+# intensity [knots]; sigma_w = 0.1 W20 and sigma_u = sigma_v = sigma_w / (0.177 + 0.000823 h)^0.4,
+# h the altitude in feet. rotorpy's DrydenWind takes the same spec's length scales.
+MIL_W20_KNOTS = {"light": 15.0, "moderate": 30.0, "severe": 45.0}
+KNOT = 0.514444  # m/s
+FOOT = 0.3048  # m
+
+
+@dataclass(frozen=True)
+class SimulationEnvelope:
+    """What a run's flights may do: path speeds, wind speeds and gust intensities.
+
+    The defaults draw exactly what `simulate` drew before these options existed (the same
+    seed gives the same flights); any other value widens or moves the envelope.
+
+    Attributes:
+        max_speed: None: circles 0.5-3 m/s, eights' peak 0.5-3 m/s, minimum-snap average
+            0.5-2 m/s (peaks well above: through close waypoints such paths saturate the
+            hummingbird's rotors); a number: every path's top speed drawn in [0.5, max_speed]
+            m/s, a minimum-snap path's average speed set so that its peak is the one drawn.
+        wind_speed: (low, high) [m/s] of the constant wind's horizontal speed, and of the
+            Dryden mean wind's when ``gusts`` names a MIL-F-8785C intensity. The default
+            Dryden mean stays 0-3 m/s.
+        gusts: "default" (gust standard deviation 0.3-1.5 m/s horizontal, 0.1-0.5 m/s vertical,
+            drawn per flight), or a MIL-F-8785C intensity at the flight altitude ("light",
+            "moderate", "severe"), or "light-moderate" (one of the two per flight).
+    """
+
+    max_speed: float | None = None
+    wind_speed: tuple[float, float] = (0.5, 4.0)
+    gusts: str = "default"
+
+    def __post_init__(self) -> None:
+        if self.max_speed is not None and not (
+            isinstance(self.max_speed, (int, float)) and math.isfinite(self.max_speed) and 0.5 < self.max_speed <= 15.0
+        ):
+            raise ValueError(f"max_speed: expected a speed in (0.5, 15] m/s or None, got {self.max_speed!r}")
+        speeds = tuple(self.wind_speed)
+        if not (
+            len(speeds) == 2
+            and all(isinstance(v, (int, float)) and math.isfinite(v) for v in speeds)
+            and 0.0 <= speeds[0] <= speeds[1] <= 20.0
+        ):
+            raise ValueError(
+                f"wind_speed: expected (low, high) with 0 <= low <= high <= 20 m/s, got {self.wind_speed!r}"
+            )
+        object.__setattr__(self, "wind_speed", (float(speeds[0]), float(speeds[1])))
+        if self.gusts not in GUST_KINDS:
+            raise ValueError(f"gusts: expected one of {', '.join(GUST_KINDS)}, got {self.gusts!r}")
+
+    def to_dict(self) -> dict:
+        return {"max_speed": self.max_speed, "wind_speed": list(self.wind_speed), "gusts": self.gusts}
+
+
+DEFAULT_ENVELOPE = SimulationEnvelope()
+
+
+def mil_gust_std(intensity: str, altitude: float = DRYDEN_ALTITUDE) -> list[float]:
+    """MIL-F-8785C low-altitude gust standard deviations (u, v, w) [m/s] at ``altitude`` [m].
+
+    Light at 2 m: 0.77 m/s vertical, 1.52 m/s horizontal; moderate: twice that.
+    """
+    sigma_w = 0.1 * MIL_W20_KNOTS[intensity] * KNOT
+    sigma_horizontal = sigma_w / (0.177 + 0.000823 * altitude / FOOT) ** 0.4
+    return [sigma_horizontal, sigma_horizontal, sigma_w]
 
 
 def _rotorpy():
@@ -122,13 +196,14 @@ def _uniform(rng: np.random.Generator, low: float, high: float) -> float:
     return float(rng.uniform(low, high))
 
 
-def draw_path(rng: np.random.Generator) -> dict:
+def draw_path(rng: np.random.Generator, envelope: SimulationEnvelope = DEFAULT_ENVELOPE) -> dict:
     """A reference path's settings (JSON-able), kind uniform over `PATH_KINDS`."""
+    top = 3.0 if envelope.max_speed is None else envelope.max_speed
     kind = PATH_KINDS[int(rng.integers(len(PATH_KINDS)))]
     centre = [_uniform(rng, -2.0, 2.0), _uniform(rng, -2.0, 2.0), _uniform(rng, 1.0, 3.0)]
     if kind == "circle":
         radius = _uniform(rng, 0.5, 2.0)
-        speed = _uniform(rng, 0.5, 3.0)
+        speed = _uniform(rng, 0.5, top)
         return {
             "kind": kind,
             "center": centre,
@@ -137,7 +212,7 @@ def draw_path(rng: np.random.Generator) -> dict:
         }
     if kind == "figure_eight":
         A, B = _uniform(rng, 0.5, 2.0), _uniform(rng, 0.3, 1.5)
-        peak_speed = _uniform(rng, 0.5, 3.0)
+        peak_speed = _uniform(rng, 0.5, top)
         omega = peak_speed / math.hypot(A, 2 * B)  # speed bound of (A w cos, 2 B w cos)
         return {
             "kind": kind, "A": A, "B": B, "a": omega, "b": 2 * omega, "delta": 0.0,
@@ -148,7 +223,11 @@ def draw_path(rng: np.random.Generator) -> dict:
         points = np.column_stack(
             (rng.uniform(-2.0, 2.0, count), rng.uniform(-2.0, 2.0, count), rng.uniform(0.5, 2.5, count))
         )
-        return {"kind": kind, "points": points.tolist(), "v_avg": _uniform(rng, 0.5, 2.0)}
+        if envelope.max_speed is None:
+            return {"kind": kind, "points": points.tolist(), "v_avg": _uniform(rng, 0.5, 2.0)}
+        peak = _uniform(rng, 0.5, envelope.max_speed)
+        return {"kind": kind, "points": points.tolist(), "v_avg": minsnap_average_for_peak(points, peak),
+                "peak_speed": peak}
     offset = rng.normal(size=3)
     offset *= _uniform(rng, 0.1, 0.5) / np.linalg.norm(offset)
     return {
@@ -159,23 +238,59 @@ def draw_path(rng: np.random.Generator) -> dict:
     }
 
 
-def draw_wind(rng: np.random.Generator, wind: str) -> dict:
-    """A wind's settings (JSON-able); ``mixed`` draws none, constant or dryden."""
-    kind = ("none", "constant", "dryden")[int(rng.integers(3))] if wind == "mixed" else wind
+def minsnap_peak_speed(points: np.ndarray, v_avg: float) -> float:
+    """The largest speed [m/s] of rotorpy's minimum-snap path through ``points`` at ``v_avg``, on a 5 ms grid."""
+    from rotorpy.trajectories.minsnap import MinSnap
+
+    path = MinSnap(np.asarray(points, dtype=float), v_avg=v_avg, verbose=False)
+    times = np.arange(0.0, float(path.t_keyframes[-1]), 0.005)
+    return max(float(np.linalg.norm(path.update(t)["x_dot"])) for t in times)
+
+
+def minsnap_average_for_peak(points: np.ndarray, peak: float) -> float:
+    """The ``v_avg`` whose minimum-snap path through ``points`` peaks at ``peak`` m/s.
+
+    Segment times are distance / v_avg, so the path's speeds scale with v_avg while the QP's
+    midpoint speed bound stays inactive; a second evaluation corrects for when it does not.
+    """
+    v_avg = peak / minsnap_peak_speed(points, 1.0)
+    return v_avg * peak / minsnap_peak_speed(points, v_avg)
+
+
+def draw_wind(rng: np.random.Generator, wind: str, envelope: SimulationEnvelope = DEFAULT_ENVELOPE) -> dict:
+    """A wind's settings (JSON-able); ``mixed`` draws none, constant or dryden, ``windy`` constant or dryden."""
+    if wind == "mixed":
+        kind = ("none", "constant", "dryden")[int(rng.integers(3))]
+    elif wind == "windy":
+        kind = ("constant", "dryden")[int(rng.integers(2))]
+    else:
+        kind = wind
     if kind == "none":
         return {"kind": kind}
     heading = _uniform(rng, -math.pi, math.pi)
     if kind == "constant":
-        speed = _uniform(rng, 0.5, 4.0)
+        speed = _uniform(rng, *envelope.wind_speed)
         return {"kind": kind, "wind": [speed * math.cos(heading), speed * math.sin(heading), _uniform(rng, -0.3, 0.3)]}
-    mean = _uniform(rng, 0.0, 3.0)
-    return {
+    if envelope.gusts == "default":
+        mean = _uniform(rng, 0.0, 3.0)
+        gust_std = [_uniform(rng, 0.3, 1.5)] * 2 + [_uniform(rng, 0.1, 0.5)]
+        intensity = None
+    else:
+        mean = _uniform(rng, *envelope.wind_speed)
+        intensity = envelope.gusts
+        if intensity == "light-moderate":
+            intensity = ("light", "moderate")[int(rng.integers(2))]
+        gust_std = mil_gust_std(intensity)
+    settings = {
         "kind": kind,
         "avg_wind": [mean * math.cos(heading), mean * math.sin(heading), 0.0],
-        "gust_std": [_uniform(rng, 0.3, 1.5)] * 2 + [_uniform(rng, 0.1, 0.5)],
+        "gust_std": gust_std,
         "altitude": DRYDEN_ALTITUDE,
         "pre_run_s": DRYDEN_PRE_RUN,
     }
+    if intensity is not None:
+        settings["intensity"] = intensity
+    return settings
 
 
 # ------------------------------------------------------------------ building rotorpy objects
@@ -304,7 +419,9 @@ def _sane(state: dict) -> bool:
     )
 
 
-def _check_options(num_flights, seed, wind, duration, rate, vehicle) -> None:
+def _check_options(num_flights, seed, wind, duration, rate, vehicle, envelope=DEFAULT_ENVELOPE) -> None:
+    if not isinstance(envelope, SimulationEnvelope):
+        raise ValueError(f"envelope: expected a SimulationEnvelope, got {type(envelope).__name__}")
     if not isinstance(num_flights, int) or isinstance(num_flights, bool) or num_flights < 1:
         raise ValueError(f"num_flights: expected an integer >= 1, got {num_flights!r}")
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
@@ -327,6 +444,7 @@ def simulate_flights(
     duration: float = 12.0,
     rate: float = 100.0,
     vehicle: str = "rotorpy-hummingbird",
+    envelope: SimulationEnvelope = DEFAULT_ENVELOPE,
     progress: bool = True,
 ) -> list[tuple[FlightLog, dict]]:
     """Seeded rotorpy flights (see the module docstring for what is drawn).
@@ -337,6 +455,7 @@ def simulate_flights(
         wind: one of `WIND_KINDS`.
         duration: seconds per flight; rate: samples (and controller steps) per second.
         vehicle: one of ``torch_gtddp.models.vehicles.VEHICLES``.
+        envelope: path speeds, wind speeds and gust intensities (`SimulationEnvelope`).
         progress: show a tqdm progress bar.
 
     Returns:
@@ -346,7 +465,7 @@ def simulate_flights(
     Raises:
         ValueError: a bad argument. RuntimeError: a flight crashed `MAX_ATTEMPTS` times.
     """
-    _check_options(num_flights, seed, wind, duration, rate, vehicle)
+    _check_options(num_flights, seed, wind, duration, rate, vehicle, envelope)
     quad_params = rotorpy_quad_params(vehicle)
     from tqdm.auto import tqdm
 
@@ -358,7 +477,7 @@ def simulate_flights(
             rng = np.random.default_rng(children[index])
             flight_seed = int(children[index].generate_state(1)[0])
             for attempt in range(1, MAX_ATTEMPTS + 1):  # noqa: B007 (recorded below)
-                path, wind_settings = draw_path(rng), draw_wind(rng, wind)
+                path, wind_settings = draw_path(rng, envelope), draw_wind(rng, wind, envelope)
                 np.random.seed(int(rng.integers(2**32)))  # rotorpy's Dryden filter uses the global generator
                 start = time.perf_counter()
                 log = fly(path, wind_settings, quad_params=quad_params, duration=duration, rate=rate,
@@ -446,15 +565,17 @@ def simulate_to_folder(
     duration: float = 12.0,
     rate: float = 100.0,
     vehicle: str = "rotorpy-hummingbird",
+    envelope: SimulationEnvelope = DEFAULT_ENVELOPE,
     file_format: str = "npz",
     overwrite: bool = False,
     progress: bool = True,
 ) -> list[Path]:
     """`simulate_flights` then `write_flights`; the folder is checked before any flight is flown."""
-    _check_options(num_flights, seed, wind, duration, rate, vehicle)
+    _check_options(num_flights, seed, wind, duration, rate, vehicle, envelope)
     check_output_folder(out, num_flights, file_format, overwrite=overwrite)
     flights = simulate_flights(
-        num_flights, seed=seed, wind=wind, duration=duration, rate=rate, vehicle=vehicle, progress=progress
+        num_flights, seed=seed, wind=wind, duration=duration, rate=rate, vehicle=vehicle, envelope=envelope,
+        progress=progress,
     )
     run_settings = {
         "seed": seed,
@@ -463,6 +584,7 @@ def simulate_to_folder(
         "duration": duration,
         "rate": rate,
         "vehicle": vehicle,
+        "envelope": envelope.to_dict(),
         "file_format": file_format,
     }
     return write_flights(flights, out, run_settings=run_settings, file_format=file_format, overwrite=overwrite)

@@ -1,4 +1,8 @@
-"""``python -m torch_gtddp evaluate``: analytic against learned model on held-out flight logs."""
+"""``python -m torch_gtddp evaluate``: analytic against learned model on held-out flight logs.
+
+The logs may be of any format ``train`` reads; they are read with the options the model was
+trained with (its checkpoint keeps them), each overridden by the flags given here.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +11,8 @@ import hashlib
 import json
 import sys
 from pathlib import Path
+
+from torch_gtddp.cli.train import add_log_arguments, log_options
 
 FIGURES = ("accelerations.png", "error_histograms.png")
 
@@ -19,8 +25,9 @@ def register(commands) -> None:
         description="One-step acceleration RMSE against central differences and open-loop position error "
         "after 0.5 s and 1.0 s under the logged commands, analytic against learned, with the cut in percent.",
     )
-    p.add_argument("--logs", required=True, help="folder of held-out flight logs")
+    p.add_argument("--logs", required=True, nargs="+", help="held-out flight logs: folders or files (.npz, .csv, .ulg)")
     p.add_argument("--model", required=True, help="checkpoint written by `train`")
+    add_log_arguments(p)
     p.add_argument("--json", default=None, help="write the results as JSON to this file")
     p.add_argument("--out", default=None, help="folder for the PNGs (accelerations over one flight, error histograms)")
     p.add_argument("--overwrite", action="store_true", help="replace existing output files")
@@ -31,7 +38,6 @@ def run(args: argparse.Namespace) -> int:
     """Evaluate and print the table; 0 on success, 2 on bad input (message on stderr)."""
     from torch_gtddp.training.checkpoint import load_checkpoint
     from torch_gtddp.training.evaluate import acceleration_figure, error_histogram_figure, evaluate_models, format_table
-    from torch_gtddp.training.logs import load_logs
 
     outputs = ([Path(args.json)] if args.json else []) + ([Path(args.out) / f for f in FIGURES] if args.out else [])
     clash = [str(p) for p in outputs if p.exists()]
@@ -43,16 +49,18 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         model, metadata = load_checkpoint(args.model)
-        logs = load_logs(args.logs)
+        reading = log_options(args, metadata.get("training", {}).get("log_options"))
+        files = reading.paths(args.logs)
+        logs = reading.load(files)
         results = evaluate_models(logs, model)
-    except (ValueError, FileNotFoundError) as error:
+    except (ValueError, FileNotFoundError, ImportError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     seen = set(metadata.get("training_files", {}).values())
-    overlap = [log.source for log in logs if hashlib.sha256(Path(log.source).read_bytes()).hexdigest() in seen]
+    overlap = [p for p in files if hashlib.sha256(p.read_bytes()).hexdigest() in seen]
     if overlap:
         print(
-            f"warning: {len(overlap)} of these {len(logs)} flights were used in training: the figures are not held-out",
+            f"warning: {len(overlap)} of these {len(files)} files were used in training: the figures are not held-out",
             file=sys.stderr,
         )
     results["trained_on_overlap"] = len(overlap)

@@ -31,7 +31,7 @@ PROBLEM_SETTINGS = ("dt", "t_f", "R_v", "spread")
 # The SolverOptions fields the command sets; None means the problem's default, else the option's.
 SOLVER_SETTINGS = ("method", "max_iter", "gamma", "step_rule", "forward_pass", "integrator", "compile",
                    "compile_chunk", "regularization", "ode_solver", "rtol", "atol", "backtracks", "max_state",
-                   "mu_init")
+                   "mu_init", "tol_control")
 
 
 def register(commands: argparse._SubParsersAction) -> None:

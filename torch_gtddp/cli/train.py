@@ -1,35 +1,58 @@
-"""``python -m torch_gtddp train``: fit a learned quadrotor model to a folder of flight logs."""
+"""``python -m torch_gtddp train``: fit a learned model to flight logs, ours or a user's own.
+
+Logs with rotor speeds and their commands, of a vehicle preset (``--vehicle``): the 16-state
+residual model, as on our simulator's logs. Logs without them (a PX4 ULog, a CSV with PWM or
+a normalised thrust command): the translational model, on top of a thrust map identified
+from the logs (`training.thrust_map`); ``--vehicle-description`` or the flags ``--mass``,
+``--command``, ``--pwm-range``, ``--thrust-map`` say what the command is. The held-out flights
+are scored at the end, as ``evaluate`` would.
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
+import json
 import sys
 from pathlib import Path
 
 from torch_gtddp.models.vehicles import VEHICLES
+
+COMMANDS = ("rotor_speeds", "motors", "pwm", "collective")
 
 
 def register(commands) -> None:
     """Add the ``train`` command to an argparse subparsers object."""
     p = commands.add_parser(
         "train",
-        help="train a learned (residual or full) quadrotor model on flight logs",
+        help="train a learned quadrotor model on flight logs (ours, PX4 ULog, or any CSV through a mapping)",
         description="Split the logs by flight into train / validation / test, fit the model (one-step plus "
-        "multi-step loss, AdamW, early stopping), write the checkpoint and a loss-curve PNG beside it.",
+        "multi-step loss, AdamW, selection on validation), write the checkpoint and a loss-curve PNG beside it, "
+        "and print the held-out flights' evaluation table.",
     )
-    p.add_argument("--logs", required=True, help="folder of flight logs (.npz / .csv)")
+    p.add_argument("--logs", required=True, nargs="+", help="flight logs: folders or files (.npz, .csv, .ulg)")
     p.add_argument("--out", required=True, help="checkpoint file to write, e.g. model.pt")
-    p.add_argument("--vehicle", required=True, help=f"one of {', '.join(VEHICLES)}")
+    p.add_argument("--vehicle", default=None,
+                   help=f"a vehicle preset ({', '.join(VEHICLES)}): the 16-state model on logs with rotor speeds")
+    add_log_arguments(p)
+    d = p.add_argument_group("vehicle description (logs without rotor speeds)")
+    d.add_argument("--vehicle-description", default=None, help="TOML or JSON file (see docs/flight_logs.md)")
+    d.add_argument("--mass", type=float, default=None, help="mass [kg]; without it the thrust map is in m/s^2")
+    d.add_argument("--command", choices=COMMANDS, default=None,
+                   help="what the log's command is (default: the first the logs hold, in this order)")
+    d.add_argument("--pwm-range", type=float, nargs=2, default=None, metavar=("ZERO", "FULL"),
+                   help="pulse widths [us] of zero and full command (default 1000 2000)")
+    d.add_argument("--thrust-map", choices=("quadratic", "affine"), default=None,
+                   help="form of the command -> thrust map (default quadratic)")
+    d.add_argument("--segment", type=float, default=None, metavar="SECONDS",
+                   help="cut every log into segments of this length for the split (default: only when there "
+                   "are fewer than 3 logs, into 20 s segments)")
     form = p.add_mutually_exclusive_group()
-    form.add_argument(
-        "--residual",
-        dest="form",
-        action="store_const",
-        const="residual",
-        help="analytic model plus a learned correction (default)",
-    )
-    form.add_argument("--full", dest="form", action="store_const", const="full", help="learned accelerations")
+    form.add_argument("--residual", dest="form", action="store_const", const="residual",
+                      help="analytic model plus a learned correction (default)")
+    form.add_argument("--full", dest="form", action="store_const", const="full",
+                      help="learned accelerations (16-state model only)")
     p.set_defaults(form="residual")
     p.add_argument("--wind-input", action="store_true", help="the model sees the logged wind (airspeed features)")
     p.add_argument("--adversary", default="control", help="where v acts: control (default) | wind (needs --wind-input)")
@@ -41,17 +64,63 @@ def register(commands) -> None:
     p.set_defaults(run=run)
 
 
+def add_log_arguments(p: argparse.ArgumentParser) -> None:
+    """The options that say how to read logs, shared with ``evaluate``."""
+    g = p.add_argument_group("reading logs")
+    g.add_argument("--mapping", default=None, help="mapping file (TOML/JSON) for CSV logs in another layout")
+    g.add_argument("--rate", type=float, default=None,
+                   help="resample ULogs and mapped CSVs onto this clock [Hz] (ULog default 50)")
+    g.add_argument("--height-threshold", type=float, default=None,
+                   help="ULog: airborne above this height over the ground at arming [m] (default 0.3)")
+    g.add_argument("--max-gap", type=float, default=None,
+                   help="ULog: the longest gap or NaN span the resampling bridges [s] (default 0.2)")
+
+
+def log_options(args: argparse.Namespace, saved: dict | None = None):
+    """`LogOptions` from the command line, over ``saved`` ones (a checkpoint's) where given."""
+    from torch_gtddp.training.log_options import LogOptions
+
+    base = LogOptions.from_dict(saved) if saved else LogOptions()
+    ulog = base.ulog
+    for name in ("height_threshold", "max_gap"):
+        if getattr(args, name) is not None:
+            ulog = dataclasses.replace(ulog, **{name: getattr(args, name)})
+    rate = args.rate if args.rate is not None else base.rate
+    if rate is not None:
+        ulog = dataclasses.replace(ulog, rate=rate)
+    return LogOptions(mapping=args.mapping if args.mapping is not None else base.mapping, rate=rate, ulog=ulog)
+
+
 def loss_curve_path(checkpoint: Path) -> Path:
     """Where the loss curve goes: beside the checkpoint, ``<stem>_loss.png``."""
     return checkpoint.with_name(checkpoint.stem + "_loss.png")
 
 
+def vehicle_description(args: argparse.Namespace):
+    """The description file, with the flags over it."""
+    from torch_gtddp.training.vehicle_description import VehicleDescription, read_vehicle_description
+
+    description = read_vehicle_description(args.vehicle_description) if args.vehicle_description else \
+        VehicleDescription()
+    changes = {name: getattr(args, name) for name in ("mass", "command", "thrust_map") if getattr(args, name)}
+    if args.pwm_range is not None:
+        changes["pwm_range"] = tuple(args.pwm_range)
+    if args.vehicle is not None and description.vehicle is None and changes.get("command") == "rotor_speeds":
+        changes["vehicle"] = args.vehicle
+    return dataclasses.replace(description, **changes) if changes else description
+
+
 def run(args: argparse.Namespace) -> int:
     """Train and write; 0 on success, 2 on bad input (message on stderr)."""
     from torch_gtddp.training.checkpoint import fingerprint_files, save_model
+    from torch_gtddp.training.dataset import split_flights
+    from torch_gtddp.training.evaluate import evaluate_models, format_table
     from torch_gtddp.training.fit import TrainingOptions, save_loss_curve, train_model
-    from torch_gtddp.training.logs import load_logs
+    from torch_gtddp.training.log_options import model_kind, segments_for_split
     from torch_gtddp.training.model import LearnedModelConfig
+    from torch_gtddp.training.thrust_map import identify_thrust_map
+    from torch_gtddp.training.translational import TranslationalConfig
+    from torch_gtddp.training.translational_fit import train_translational
 
     out = Path(args.out)
     curve = loss_curve_path(out)
@@ -63,45 +132,76 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: --out: folder {out.parent} does not exist", file=sys.stderr)
         return 2
     try:
-        config = LearnedModelConfig(
-            vehicle=args.vehicle, form=args.form, wind_input=args.wind_input, adversary=args.adversary
-        )
+        if args.vehicle is not None and args.vehicle not in VEHICLES:
+            raise ValueError(f"vehicle: expected one of {', '.join(VEHICLES)}, got {args.vehicle!r}")
+        description = vehicle_description(args)
+        reading = log_options(args)
+        files = reading.paths(args.logs)
+        logs = reading.load(files)
+        kind = model_kind(logs, description, args.vehicle)
+        pieces, segment_note = segments_for_split(logs, args.segment)
         extra = {} if args.epochs is None else {"epochs": args.epochs}
         options = TrainingOptions(device=args.device, seed=args.seed, progress=not args.quiet, **extra)
-        logs = load_logs(args.logs)
-        if len(logs) < 3:
-            raise ValueError(
-                f"--logs: {args.logs} holds {len(logs)} flights, need at least 3 (train, validation, test)"
-            )
-        model, report = train_model(logs, config, options)
-    except (ValueError, FileNotFoundError) as error:
+        fit_report = None
+        if kind == "quadrotor":
+            config = LearnedModelConfig(vehicle=args.vehicle or description.vehicle, form=args.form,
+                                        wind_input=args.wind_input, adversary=args.adversary)  # fmt: skip
+            model, report = train_model(pieces, config, options)
+        else:
+            if args.form == "full" or args.adversary != "control":
+                raise ValueError("--full and --adversary wind apply to the 16-state model; these logs train the "
+                                 "translational model (no rotor speeds, or no --vehicle)")
+            # The thrust map from the flights training may see, never from the held-out ones.
+            split = split_flights(len(pieces), validation=options.validation_fraction, test=options.test_fraction,
+                                  seed=options.seed)  # fmt: skip
+            fit_report = identify_thrust_map([pieces[i] for i in split.train + split.validation], description)
+            config = TranslationalConfig(wind_input=args.wind_input)
+            model, report = train_translational(pieces, fit_report.map, config, options)
+        held_out = [pieces[i] for i in report.split["test"]]
+        evaluation = evaluate_models(held_out, model)
+    except (ValueError, FileNotFoundError, ImportError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    sources = [Path(log.source) for log in logs]
-    used = [sources[i] for i in report.split["train"] + report.split["validation"]]
+    names = [log.source for log in pieces]
+    used_files = {Path(pieces[i].source.split(" [")[0]) for i in report.split["train"] + report.split["validation"]}
     metadata = {
         "training": {
+            "kind": kind,
             "options": report.options,
-            "split": {k: [sources[i].name for i in v] for k, v in report.split.items()},
+            "split": {k: [names[i] for i in v] for k, v in report.split.items()},
             "best_epoch": report.best_epoch,
             "epochs_run": report.epochs_run,
             "stopped_early": report.stopped_early,
             "wall_time_s": report.wall_time_s,
             "final_validation_loss": report.validation_loss[report.best_epoch],
             "rollout_scales": report.rollout_scales,
-            "logs_folder": str(args.logs),
+            "logs": [str(p) for p in files],
+            "log_options": reading.to_dict(),
+            "segments": segment_note,
+            "provenance": {log.source: list(log.provenance) for log in logs if log.provenance},
+            "vehicle_description": description.to_dict(),
+            "thrust_map_fit": None if fit_report is None else fit_report.to_dict(),
+            "held_out_evaluation": evaluation,
         },
-        "fingerprint": fingerprint_files(sources),
-        # Per-file hashes of the flights the model saw, so evaluate can warn about overlap.
-        "training_files": {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in used},
+        "fingerprint": fingerprint_files(files),
+        # Per-file hashes of the files the model saw, so evaluate can warn about overlap.
+        "training_files": {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(used_files)},
     }
-    save_model(model, out, metadata, overwrite=args.overwrite)
+    save_model(model, out, json.loads(json.dumps(metadata, default=str)), overwrite=args.overwrite)
     save_loss_curve(report, curve, overwrite=args.overwrite)
+    for log in logs:
+        for line in log.provenance:
+            print(line)
+    if segment_note:
+        print(segment_note)
+    if fit_report is not None:
+        print("\n".join(fit_report.lines()))
     split = report.split
+    label = f"{config.form} 16-state model" if kind == "quadrotor" else "translational model"
     print(
-        f"trained {config.form} model ({'with' if config.wind_input else 'without'} wind input) on "
-        f"{len(split['train'])} flights, validated on {len(split['validation'])}, held out {len(split['test'])} "
-        f"({', '.join(sources[i].name for i in split['test'])})"
+        f"trained {label} ({'with' if args.wind_input else 'without'} wind input) on {len(split['train'])} "
+        f"flights, validated on {len(split['validation'])}, held out {len(split['test'])} "
+        f"({', '.join(Path(names[i]).name for i in split['test'])})"
     )
     best = report.best_epoch
     print(
@@ -109,5 +209,7 @@ def run(args: argparse.Namespace) -> int:
         f"validation loss {report.validation_loss[best]:.4g} "
         f"(one-step {report.validation_one_step[best]:.4g}, multi-step {report.validation_rollout[best]:.4g})"
     )
+    print("held-out flights:")
+    print(format_table(evaluation))
     print(f"wrote {out} and {curve}")
     return 0

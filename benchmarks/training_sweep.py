@@ -1,0 +1,112 @@
+"""Sweep training settings by their cross-distribution error: train on one generator's flights,
+score on another's.
+
+    python benchmarks/training_sweep.py --train out/data/A_train --score out/data/B_select \
+        [--score out/data/A_select] --out out/sweep [--only NAME ...] [--overwrite]
+
+Each setting (`SETTINGS`, or the JSON file given with --settings) names overrides of
+`LearnedModelConfig` ("config") and `TrainingOptions` ("options"); every run takes the
+16-state residual model on rotorpy-hummingbird with wind input. The script trains each,
+evaluates on every --score folder, writes ``<out>/<name>.json`` (options, training time, the
+evaluation tables) and prints one line per setting and folder:
+
+    name  folder  translational cut %  rotational cut %  position 1.0 s ratio analytic/learned
+
+Settings already written are skipped unless --overwrite, so an interrupted sweep resumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from torch_gtddp.training.evaluate import evaluate_models
+from torch_gtddp.training.fit import TrainingOptions, train_model
+from torch_gtddp.training.logs import load_logs
+from torch_gtddp.training.model import LearnedModelConfig
+
+NO_INPUT = ["airspeed_body", "gravity_body", "body_rates", "rotor_speeds"]
+SETTINGS = {
+    "defaults": {},
+    "no_input": {"config": {"features": NO_INPUT}},
+    "no_input_128": {"config": {"features": NO_INPUT, "hidden_sizes": [128, 128]}},
+    "no_input_128_one_step": {"config": {"features": NO_INPUT, "hidden_sizes": [128, 128]},
+                              "options": {"rollout_weight": 0.0}},
+    "input_128_one_step": {"config": {"hidden_sizes": [128, 128]}, "options": {"rollout_weight": 0.0}},
+    "no_input_128_select_one_step": {"config": {"features": NO_INPUT, "hidden_sizes": [128, 128]},
+                                     "options": {"selection": "one_step"}},
+    "no_input_128_wd01": {"config": {"features": NO_INPUT, "hidden_sizes": [128, 128]},
+                          "options": {"weight_decay": 0.1}},
+    "no_input_128_120": {"config": {"features": NO_INPUT, "hidden_sizes": [128, 128]}, "options": {"epochs": 120}},
+    "no_input_128_rollout03": {"config": {"features": NO_INPUT, "hidden_sizes": [128, 128]},
+                               "options": {"rollout_weight": 0.3}},
+    "no_input_256": {"config": {"features": NO_INPUT, "hidden_sizes": [256, 256]}},
+    "no_input_128x3": {"config": {"features": NO_INPUT, "hidden_sizes": [128, 128, 128]}},
+}  # fmt: skip
+
+
+def run_setting(name: str, setting: dict, train_logs, scores: dict, seed: int) -> dict:
+    config = LearnedModelConfig(**{"vehicle": "rotorpy-hummingbird", "wind_input": True,
+                                   **_tuples(setting.get("config", {}))})  # fmt: skip
+    options = TrainingOptions(**{"progress": False, "seed": seed, **setting.get("options", {})})
+    start = time.perf_counter()
+    model, report = train_model(train_logs, config, options)
+    row = {"name": name, "setting": setting, "train_time_s": time.perf_counter() - start,
+           "best_epoch": report.best_epoch, "epochs_run": report.epochs_run, "scores": {}}  # fmt: skip
+    for folder, logs in scores.items():
+        row["scores"][folder] = evaluate_models(logs, model)
+    return row
+
+
+def _tuples(config: dict) -> dict:
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in config.items()}
+
+
+def summary_line(row: dict, folder: str) -> str:
+    result = row["scores"][folder]
+    cut = result["cut_percent"]
+    ratio = result["analytic"]["position_error_1.0s"] / result["learned"]["position_error_1.0s"]
+    return (f"{row['name']:32s} {Path(folder).name:10s} {cut['accel_rmse']:6.1f} {cut['angular_accel_rmse']:6.1f} "
+            f"{ratio:7.1f}x  ({row['train_time_s']:.0f} s, best epoch {row['best_epoch'] + 1})")  # fmt: skip
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--train", required=True, help="folder of training flights")
+    parser.add_argument("--score", action="append", required=True, help="folder of flights to score on (repeat)")
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--settings", default=None, help="JSON file {name: {config: {...}, options: {...}}}")
+    parser.add_argument("--only", nargs="+", default=None, help="run only these settings")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--overwrite", action="store_true")
+    args = parser.parse_args(argv)
+    settings = json.loads(Path(args.settings).read_text()) if args.settings else SETTINGS
+    if args.only:
+        unknown = [n for n in args.only if n not in settings]
+        if unknown:
+            print(f"error: --only: unknown setting(s) {unknown}", file=sys.stderr)
+            return 2
+        settings = {n: settings[n] for n in args.only}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    train_logs = load_logs(args.train)
+    scores = {folder: load_logs(folder) for folder in args.score}
+    for name, setting in settings.items():
+        path = out / f"{name}.json"
+        if path.exists() and not args.overwrite:
+            row = json.loads(path.read_text())
+        else:
+            row = run_setting(name, setting, train_logs, scores, args.seed)
+            row["train_folder"] = args.train
+            path.write_text(json.dumps(row, indent=2))
+        for folder in args.score:
+            if folder in row["scores"]:
+                print(summary_line(row, folder), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
