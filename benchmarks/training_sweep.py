@@ -28,23 +28,25 @@ from torch_gtddp.training.fit import TrainingOptions, train_model
 from torch_gtddp.training.logs import load_logs
 from torch_gtddp.training.model import LearnedModelConfig
 
+BASIC = ["airspeed_body", "gravity_body", "body_rates", "rotor_speeds", "input"]
 NO_INPUT = ["airspeed_body", "gravity_body", "body_rates", "rotor_speeds"]
+AERO = BASIC + ["aero_products"]
+AERO_NO_INPUT = NO_INPUT + ["aero_products"]
 SETTINGS = {
     "defaults": {},
     "no_input": {"config": {"features": NO_INPUT}},
-    "no_input_128": {"config": {"features": NO_INPUT, "hidden_sizes": [128, 128]}},
+    "aero": {"config": {"features": AERO}},
+    "aero_linear": {"config": {"features": AERO, "linear_head": True}},
+    "aero_linear_no_input": {"config": {"features": AERO_NO_INPUT, "linear_head": True}},
+    "aero_linear_128": {"config": {"features": AERO, "linear_head": True, "hidden_sizes": [128, 128]}},
+    "aero_linear_one_step": {"config": {"features": AERO, "linear_head": True}, "options": {"rollout_weight": 0.0}},
+    "aero_linear_rollout03": {"config": {"features": AERO, "linear_head": True}, "options": {"rollout_weight": 0.3}},
+    "aero_linear_wd01": {"config": {"features": AERO, "linear_head": True}, "options": {"weight_decay": 0.1}},
+    "aero_linear_120": {"config": {"features": AERO, "linear_head": True}, "options": {"epochs": 120}},
+    "aero_linear_select_one_step": {"config": {"features": AERO, "linear_head": True},
+                                    "options": {"selection": "one_step"}},
     "no_input_128_one_step": {"config": {"features": NO_INPUT, "hidden_sizes": [128, 128]},
                               "options": {"rollout_weight": 0.0}},
-    "input_128_one_step": {"config": {"hidden_sizes": [128, 128]}, "options": {"rollout_weight": 0.0}},
-    "no_input_128_select_one_step": {"config": {"features": NO_INPUT, "hidden_sizes": [128, 128]},
-                                     "options": {"selection": "one_step"}},
-    "no_input_128_wd01": {"config": {"features": NO_INPUT, "hidden_sizes": [128, 128]},
-                          "options": {"weight_decay": 0.1}},
-    "no_input_128_120": {"config": {"features": NO_INPUT, "hidden_sizes": [128, 128]}, "options": {"epochs": 120}},
-    "no_input_128_rollout03": {"config": {"features": NO_INPUT, "hidden_sizes": [128, 128]},
-                               "options": {"rollout_weight": 0.3}},
-    "no_input_256": {"config": {"features": NO_INPUT, "hidden_sizes": [256, 256]}},
-    "no_input_128x3": {"config": {"features": NO_INPUT, "hidden_sizes": [128, 128, 128]}},
 }  # fmt: skip
 
 

@@ -88,3 +88,45 @@ def test_cli_contract(tmp_path, capsys):
     args = parser.parse_args(argv)
     assert args.run(args) == 0 and (tmp_path / "flight_000.npz").is_file()
     assert args.run(args) == 2  # refuses to overwrite
+
+
+def test_envelope_options_draw_within_their_bounds_and_mil_gusts_match_the_specification():
+    from torch_gtddp.training.simulate import SimulationEnvelope, draw_path, draw_wind, minsnap_peak_speed
+
+    envelope = SimulationEnvelope(max_speed=2.5, wind_speed=(1.0, 5.0), gusts="moderate")
+    rng = np.random.default_rng(4)
+    for _ in range(6):
+        wind = draw_wind(rng, "windy", envelope)
+        assert wind["kind"] in ("constant", "dryden")  # windy: never still air
+        if wind["kind"] == "constant":
+            assert 1.0 <= np.hypot(*wind["wind"][:2]) <= 5.0
+        else:
+            assert 1.0 <= np.hypot(*wind["avg_wind"][:2]) <= 5.0
+            # MIL-F-8785C at h = 2 m = 6.56 ft: sigma_w = 0.1 W20 (30 kt moderate), sigma_u = sigma_w / (0.177 +
+            # 0.000823 h)^0.4.
+            sigma_w = 0.1 * 30 * 0.514444
+            assert wind["gust_std"] == pytest.approx([sigma_w / (0.177 + 0.000823 * 2 / 0.3048) ** 0.4] * 2 + [sigma_w])
+    paths = [draw_path(rng, envelope) for _ in range(12)]
+    for path in paths:
+        if path["kind"] in ("circle", "figure_eight"):
+            speed = 2 * np.pi * path["radius"][0] * path["freq"][0] if path["kind"] == "circle" else \
+                path["a"] * np.hypot(path["A"], 2 * path["B"])
+            assert 0.5 <= speed <= 2.5 + 1e-9
+    minsnap = [p for p in paths if p["kind"] == "minsnap"]
+    assert minsnap  # this seed draws some
+    path = minsnap[0]
+    assert minsnap_peak_speed(np.array(path["points"]), path["v_avg"]) == pytest.approx(path["peak_speed"], rel=1e-3)
+    assert 0.5 <= path["peak_speed"] <= 2.5
+    with pytest.raises(ValueError, match="gusts"):
+        SimulationEnvelope(gusts="stormy")
+
+
+def test_settling_drops_the_start_of_the_same_flight():
+    from torch_gtddp.training.simulate import SimulationEnvelope
+
+    whole = simulate_flights(1, seed=21, wind="constant", duration=0.5, progress=False)[0][0]
+    settled = simulate_flights(1, seed=21, wind="constant", duration=0.3, progress=False,
+                               envelope=SimulationEnvelope(settle=0.2))[0][0]  # fmt: skip
+    assert settled.num_samples == 31 and float(settled.t[0]) == 0.0
+    for key in ("pos", "vel", "quat", "rotor_speeds", "rotor_speeds_cmd", "wind"):
+        torch.testing.assert_close(getattr(settled, key), getattr(whole, key)[20:51], rtol=0, atol=0, msg=key)

@@ -32,7 +32,6 @@ import torch
 from torch_gtddp.training.features import feature_names
 from torch_gtddp.training.model import LearnedModelConfig, LearnedQuadrotorDynamics, freeze
 from torch_gtddp.training.thrust_map import ThrustMap
-from torch_gtddp.training.translational import FEATURE_NAMES as TRANSLATIONAL_FEATURES
 from torch_gtddp.training.translational import KIND as TRANSLATIONAL
 from torch_gtddp.training.translational import LearnedTranslationalDynamics, TranslationalConfig
 
@@ -81,7 +80,7 @@ def model_metadata(model: LearnedQuadrotorDynamics | LearnedTranslationalDynamic
             "config": model.config.to_dict(),
             "vehicle": None,
             "m_v": model.m_v,
-            "features": list(TRANSLATIONAL_FEATURES),
+            "features": list(model.feature_names),
             "normalization": normalization,
             "thrust_map": None if model.thrust_map is None else model.thrust_map.to_dict(),
         }
@@ -170,7 +169,7 @@ def load_checkpoint(path: str | Path) -> tuple[LearnedQuadrotorDynamics | Learne
             config = TranslationalConfig.from_dict(metadata["model"]["config"])
             thrust = metadata["model"].get("thrust_map")
             thrust_map = None if thrust is None else ThrustMap.from_dict(thrust)
-            expected_features = list(TRANSLATIONAL_FEATURES)
+            expected_features = list(LearnedTranslationalDynamics(config).feature_names)
         elif kind == "quadrotor":
             config = LearnedModelConfig.from_dict(metadata["model"]["config"])
             expected_features = list(feature_names(config.features))

@@ -16,6 +16,14 @@ construction and a flight along x teaches the model about flights along y.
   of R): attitude without yaw.
 * ``input`` is the wrench deviation u (+ v in the control channel), because the command
   held over the step moves the rotors within it (5 ms motors against a 10 ms log step).
+
+A model may add ``aero_products`` (30), the products in which a multirotor's aerodynamic
+forces and moments are linear (rotorpy's ``compute_body_wrench``): each rotor's speed times
+the airspeed, ``w_i v_a`` (12; rotor drag and induced inflow, force and moment), ``|v_a| v_a``
+(3; frame drag), ``v_ax^2, v_ay^2, v_ax v_ay`` (3; translational lift) and ``w_i omega`` (12;
+the rotor drag of the hubs' own motion, ``omega x r_i``). A network fed them needs no
+product of its own to represent drag, and a linear head on them extrapolates drag to
+airspeeds beyond those of the training flights.
 """
 
 from __future__ import annotations
@@ -47,15 +55,25 @@ FEATURE_NAMES = (
 FEATURE_DIM = len(FEATURE_NAMES)
 INPUT_DIM = 4
 WIND_DIM = 3
-# Named groups of features, in the order of FEATURE_NAMES: a model may read a subset.
+AERO_PRODUCT_NAMES = (
+    tuple(f"rotor_{i + 1}_x_airspeed_{a}" for i in range(4) for a in "xyz")
+    + tuple(f"airspeed_norm_x_airspeed_{a}" for a in "xyz")
+    + ("airspeed_x_squared", "airspeed_y_squared", "airspeed_x_times_y")
+    + tuple(f"rotor_{i + 1}_x_body_rate_{a}" for i in range(4) for a in "pqr")
+)
+ALL_FEATURE_NAMES = FEATURE_NAMES + AERO_PRODUCT_NAMES
+# Named groups of features, in the order of ALL_FEATURE_NAMES: a model reads a subset.
 FEATURE_GROUPS = {
     "airspeed_body": slice(0, 3),
     "gravity_body": slice(3, 6),
     "body_rates": slice(6, 9),
     "rotor_speeds": slice(9, 13),
     "input": slice(13, 17),
+    "aero_products": slice(17, 17 + len(AERO_PRODUCT_NAMES)),
 }
 ALL_FEATURE_GROUPS = tuple(FEATURE_GROUPS)
+# What models read unless told otherwise (and every checkpoint written before the groups existed).
+BASIC_FEATURE_GROUPS = ("airspeed_body", "gravity_body", "body_rates", "rotor_speeds", "input")
 
 
 def feature_columns(groups: tuple[str, ...]) -> tuple[int, ...]:
@@ -67,12 +85,25 @@ def feature_columns(groups: tuple[str, ...]) -> tuple[int, ...]:
     unknown = [g for g in groups if g not in FEATURE_GROUPS]
     if unknown or not groups:
         raise ValueError(f"features: expected a non-empty subset of {ALL_FEATURE_GROUPS}, got {groups!r}")
-    return tuple(i for name in ALL_FEATURE_GROUPS if name in groups for i in range(FEATURE_DIM)[FEATURE_GROUPS[name]])
+    everything = range(len(ALL_FEATURE_NAMES))
+    return tuple(i for name in ALL_FEATURE_GROUPS if name in groups for i in everything[FEATURE_GROUPS[name]])
 
 
 def feature_names(groups: tuple[str, ...]) -> tuple[str, ...]:
     """The names of `feature_columns`."""
-    return tuple(FEATURE_NAMES[i] for i in feature_columns(groups))
+    return tuple(ALL_FEATURE_NAMES[i] for i in feature_columns(groups))
+
+
+def aero_products(features: Tensor) -> Tensor:
+    """The 30 ``aero_products`` (see the module docstring) from the 17 basic features (..., 17)."""
+    airspeed = features[..., 0:3]
+    rates = features[..., 6:9]
+    rotors = features[..., 9:13]
+    per_rotor_air = (rotors.unsqueeze(-1) * airspeed.unsqueeze(-2)).flatten(-2)
+    frame = torch.linalg.vector_norm(airspeed, dim=-1, keepdim=True) * airspeed
+    lift = torch.stack((airspeed[..., 0] ** 2, airspeed[..., 1] ** 2, airspeed[..., 0] * airspeed[..., 1]), dim=-1)
+    per_rotor_rates = (rotors.unsqueeze(-1) * rates.unsqueeze(-2)).flatten(-2)
+    return torch.cat((per_rotor_air, frame, lift, per_rotor_rates), dim=-1)
 
 
 def body_frame_features(x: Tensor, u: Tensor, wind: Tensor) -> Tensor:

@@ -350,7 +350,7 @@ def _train(logs: list[FlightLog], config: LearnedModelConfig, options: TrainingO
 
 
 def optimise(model, data: PreparedData, terms: LossTerms, options: TrainingOptions) -> tuple[dict, int, bool]:
-    """The optimiser loop: AdamW on ``model.network``, cosine schedule, gradient clipping, the
+    """The optimiser loop: AdamW on ``model.trainable_parameters()``, cosine schedule, gradient clipping, the
     model's best validation epoch kept (`TrainingOptions.selection`).
 
     The model is left on the CPU in float64, in eval mode with frozen parameters, holding the
@@ -372,9 +372,8 @@ def optimise(model, data: PreparedData, terms: LossTerms, options: TrainingOptio
 
     # AdamW: decoupled decay pulls every weight toward zero at the same rate whatever its
     # gradient scale; in residual form zero last-layer weights are the analytic model.
-    optimizer = torch.optim.AdamW(
-        model.network.parameters(), lr=options.learning_rate, weight_decay=options.weight_decay
-    )
+    parameters = list(model.trainable_parameters())
+    optimizer = torch.optim.AdamW(parameters, lr=options.learning_rate, weight_decay=options.weight_decay)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(
         optimizer, T_max=options.epochs, eta_min=options.learning_rate * options.final_learning_rate_ratio
     )
@@ -404,7 +403,7 @@ def optimise(model, data: PreparedData, terms: LossTerms, options: TrainingOptio
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if options.gradient_clip:
-                torch.nn.utils.clip_grad_norm_(model.network.parameters(), options.gradient_clip)
+                torch.nn.utils.clip_grad_norm_(parameters, options.gradient_clip)
             optimizer.step()
             epoch_loss += loss.item() / steps
         scheduler.step()

@@ -49,8 +49,10 @@ from torch_gtddp.models.quadrotor import (
 from torch_gtddp.models.vehicles import vehicle_params
 from torch_gtddp.training.features import (
     ALL_FEATURE_GROUPS,
+    BASIC_FEATURE_GROUPS,
     INPUT_DIM,
     WIND_DIM,
+    aero_products,
     body_frame_features,
     feature_columns,
 )
@@ -77,6 +79,9 @@ class LearnedModelConfig:
         adversary: "control" (v (4,) adds to u) or "wind" (v (3,) is the wind, m/s,
             world frame; needs wind_input).
         features: the feature groups the network reads (`training.features.FEATURE_GROUPS`).
+        linear_head: add a linear map of the same normalised features to the network's
+            output (zero at the start), which extrapolates beyond the training range as the
+            drag terms of ``aero_products`` do.
     """
 
     vehicle: str = "rotorpy-hummingbird"
@@ -85,7 +90,8 @@ class LearnedModelConfig:
     activation: str = "silu"
     wind_input: bool = False
     adversary: str = "control"
-    features: tuple[str, ...] = ALL_FEATURE_GROUPS
+    features: tuple[str, ...] = BASIC_FEATURE_GROUPS
+    linear_head: bool = False
 
     def __post_init__(self) -> None:
         if self.form not in FORMS:
@@ -107,6 +113,8 @@ class LearnedModelConfig:
         object.__setattr__(self, "features", tuple(g for g in ALL_FEATURE_GROUPS if g in groups))
         if not isinstance(self.wind_input, bool):
             raise ValueError(f"wind_input: expected a bool, got {self.wind_input!r}")
+        if not isinstance(self.linear_head, bool):
+            raise ValueError(f"linear_head: expected a bool, got {self.linear_head!r}")
         vehicle_params(self.vehicle)  # raises ValueError naming an unknown vehicle
 
     def to_dict(self) -> dict:
@@ -120,8 +128,8 @@ class LearnedModelConfig:
     def from_dict(cls, d: dict) -> "LearnedModelConfig":
         d = dict(d)
         d["hidden_sizes"] = tuple(d.get("hidden_sizes", ()))
-        # Checkpoints written before the feature groups existed read every feature.
-        d["features"] = tuple(d.get("features", ALL_FEATURE_GROUPS))
+        # Checkpoints written before the feature groups existed read the basic features.
+        d["features"] = tuple(d.get("features", BASIC_FEATURE_GROUPS))
         return cls(**d)
 
 
@@ -163,6 +171,12 @@ class LearnedQuadrotorDynamics(nn.Module):
             nn.init.zeros_(last.weight)
             nn.init.zeros_(last.bias)
         self.network = nn.Sequential(*layers, last)
+        if config.linear_head:
+            self.linear_head = nn.Linear(feature_dim, OUTPUT_DIM, dtype=torch.float64)
+            nn.init.zeros_(self.linear_head.weight)
+            nn.init.zeros_(self.linear_head.bias)
+        else:
+            self.linear_head = None
         self.register_buffer("feature_mean", torch.zeros(feature_dim, dtype=torch.float64))
         self.register_buffer("feature_scale", torch.ones(feature_dim, dtype=torch.float64))
         self.register_buffer("output_mean", torch.zeros(OUTPUT_DIM, dtype=torch.float64))
@@ -219,6 +233,8 @@ class LearnedQuadrotorDynamics(nn.Module):
     def features(self, x: Tensor, u_in: Tensor, wind: Tensor) -> Tensor:
         """The features the network reads (the config's groups), before normalisation. (..., F)."""
         features = body_frame_features(x, u_in, wind)
+        if "aero_products" in self.config.features:
+            features = torch.cat((features, aero_products(features)), dim=-1)
         if self.feature_index.shape[0] == features.shape[-1]:
             return features
         return features.index_select(-1, self.feature_index)
@@ -233,7 +249,10 @@ class LearnedQuadrotorDynamics(nn.Module):
             wind = torch.zeros_like(wind)  # the model was built blind to the wind
         features = self.features(x, u_in, wind)
         normalised = (features - self.feature_mean) / self.feature_scale
-        return self.network(normalised) * self.output_scale + self.output_mean
+        raw = self.network(normalised)
+        if self.linear_head is not None:
+            raw = raw + self.linear_head(normalised)
+        return raw * self.output_scale + self.output_mean
 
     def state_derivative(self, x: Tensor, u_in: Tensor, wind: Tensor) -> Tensor:
         """dx/dt for an input entering the vehicle and an explicit wind.
@@ -260,6 +279,12 @@ class LearnedQuadrotorDynamics(nn.Module):
         batch_shape = torch.broadcast_shapes(base.shape[:-1], accel_world.shape[:-1])
         parts = (base[..., :6], accel_world, angular, base[..., 12:])
         return torch.cat([p.expand(*batch_shape, p.shape[-1]) for p in parts], dim=-1)
+
+    def trainable_parameters(self):
+        """The parameters training optimises: the network's and the linear head's."""
+        yield from self.network.parameters()
+        if self.linear_head is not None:
+            yield from self.linear_head.parameters()
 
     def forward(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor | float | None = None) -> Tensor:
         """``F(x, u, v, t)`` for `Problem`; time-invariant, ``t`` is ignored.

@@ -90,11 +90,16 @@ class SimulationEnvelope:
         gusts: "default" (gust standard deviation 0.3-1.5 m/s horizontal, 0.1-0.5 m/s vertical,
             drawn per flight), or a MIL-F-8785C intensity at the flight altitude ("light",
             "moderate", "severe"), or "light-moderate" (one of the two per flight).
+        settle: seconds flown before the log starts [s]. A flight starts mid-air, level, at
+            hover rotor speeds, off its path and moving, in a wind that acts at once; the
+            controller's answer can saturate the rotors for half a second, a transient no
+            real log holds (real logs are cut after take-off). 0 records from the start.
     """
 
     max_speed: float | None = None
     wind_speed: tuple[float, float] = (0.5, 4.0)
     gusts: str = "default"
+    settle: float = 0.0
 
     def __post_init__(self) -> None:
         if self.max_speed is not None and not (
@@ -113,9 +118,12 @@ class SimulationEnvelope:
         object.__setattr__(self, "wind_speed", (float(speeds[0]), float(speeds[1])))
         if self.gusts not in GUST_KINDS:
             raise ValueError(f"gusts: expected one of {', '.join(GUST_KINDS)}, got {self.gusts!r}")
+        if not (isinstance(self.settle, (int, float)) and math.isfinite(self.settle) and self.settle >= 0):
+            raise ValueError(f"settle: expected a number of seconds >= 0, got {self.settle!r}")
 
     def to_dict(self) -> dict:
-        return {"max_speed": self.max_speed, "wind_speed": list(self.wind_speed), "gusts": self.gusts}
+        return {"max_speed": self.max_speed, "wind_speed": list(self.wind_speed), "gusts": self.gusts,
+                "settle": self.settle}  # fmt: skip
 
 
 DEFAULT_ENVELOPE = SimulationEnvelope()
@@ -239,11 +247,12 @@ def draw_path(rng: np.random.Generator, envelope: SimulationEnvelope = DEFAULT_E
 
 
 def minsnap_peak_speed(points: np.ndarray, v_avg: float) -> float:
-    """The largest speed [m/s] of rotorpy's minimum-snap path through ``points`` at ``v_avg``, on a 5 ms grid."""
+    """The largest speed [m/s] of rotorpy's minimum-snap path through ``points`` at ``v_avg``, on a
+    grid of 400 times (the speed is smooth: the grid's own error is far below 0.1 %)."""
     from rotorpy.trajectories.minsnap import MinSnap
 
     path = MinSnap(np.asarray(points, dtype=float), v_avg=v_avg, verbose=False)
-    times = np.arange(0.0, float(path.t_keyframes[-1]), 0.005)
+    times = np.linspace(0.0, float(path.t_keyframes[-1]), 400)
     return max(float(np.linalg.norm(path.update(t)["x_dot"])) for t in times)
 
 
@@ -361,15 +370,22 @@ def build_wind(wind: dict, dt: float):
 
 
 # ------------------------------------------------------------------ flying
-def fly(path: dict, wind: dict, *, quad_params: dict, duration: float, rate: float, source: str) -> FlightLog | None:
+def fly(
+    path: dict, wind: dict, *, quad_params: dict, duration: float, rate: float, source: str, settle: float = 0.0
+) -> FlightLog | None:
     """One flight; None if it crashed (non-finite, or past rotorpy's speed or spin limits).
 
+    Args:
+        settle: seconds flown before the log starts (`SimulationEnvelope.settle`).
+
     Returns:
-        the log, ``round(duration * rate) + 1`` samples at t_k = k / rate.
+        the log, ``round(duration * rate) + 1`` samples at t_k = k / rate, counted from the
+        end of the settling.
     """
     Multirotor, SE3Control, _ = _rotorpy()
     dt = 1.0 / rate
-    count = round(duration * rate) + 1
+    skip = round(settle * rate)
+    count = round(duration * rate) + 1 + skip
     trajectory = build_trajectory(path)
     wind_profile = build_wind(wind, dt)
     vehicle = Multirotor(quad_params, aero=True, control_abstraction="cmd_motor_speeds")
@@ -396,17 +412,18 @@ def fly(path: dict, wind: dict, *, quad_params: dict, duration: float, rate: flo
         state["wind"] = np.asarray(wind_profile.update(t, state["x"]), dtype=float)
         command = controller.update(t, state, trajectory.update(t))["cmd_motor_speeds"]
         command = np.clip(command, low, high)  # as Multirotor.step does
-        for key, value in (
+        recorded = (
             ("pos", state["x"]), ("vel", state["v"]), ("quat", state["q"]), ("body_rates", state["w"]),
             ("rotor_speeds", state["rotor_speeds"]), ("rotor_speeds_cmd", command), ("wind", state["wind"]),
-        ):  # fmt: skip
+        )  # fmt: skip
+        for key, value in recorded if k >= skip else ():
             rows[key].append(np.array(value, dtype=float))
         if not _sane(state):
             return None
         if k + 1 < count:
             state = vehicle.step(state, {"cmd_motor_speeds": command}, dt)
     arrays = {key: np.stack(value) for key, value in rows.items()}
-    arrays["t"] = dt * np.arange(count)
+    arrays["t"] = dt * np.arange(count - skip)
     return log_from_arrays(arrays, source)
 
 
@@ -481,7 +498,7 @@ def simulate_flights(
                 np.random.seed(int(rng.integers(2**32)))  # rotorpy's Dryden filter uses the global generator
                 start = time.perf_counter()
                 log = fly(path, wind_settings, quad_params=quad_params, duration=duration, rate=rate,
-                          source=f"flight {index} (seed {seed})")  # fmt: skip
+                          source=f"flight {index} (seed {seed})", settle=envelope.settle)  # fmt: skip
                 if log is not None:
                     break
             else:

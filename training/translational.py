@@ -55,6 +55,13 @@ FEATURE_NAMES = (
     "specific_thrust",
 )  # fmt: skip
 FEATURE_DIM = len(FEATURE_NAMES)
+# Products in which the aerodynamic forces are linear, with sqrt(s) standing for a rotor speed
+# (thrust grows with its square): rotor drag sqrt(s) v_a, frame drag |v_a| v_a, lift, hub motion.
+AERO_PRODUCT_NAMES = (
+    tuple(f"sqrt_thrust_x_airspeed_{a}" for a in "xyz") + tuple(f"airspeed_norm_x_airspeed_{a}" for a in "xyz")
+    + ("airspeed_x_squared", "airspeed_y_squared", "airspeed_x_times_y")
+    + tuple(f"sqrt_thrust_x_body_rate_{a}" for a in "pqr")
+)
 ACTIVATIONS = {"silu": nn.SiLU, "tanh": nn.Tanh, "softplus": nn.Softplus}
 
 
@@ -68,6 +75,8 @@ class TranslationalConfig:
         wind_input: the features see the airspeed R^T (vel - wind) rather than R^T vel.
         rates_input: the features see the body rates (else zeros).
         gravity: g [m/s^2].
+        aero_products: add `AERO_PRODUCT_NAMES` to the features.
+        linear_head: add a linear map of the normalised features to the output (zero at the start).
     """
 
     hidden_sizes: tuple[int, ...] = (64, 64)
@@ -75,6 +84,8 @@ class TranslationalConfig:
     wind_input: bool = False
     rates_input: bool = True
     gravity: float = GRAVITY
+    aero_products: bool = False
+    linear_head: bool = False
 
     def __post_init__(self) -> None:
         sizes = tuple(self.hidden_sizes)
@@ -83,7 +94,7 @@ class TranslationalConfig:
         object.__setattr__(self, "hidden_sizes", sizes)
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation: expected one of {tuple(ACTIVATIONS)}, got {self.activation!r}")
-        for name in ("wind_input", "rates_input"):
+        for name in ("wind_input", "rates_input", "aero_products", "linear_head"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}: expected a bool, got {getattr(self, name)!r}")
         if not (isinstance(self.gravity, (int, float)) and self.gravity > 0):
@@ -115,6 +126,15 @@ def translational_features(x: Tensor, u_in: Tensor, rates: Tensor, wind: Tensor,
     return torch.cat([p.expand(*batch_shape, p.shape[-1]) for p in parts], dim=-1)
 
 
+def translational_aero_products(features: Tensor) -> Tensor:
+    """`AERO_PRODUCT_NAMES` (..., 12) from the basic features (..., 10)."""
+    airspeed, rates = features[..., 0:3], features[..., 6:9]
+    rotor = features[..., 9:10].clamp_min(0.0).sqrt()
+    lift = torch.stack((airspeed[..., 0] ** 2, airspeed[..., 1] ** 2, airspeed[..., 0] * airspeed[..., 1]), dim=-1)
+    frame = torch.linalg.vector_norm(airspeed, dim=-1, keepdim=True) * airspeed
+    return torch.cat((rotor * airspeed, frame, lift, rotor * rates), dim=-1)
+
+
 def analytic_translational_derivative(x: Tensor, u_in: Tensor, gravity: float = GRAVITY) -> Tensor:
     """dx/dt of the analytic translational model (`torch_gtddp.models.translational`). (..., 6)."""
     return translational_derivative(x, u_in, gravity)
@@ -144,8 +164,9 @@ class LearnedTranslationalDynamics(nn.Module):
             raise ValueError(f"config: expected a TranslationalConfig, got {type(config).__name__}")
         self.config = config
         self.thrust_map = thrust_map
+        feature_dim = FEATURE_DIM + (len(AERO_PRODUCT_NAMES) if config.aero_products else 0)
         layers: list[nn.Module] = []
-        width = FEATURE_DIM
+        width = feature_dim
         for size in config.hidden_sizes:
             layers += [nn.Linear(width, size, dtype=torch.float64), ACTIVATIONS[config.activation]()]
             width = size
@@ -153,8 +174,14 @@ class LearnedTranslationalDynamics(nn.Module):
         nn.init.zeros_(last.weight)  # start as the analytic model plus the mean residual
         nn.init.zeros_(last.bias)
         self.network = nn.Sequential(*layers, last)
-        self.register_buffer("feature_mean", torch.zeros(FEATURE_DIM, dtype=torch.float64))
-        self.register_buffer("feature_scale", torch.ones(FEATURE_DIM, dtype=torch.float64))
+        if config.linear_head:
+            self.linear_head = nn.Linear(feature_dim, OUTPUT_DIM, dtype=torch.float64)
+            nn.init.zeros_(self.linear_head.weight)
+            nn.init.zeros_(self.linear_head.bias)
+        else:
+            self.linear_head = None
+        self.register_buffer("feature_mean", torch.zeros(feature_dim, dtype=torch.float64))
+        self.register_buffer("feature_scale", torch.ones(feature_dim, dtype=torch.float64))
         self.register_buffer("output_mean", torch.zeros(OUTPUT_DIM, dtype=torch.float64))
         self.register_buffer("output_scale", torch.ones(OUTPUT_DIM, dtype=torch.float64))
         self.register_buffer("body_rates", torch.zeros(RATES_DIM, dtype=torch.float64), persistent=False)
@@ -163,9 +190,10 @@ class LearnedTranslationalDynamics(nn.Module):
     @torch.no_grad()
     def set_normalization(self, feature_mean: Tensor, feature_scale: Tensor, output_mean: Tensor,
                           output_scale: Tensor) -> None:  # fmt: skip
-        """Network input = (features - mean) / scale, output = net * scale + mean; (10,), (10,), (3,), (3,)."""
-        for name, value, size in (("feature_mean", feature_mean, FEATURE_DIM), ("feature_scale", feature_scale,
-                                  FEATURE_DIM), ("output_mean", output_mean, OUTPUT_DIM),
+        """Network input = (features - mean) / scale, output = net * scale + mean; (F,), (F,), (3,), (3,)."""
+        feature_dim = self.feature_mean.shape[0]
+        for name, value, size in (("feature_mean", feature_mean, feature_dim), ("feature_scale", feature_scale,
+                                  feature_dim), ("output_mean", output_mean, OUTPUT_DIM),
                                   ("output_scale", output_scale, OUTPUT_DIM)):  # fmt: skip
             if not isinstance(value, Tensor) or tuple(value.shape) != (size,) or not torch.isfinite(value).all():
                 raise ValueError(f"{name}: expected a finite tensor of shape ({size},)")
@@ -185,17 +213,34 @@ class LearnedTranslationalDynamics(nn.Module):
         return other
 
     def features(self, x: Tensor, u_in: Tensor, rates: Tensor, wind: Tensor) -> Tensor:
-        """The network's features before normalisation (rates and wind zeroed where not inputs). (..., 10)."""
+        """The network's features before normalisation (rates and wind zeroed where not inputs). (..., F)."""
         if not self.config.rates_input:
             rates = torch.zeros_like(rates)
         if not self.config.wind_input:
             wind = torch.zeros_like(wind)
-        return translational_features(x, u_in, rates, wind, self.config.gravity)
+        features = translational_features(x, u_in, rates, wind, self.config.gravity)
+        if self.config.aero_products:
+            features = torch.cat((features, translational_aero_products(features)), dim=-1)
+        return features
 
     def learned_accelerations(self, x: Tensor, u_in: Tensor, rates: Tensor, wind: Tensor) -> Tensor:
         """The body-frame correction r in m/s^2. (..., 3)."""
         normalised = (self.features(x, u_in, rates, wind) - self.feature_mean) / self.feature_scale
-        return self.network(normalised) * self.output_scale + self.output_mean
+        raw = self.network(normalised)
+        if self.linear_head is not None:
+            raw = raw + self.linear_head(normalised)
+        return raw * self.output_scale + self.output_mean
+
+    def trainable_parameters(self):
+        """The parameters training optimises: the network's and the linear head's."""
+        yield from self.network.parameters()
+        if self.linear_head is not None:
+            yield from self.linear_head.parameters()
+
+    @property
+    def feature_names(self) -> tuple[str, ...]:
+        """The names of the features this model reads."""
+        return FEATURE_NAMES + (AERO_PRODUCT_NAMES if self.config.aero_products else ())
 
     def state_derivative(self, x: Tensor, u_in: Tensor, rates: Tensor, wind: Tensor) -> Tensor:
         """dx/dt (..., 6) for x (..., 6), u_in (..., 4), body rates (..., 3), wind (..., 3)."""

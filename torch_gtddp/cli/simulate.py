@@ -34,6 +34,9 @@ def register(commands) -> None:
     p.add_argument("--gusts", default="default",
                    help=f"Dryden gust intensity: {' | '.join(GUST_KINDS)} (default: 0.3-1.5 m/s horizontal "
                    "standard deviation; light/moderate/severe: MIL-F-8785C at 2 m)")
+    p.add_argument("--settle", type=float, default=0.0, metavar="SECONDS",
+                   help="fly this long before the log starts, off the record: the start transient of a flight "
+                   "begun mid-air, level and moving (default 0)")
     p.add_argument("--format", dest="file_format", default="npz", help=f"log format: {' | '.join(FILE_FORMATS)}")
     p.add_argument("--overwrite", action="store_true", help="replace the logs and settings.json already in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
@@ -46,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
 
     start = time.perf_counter()
     try:
-        envelope = SimulationEnvelope(max_speed=args.max_speed, wind_speed=tuple(args.wind_speed), gusts=args.gusts)
+        envelope = SimulationEnvelope(max_speed=args.max_speed, wind_speed=tuple(args.wind_speed), gusts=args.gusts,
+                                      settle=args.settle)
         paths = simulate_to_folder(
             args.out,
             args.flights,
