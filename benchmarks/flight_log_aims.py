@@ -26,6 +26,7 @@ For each form: the thrust map identified from the training flights (against roto
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -44,8 +45,7 @@ from torch_gtddp.training.evaluate import evaluate_models, format_table  # noqa:
 from torch_gtddp.training.fit import TrainingOptions  # noqa: E402
 from torch_gtddp.training.logs import FlightLog, load_log, load_logs  # noqa: E402
 from torch_gtddp.training.thrust_map import identify_thrust_map  # noqa: E402
-from torch_gtddp.training.translational import TranslationalConfig  # noqa: E402
-from torch_gtddp.training.translational_fit import train_translational  # noqa: E402
+from torch_gtddp.training.translational_fit import DEFAULT_CONFIG, train_translational  # noqa: E402
 from torch_gtddp.training.vehicle_description import VehicleDescription  # noqa: E402
 
 FORMS = ("ulog", "csv_pwm", "csv_collective")
@@ -129,6 +129,10 @@ def true_thrust_error(fit, params, w_max: float) -> dict:
             "range": [low, high]}  # fmt: skip
 
 
+def _tuples(config: dict) -> dict:
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in config.items()}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--train", required=True)
@@ -136,7 +140,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", required=True)
     parser.add_argument("--forms", nargs="+", default=list(FORMS), choices=FORMS)
     parser.add_argument("--rate", type=float, default=50.0, help="ULog topics' rate and the CSVs' clock [Hz]")
-    parser.add_argument("--config", default="{}", help="JSON overrides of TranslationalConfig")
+    parser.add_argument("--config", default="{}",
+                        help="JSON overrides of the translational model's default config (train's)")
     parser.add_argument("--options", default="{}", help="JSON overrides of TrainingOptions")
     parser.add_argument("--no-wind-input", action="store_true", help="train without the wind as an input")
     parser.add_argument("--vehicle", default="rotorpy-hummingbird")
@@ -169,7 +174,8 @@ def main(argv=None) -> int:
         description = VehicleDescription(command=command, thrust_map=form_map)
         train = converted["train"]
         options = TrainingOptions(**{"progress": False, **json.loads(args.options)})
-        config = TranslationalConfig(**{"wind_input": not args.no_wind_input, **json.loads(args.config)})
+        config = dataclasses.replace(DEFAULT_CONFIG, **{"wind_input": not args.no_wind_input,
+                                                        **_tuples(json.loads(args.config))})  # fmt: skip
         # The thrust map from the flights training may see (the default split's train and validation).
         from torch_gtddp.training.dataset import split_flights
 

@@ -5,8 +5,10 @@ score on another's.
         [--score out/data/A_select] --out out/sweep [--only NAME ...] [--overwrite]
 
 Each setting (`SETTINGS`, or the JSON file given with --settings) names overrides of
-`LearnedModelConfig` ("config") and `TrainingOptions` ("options"); every run takes the
-16-state residual model on rotorpy-hummingbird with wind input. The script trains each,
+`LearnedModelConfig` ("config") and `TrainingOptions` ("options") over `BASE_CONFIG` and
+`BASE_OPTIONS`, the defaults before this sweep (so "defaults" is that starting point, whatever
+the library's defaults are now); every run takes the 16-state residual model on
+rotorpy-hummingbird with wind input. The script trains each,
 evaluates on every --score folder, writes ``<out>/<name>.json`` (options, training time, the
 evaluation tables) and prints one line per setting and folder:
 
@@ -32,31 +34,78 @@ BASIC = ["airspeed_body", "gravity_body", "body_rates", "rotor_speeds", "input"]
 NO_INPUT = ["airspeed_body", "gravity_body", "body_rates", "rotor_speeds"]
 AERO = BASIC + ["aero_products"]
 AERO_NO_INPUT = NO_INPUT + ["aero_products"]
+HUBER = {"one_step_loss": "huber"}
+FIT = {"linear_fit": "huber"}
 SETTINGS = {
     "defaults": {},
     "no_input": {"config": {"features": NO_INPUT}},
     "aero": {"config": {"features": AERO}},
+    "no_input_huber": {"config": {"features": NO_INPUT}, "options": HUBER},
+    "aero_huber": {"config": {"features": AERO}, "options": HUBER},
     "aero_linear": {"config": {"features": AERO, "linear_head": True}},
-    "aero_linear_no_input": {"config": {"features": AERO_NO_INPUT, "linear_head": True}},
-    "aero_linear_128": {"config": {"features": AERO, "linear_head": True, "hidden_sizes": [128, 128]}},
-    "aero_linear_one_step": {"config": {"features": AERO, "linear_head": True}, "options": {"rollout_weight": 0.0}},
-    "aero_linear_rollout03": {"config": {"features": AERO, "linear_head": True}, "options": {"rollout_weight": 0.3}},
-    "aero_linear_wd01": {"config": {"features": AERO, "linear_head": True}, "options": {"weight_decay": 0.1}},
-    "aero_linear_120": {"config": {"features": AERO, "linear_head": True}, "options": {"epochs": 120}},
-    "aero_linear_select_one_step": {"config": {"features": AERO, "linear_head": True},
-                                    "options": {"selection": "one_step"}},
-    "no_input_128_one_step": {"config": {"features": NO_INPUT, "hidden_sizes": [128, 128]},
-                              "options": {"rollout_weight": 0.0}},
+    "aero_linear_huber": {"config": {"features": AERO, "linear_head": True}, "options": HUBER},
+    "aero_linear_no_input_huber": {"config": {"features": AERO_NO_INPUT, "linear_head": True}, "options": HUBER},
+    "aero_linear_huber_128": {"config": {"features": AERO, "linear_head": True, "hidden_sizes": [128, 128]},
+                              "options": HUBER},
+    "aero_linear_huber_one_step": {"config": {"features": AERO, "linear_head": True},
+                                   "options": {**HUBER, "rollout_weight": 0.0}},
+    "aero_linear_huber_rollout03": {"config": {"features": AERO, "linear_head": True},
+                                    "options": {**HUBER, "rollout_weight": 0.3}},
+    "aero_linear_huber_wd01": {"config": {"features": AERO, "linear_head": True},
+                               "options": {**HUBER, "weight_decay": 0.1}},
+    "aero_linear_huber_120": {"config": {"features": AERO, "linear_head": True}, "options": {**HUBER, "epochs": 120}},
+    "aero_linear_huber_select_one_step": {"config": {"features": AERO, "linear_head": True},
+                                          "options": {**HUBER, "selection": "one_step"}},
+    "aero_linear_huber_delta03": {"config": {"features": AERO, "linear_head": True},
+                                  "options": {**HUBER, "huber_delta": 0.3}},
+    # The linear head fitted in closed form (robust least squares) before the network trains.
+    "fit_frozen_huber": {"config": {"features": AERO, "linear_head": True},
+                         "options": {**FIT, "train_linear_head": False, **HUBER}},
+    "fit_trained_huber": {"config": {"features": AERO, "linear_head": True}, "options": {**FIT, **HUBER}},
+    "fit_frozen_mse": {"config": {"features": AERO, "linear_head": True},
+                       "options": {**FIT, "train_linear_head": False}},
+    "fit_frozen_huber_no_input": {"config": {"features": AERO_NO_INPUT, "linear_head": True},
+                                  "options": {**FIT, "train_linear_head": False, **HUBER}},
+    "fit_frozen_huber_wd2": {"config": {"features": AERO, "linear_head": True},
+                             "options": {**FIT, "train_linear_head": False, **HUBER, "weight_decay": 2.0}},
+    "fit_frozen_huber_lr3e-4": {"config": {"features": AERO, "linear_head": True},
+                                "options": {**FIT, "train_linear_head": False, **HUBER, "learning_rate": 3e-4}},
+    "fit_frozen_huber_one_step": {"config": {"features": AERO, "linear_head": True},
+                                  "options": {**FIT, "train_linear_head": False, **HUBER, "rollout_weight": 0.0}},
+    "fit_frozen_huber_128": {"config": {"features": AERO, "linear_head": True, "hidden_sizes": [128, 128]},
+                             "options": {**FIT, "train_linear_head": False, **HUBER}},
+    "fit_frozen_huber_16": {"config": {"features": AERO, "linear_head": True, "hidden_sizes": [16, 16]},
+                            "options": {**FIT, "train_linear_head": False, **HUBER}},
+    # No network: the closed-form robust linear head on the aero products is the learned part.
+    "linear_only": {"config": {"features": AERO, "linear_head": True, "hidden_sizes": []},
+                    "options": {**FIT, "train_linear_head": False}},
+    "linear_only_ridge1e-5": {"config": {"features": AERO, "linear_head": True, "hidden_sizes": []},
+                              "options": {**FIT, "train_linear_head": False, "linear_ridge": 1e-5}},
+    "linear_only_ridge3e-5": {"config": {"features": AERO, "linear_head": True, "hidden_sizes": []},
+                              "options": {**FIT, "train_linear_head": False, "linear_ridge": 3e-5}},
+    "linear_only_ridge1e-4": {"config": {"features": AERO, "linear_head": True, "hidden_sizes": []},
+                              "options": {**FIT, "train_linear_head": False, "linear_ridge": 1e-4}},
+    "linear_only_ridge1e-3": {"config": {"features": AERO, "linear_head": True, "hidden_sizes": []},
+                              "options": {**FIT, "train_linear_head": False, "linear_ridge": 1e-3}},
+    "fit_frozen_huber_epochs20": {"config": {"features": AERO, "linear_head": True},
+                                  "options": {**FIT, "train_linear_head": False, **HUBER, "epochs": 20}},
 }  # fmt: skip
+
+
+# Every setting starts from these, the defaults before the sweep, whatever today's defaults are:
+# the basic features, a 64 x 64 network, squared errors, no linear head.
+BASE_CONFIG = {"features": BASIC, "hidden_sizes": [64, 64], "linear_head": False}
+BASE_OPTIONS = {"one_step_loss": "mse", "linear_fit": "zero", "train_linear_head": True}
 
 
 def run_setting(name: str, setting: dict, train_logs, scores: dict, seed: int) -> dict:
     config = LearnedModelConfig(**{"vehicle": "rotorpy-hummingbird", "wind_input": True,
-                                   **_tuples(setting.get("config", {}))})  # fmt: skip
-    options = TrainingOptions(**{"progress": False, "seed": seed, **setting.get("options", {})})
+                                   **_tuples({**BASE_CONFIG, **setting.get("config", {})})})  # fmt: skip
+    options = TrainingOptions(**{"progress": False, "seed": seed, **BASE_OPTIONS, **setting.get("options", {})})
     start = time.perf_counter()
     model, report = train_model(train_logs, config, options)
-    row = {"name": name, "setting": setting, "train_time_s": time.perf_counter() - start,
+    row = {"name": name, "setting": setting, "config": config.to_dict(), "options": report.options,
+           "train_time_s": time.perf_counter() - start,
            "best_epoch": report.best_epoch, "epochs_run": report.epochs_run, "scores": {}}  # fmt: skip
     for folder, logs in scores.items():
         row["scores"][folder] = evaluate_models(logs, model)

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from torch_gtddp.models.quadrotor import QuadrotorDynamics
+from torch_gtddp.models.quadrotor import QuadrotorDynamics, rotation_matrix
 from torch_gtddp.models.vehicles import vehicle_params
 from torch_gtddp.training.checkpoint import FORMAT, load_checkpoint, load_model, save_model
 from torch_gtddp.training.dataset import flight_tensors, one_step_samples, rollout_windows, split_flights
@@ -198,3 +198,40 @@ def test_short_training_on_simulator_logs_beats_the_analytic_model(rotorpy_logs)
     # Translational only: on a 2 s flight near hover the analytic angular error is already
     # small, below what three training flights of 2 s can teach.
     assert results["learned"]["accel_rmse"] < 0.8 * results["analytic"]["accel_rmse"]
+
+
+def test_linear_head_on_aero_products_represents_rotor_drag_exactly():
+    # rotorpy's rotor drag on the body, H = -sum_i w_i diag(k_d, k_d, k_z) v_a (hub motion aside), is
+    # linear in the products w_i v_a: a linear head with weights -k / m on them is that force over m.
+    from torch_gtddp.training.features import AERO_PRODUCT_NAMES, BASIC_FEATURE_GROUPS
+
+    config = LearnedModelConfig(vehicle=VEHICLE, wind_input=True, hidden_sizes=(4,),
+                                features=BASIC_FEATURE_GROUPS + ("aero_products",), linear_head=True)  # fmt: skip
+    model = LearnedQuadrotorDynamics(config)
+    dim = model.feature_mean.shape[0]
+    assert dim == 17 + len(AERO_PRODUCT_NAMES)
+    model.set_normalization(torch.zeros(dim, dtype=torch.float64), torch.ones(dim, dtype=torch.float64),
+                            torch.zeros(6, dtype=torch.float64), torch.ones(6, dtype=torch.float64))  # fmt: skip
+    p = vehicle_params(VEHICLE)
+    k = (p.rotor_drag_coefficient, p.rotor_drag_coefficient, p.induced_inflow_coefficient)
+    with torch.no_grad():
+        model.linear_head.weight.zero_()
+        for i in range(4):
+            for axis in range(3):
+                model.linear_head.weight[axis, AERO_PRODUCT_NAMES.index(f"rotor_{i + 1}_x_airspeed_{'xyz'[axis]}")] = (
+                    -k[axis] / p.mass
+                )
+    freeze(model)
+    generator = torch.Generator().manual_seed(5)
+    x = model.analytic.hover_state().repeat(6, 1)
+    x[:, 3:12] += torch.randn(6, 9, generator=generator, dtype=torch.float64)
+    x[:, 12:] += 50 * torch.randn(6, 4, generator=generator, dtype=torch.float64)
+    wind = torch.randn(6, 3, generator=generator, dtype=torch.float64)
+    rotation = rotation_matrix(x[:, 3:6])
+    airspeed = (rotation.transpose(-1, -2) @ (x[:, 6:9] - wind).unsqueeze(-1)).squeeze(-1)
+    expected = -torch.tensor(k, dtype=torch.float64) / p.mass * x[:, 12:16].sum(-1, keepdim=True) * airspeed
+    learned = model.learned_accelerations(x, torch.zeros(6, 4, dtype=torch.float64), wind)
+    torch.testing.assert_close(learned[:, :3], expected, rtol=1e-12, atol=1e-12)
+    assert learned[:, 3:].abs().max() == 0
+    with pytest.raises(ValueError, match="linear_head"):
+        LearnedModelConfig(vehicle=VEHICLE, linear_head=True)

@@ -143,8 +143,9 @@ def test_tasks_that_need_the_16_state_model_refuse_a_translational_one_by_name()
 def test_tracking_game_on_the_translational_model_converges_and_tracks():
     spec = PROBLEMS["figure8_translational"]
     settings = {"dt": 0.02, "t_f": 1.0}
-    # The cost settles within a few iterations, then creeps by 1e-10 relative steps: 60 leaves room.
-    options = spec.solver_options("discrete", settings, max_iter=60, tol_cost=1e-9)
+    # The cost settles within a few iterations, then creeps: converged at a 1e-3 control step
+    # (rad, m/s^2) and 1e-8 relative cost, which 16 iterations reach; 60 leave room.
+    options = spec.solver_options("discrete", settings, max_iter=60, tol_cost=1e-8, tol_control=1e-3)
     analytic = solve(translational_tracking_problem(t_f=1.0, start_errors=torch.tensor([[0.0, 0.1, 0.0]])),
                      options=options)
     assert analytic.status[0].value == "converged"

@@ -20,8 +20,9 @@ construction and a flight along x teaches the model about flights along y.
 A model may add ``aero_products`` (30), the products in which a multirotor's aerodynamic
 forces and moments are linear (rotorpy's ``compute_body_wrench``): each rotor's speed times
 the airspeed, ``w_i v_a`` (12; rotor drag and induced inflow, force and moment), ``|v_a| v_a``
-(3; frame drag), ``v_ax^2, v_ay^2, v_ax v_ay`` (3; translational lift) and ``w_i omega`` (12;
-the rotor drag of the hubs' own motion, ``omega x r_i``). A network fed them needs no
+(3; frame drag, the norm smoothed below 0.05 m/s), ``v_ax^2, v_ay^2, v_ax v_ay`` (3;
+translational lift) and ``w_i omega`` (12; the rotor drag of the hubs' own motion,
+``omega x r_i``). A network fed them needs no
 product of its own to represent drag, and a linear head on them extrapolates drag to
 airspeeds beyond those of the training flights.
 """
@@ -94,13 +95,22 @@ def feature_names(groups: tuple[str, ...]) -> tuple[str, ...]:
     return tuple(ALL_FEATURE_NAMES[i] for i in feature_columns(groups))
 
 
+SMOOTH_SPEED = 0.05  # m/s: |v| as sqrt(|v|^2 + 0.05^2), smooth at zero airspeed for the solver's Hessians
+
+
+def smooth_norm(v: Tensor) -> Tensor:
+    """(..., 1) sqrt(|v|^2 + `SMOOTH_SPEED`^2): the norm, twice differentiable at v = 0 (the
+    plain norm's second derivative jumps there, where a hover in still air sits)."""
+    return torch.sqrt((v * v).sum(-1, keepdim=True) + SMOOTH_SPEED**2)
+
+
 def aero_products(features: Tensor) -> Tensor:
     """The 30 ``aero_products`` (see the module docstring) from the 17 basic features (..., 17)."""
     airspeed = features[..., 0:3]
     rates = features[..., 6:9]
     rotors = features[..., 9:13]
     per_rotor_air = (rotors.unsqueeze(-1) * airspeed.unsqueeze(-2)).flatten(-2)
-    frame = torch.linalg.vector_norm(airspeed, dim=-1, keepdim=True) * airspeed
+    frame = smooth_norm(airspeed) * airspeed
     lift = torch.stack((airspeed[..., 0] ** 2, airspeed[..., 1] ** 2, airspeed[..., 0] * airspeed[..., 1]), dim=-1)
     per_rotor_rates = (rotors.unsqueeze(-1) * rates.unsqueeze(-2)).flatten(-2)
     return torch.cat((per_rotor_air, frame, lift, per_rotor_rates), dim=-1)

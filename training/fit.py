@@ -20,6 +20,7 @@ best epoch's weights are returned), everything seeded.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -40,12 +41,17 @@ from torch_gtddp.training.dataset import (
     rollout_windows,
     split_flights,
 )
+from torch_gtddp.training.features import BASIC_FEATURE_GROUPS
 from torch_gtddp.training.logs import FlightLog
 from torch_gtddp.training.model import LearnedModelConfig, LearnedQuadrotorDynamics, freeze
 from torch_gtddp.training.rollout import analytic_derivative, rollout_held_inputs
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 SELECTIONS = ("total", "one_step", "last")
+ONE_STEP_LOSSES = ("mse", "huber")
+LINEAR_FITS = ("zero", "huber")
+HUBER_TUNING = 1.345  # robust standard deviations: 95 % efficiency on Gaussian errors
+IRLS_ITERATIONS = 30
 # State groups of the rollout loss: (name, slice of the 16-vector). Rotor speeds are left
 # out: their rows are analytic and exact in both forms, the network cannot change them.
 ROLLOUT_GROUPS = (
@@ -86,6 +92,33 @@ class TrainingOptions:
             and 12 stopped 32-flight runs at epoch 30-35, before the cosine schedule's low
             learning rates (held-out translational cut 89.3 %, against 91.8 % run to the end).
             The returned weights are the best validation epoch's either way.
+        one_step_loss: "mse" (squared error) or "huber" (squared below ``huber_delta``, linear
+            above, in units of each output's spread): samples the model cannot explain, such
+            as the central differences across a rotor-saturating transient, pull the fit less.
+            Measured (a 64 x 64 network on the fitted head, trained on `simulate`'s default
+            flights, scored on the wide envelope's): rotational cut 74 % with Huber, 36 %
+            with squared errors; translational 98.0 % and 97.5 %.
+        huber_delta: where the Huber loss turns linear, in output spreads.
+        linear_fit: how a model's linear head (on the aero products) starts: "zero", or
+            "huber", a robust least-squares fit of the one-step targets in closed form
+            (iteratively reweighted, Huber weights at 1.345 robust standard deviations) before
+            the network trains on what it leaves. Measured on rotorpy flights: trained on the
+            default generator's flights and scored on the wide envelope's, the fitted linear
+            head alone cuts the translational and rotational errors by 98.3 % and 87.6 %,
+            where the same head and network trained by gradient steps from zero reached 94 %
+            and 56 %.
+        linear_ridge: a ridge penalty on the fitted head's coefficients (per sample, in
+            normalised units; 0: none). It shrinks the coefficients of products the training
+            flights barely excite. Trained on the wide envelope's gentle flights and scored
+            on `simulate`'s default ones (rotor-saturating transients), 1e-4 lifted the cuts
+            from 59.8 % / -101.8 % (translational / rotational) to 87.4 % / 25.5 %; the other
+            way it kept 98.3 % / 87.8 %; it costs the rotational cut within one distribution
+            (default flights 56.8 -> 38.1 %, wide 94.2 -> 86.9 %). Chosen as the best mean
+            over the four train / score pairs of 0, 1e-5, 3e-5, 1e-4 and 1e-3
+            (docs/results_flight_logs.md).
+        train_linear_head: whether the optimiser also moves the linear head after its fit
+            (False keeps the closed-form fit, which weight decay would pull toward zero; with
+            a 64 x 64 network on top, the rotational cut above was 74 % frozen, 54 % moved).
         selection: which epoch's weights are returned: "total" (the lowest validation loss,
             one-step plus weighted multi-step), "one_step" (the lowest validation one-step
             loss) or "last" (the final epoch; patience is then moot).
@@ -112,6 +145,11 @@ class TrainingOptions:
     rollout_batch_size: int = 64
     rollout_substeps: int = 2
     patience: int = 60
+    one_step_loss: str = "huber"
+    huber_delta: float = 1.0
+    linear_fit: str = "huber"
+    linear_ridge: float = 1e-4
+    train_linear_head: bool = False
     selection: str = "total"
     validation_fraction: float = 0.15
     test_fraction: float = 0.15
@@ -147,6 +185,17 @@ class TrainingOptions:
             raise ValueError(
                 f"final_learning_rate_ratio: expected a number in (0, 1], got {self.final_learning_rate_ratio!r}"
             )
+        if self.one_step_loss not in ONE_STEP_LOSSES:
+            raise ValueError(f"one_step_loss: expected one of {ONE_STEP_LOSSES}, got {self.one_step_loss!r}")
+        if not (isinstance(self.huber_delta, (int, float)) and self.huber_delta > 0):
+            raise ValueError(f"huber_delta: expected a positive number, got {self.huber_delta!r}")
+        if self.linear_fit not in LINEAR_FITS:
+            raise ValueError(f"linear_fit: expected one of {LINEAR_FITS}, got {self.linear_fit!r}")
+        if not (isinstance(self.linear_ridge, (int, float)) and math.isfinite(self.linear_ridge)
+                and self.linear_ridge >= 0):  # fmt: skip
+            raise ValueError(f"linear_ridge: expected a number >= 0, got {self.linear_ridge!r}")
+        if not isinstance(self.train_linear_head, bool):
+            raise ValueError(f"train_linear_head: expected a bool, got {self.train_linear_head!r}")
         if self.selection not in SELECTIONS:
             raise ValueError(f"selection: expected one of {SELECTIONS}, got {self.selection!r}")
         if self.dtype not in DTYPES:
@@ -205,6 +254,51 @@ def body_frame_targets(model: LearnedQuadrotorDynamics, samples: OneStepSamples)
     return torch.cat((accel_body, angular), dim=-1)
 
 
+def robust_linear_fit(
+    features: Tensor, targets: Tensor, *, ridge: float = 0.0, iterations: int = IRLS_ITERATIONS
+) -> tuple[Tensor, Tensor]:
+    """Huber regression of each target column on the features, by iteratively reweighted least squares.
+
+    Each iteration weighs a sample by ``min(1, c s / |r|)``, r its residual, s the column's
+    robust spread (1.4826 median |r|) and c = `HUBER_TUNING`; samples far off the linear
+    trend (a rotor-saturating transient's central differences) count as little as Huber's
+    loss gives them. ``ridge`` adds ``ridge * S * |w|^2`` (not on the bias).
+
+    Args:
+        features: (S, F) regressors (normalised); targets: (S, k).
+
+    Returns:
+        (weight (k, F), bias (k,)) of ``targets ~ features @ weight.T + bias``.
+    """
+    design = torch.cat((features, torch.ones_like(features[:, :1])), dim=-1)
+    penalty = ridge * design.shape[0] * torch.eye(design.shape[1], dtype=design.dtype, device=design.device)
+    penalty[-1, -1] = 0.0
+    weights = torch.ones_like(targets)
+    for _ in range(iterations + 1):
+        solution = torch.stack([torch.linalg.solve(design.T @ (design * weights[:, j : j + 1]) + penalty,
+                                                   design.T @ (targets[:, j] * weights[:, j]))
+                                for j in range(targets.shape[1])], dim=-1)  # fmt: skip
+        residual = targets - design @ solution
+        spread = 1.4826 * residual.abs().median(dim=0).values.clamp_min(1e-12)
+        weights = torch.clamp(HUBER_TUNING * spread / residual.abs().clamp_min(1e-300), max=1.0)
+    return solution[:-1].T.contiguous(), solution[-1].contiguous()
+
+
+@torch.no_grad()
+def fit_linear_head(model, features: Tensor, targets: Tensor, ridge: float = 0.0) -> None:
+    """Set ``model.linear_head`` to the robust fit of the normalised targets on its normalised inputs.
+
+    Args:
+        model: a model with a linear head over the columns ``model.linear_columns`` of its features.
+        features: (S, F) the model's features before normalisation; targets: (S, k) network targets.
+    """
+    normalised = (features - model.feature_mean) / model.feature_scale
+    scaled = (targets - model.output_mean) / model.output_scale
+    weight, bias = robust_linear_fit(normalised[:, model.linear_columns], scaled, ridge=ridge)
+    model.linear_head.weight.copy_(weight)
+    model.linear_head.bias.copy_(bias)
+
+
 def fit_normalization(model: LearnedQuadrotorDynamics, samples: OneStepSamples, targets: Tensor) -> None:
     """Set the model's feature and output buffers from the training samples' mean and spread.
 
@@ -221,10 +315,20 @@ def fit_normalization(model: LearnedQuadrotorDynamics, samples: OneStepSamples, 
 
 
 # -------------------------------------------------------------------------- losses
-def one_step_loss(model: LearnedQuadrotorDynamics, samples: OneStepSamples, targets: Tensor) -> Tensor:
-    """Mean squared (network output - target) / output_scale over samples and 6 components."""
+def penalty(errors: Tensor, kind: str = "mse", delta: float = 1.0) -> Tensor:
+    """Mean of ``e^2`` ("mse") or of the Huber function (``e^2`` below ``delta``, ``2 delta |e| - delta^2``
+    above: "huber") over all entries of scaled errors."""
+    if kind == "mse":
+        return (errors**2).mean()
+    return 2.0 * torch.nn.functional.huber_loss(errors, torch.zeros_like(errors), delta=delta)
+
+
+def one_step_loss(
+    model: LearnedQuadrotorDynamics, samples: OneStepSamples, targets: Tensor, kind: str = "mse", delta: float = 1.0
+) -> Tensor:
+    """`penalty` of (network output - target) / output_scale over samples and 6 components."""
     predicted = model.learned_accelerations(samples.x, samples.u, samples.wind)
-    return (((predicted - targets) / model.output_scale) ** 2).mean()
+    return penalty((predicted - targets) / model.output_scale, kind, delta)
 
 
 def rollout_group_errors(predicted: Tensor, logged: Tensor) -> dict[str, Tensor]:
@@ -253,7 +357,14 @@ def analytic_rollout_scales(dynamics: QuadrotorDynamics, windows: Windows, subst
 
 
 # ------------------------------------------------------------------------ training
-DEFAULT_MODEL_CONFIG = LearnedModelConfig()  # frozen, so one shared default instance is safe
+# What `train_model` and the ``train`` command build unless told otherwise: the residual on the
+# aero products, a linear head fitted in closed form, no network. Chosen by the error across
+# distributions of flights (trained on `simulate`'s default flights, scored on a wider
+# envelope's; docs/results_flight_logs.md has the sweep): every network trained on top of the
+# fitted head, however small or short-trained, scored worse there than the head alone.
+DEFAULT_MODEL_CONFIG = LearnedModelConfig(
+    features=BASIC_FEATURE_GROUPS + ("aero_products",), linear_head=True, hidden_sizes=()
+)  # frozen, so one shared default instance is safe
 
 
 def train_model(
@@ -337,6 +448,10 @@ def _train(logs: list[FlightLog], config: LearnedModelConfig, options: TrainingO
     train_targets = body_frame_targets(model, train_samples)
     val_targets = body_frame_targets(model, val_samples)
     fit_normalization(model, train_samples, train_targets)
+    if options.linear_fit == "huber" and model.linear_head is not None:
+        wind = train_samples.wind if config.wind_input else torch.zeros_like(train_samples.wind)
+        fit_linear_head(model, model.features(train_samples.x, train_samples.u, wind), train_targets,
+                        options.linear_ridge)  # fmt: skip
     train_windows = val_windows = None
     scales: dict = {}
     if options.rollout_weight > 0:
@@ -344,13 +459,16 @@ def _train(logs: list[FlightLog], config: LearnedModelConfig, options: TrainingO
         val_windows = rollout_windows(val_flights, options.window_duration, options.window_stride)
         scales = analytic_rollout_scales(model.analytic, train_windows, options.rollout_substeps)
     data = PreparedData(train_samples, val_samples, train_targets, val_targets, train_windows, val_windows, scales)
-    history, best_epoch, stopped_early = optimise(model, data, LossTerms(one_step_loss, rollout_loss), options)
+    one_step = functools.partial(one_step_loss, kind=options.one_step_loss, delta=options.huber_delta)
+    terms = LossTerms(one_step, rollout_loss)
+    history, best_epoch, stopped_early = optimise(model, data, terms, options)
     report = training_report(history, best_epoch, stopped_early, start_time, split, logs, scales, options)
     return model, report
 
 
 def optimise(model, data: PreparedData, terms: LossTerms, options: TrainingOptions) -> tuple[dict, int, bool]:
-    """The optimiser loop: AdamW on ``model.trainable_parameters()``, cosine schedule, gradient clipping, the
+    """The optimiser loop: AdamW on the network (and the linear head unless its fit is kept), cosine
+    schedule, gradient clipping, the
     model's best validation epoch kept (`TrainingOptions.selection`).
 
     The model is left on the CPU in float64, in eval mode with frozen parameters, holding the
@@ -370,9 +488,14 @@ def optimise(model, data: PreparedData, terms: LossTerms, options: TrainingOptio
         train_windows = _to(data.train_windows, device, dtype)
         val_windows = _to(data.val_windows, device, dtype)
 
+    parameters = list(model.network.parameters())
+    if getattr(model, "linear_head", None) is not None and options.train_linear_head:
+        parameters += list(model.linear_head.parameters())
+    if not parameters:
+        # Nothing to optimise (no network, the linear head's fit kept): score the model as it is.
+        return _score_only(model, data, terms, options, use_rollout)
     # AdamW: decoupled decay pulls every weight toward zero at the same rate whatever its
     # gradient scale; in residual form zero last-layer weights are the analytic model.
-    parameters = list(model.trainable_parameters())
     optimizer = torch.optim.AdamW(parameters, lr=options.learning_rate, weight_decay=options.weight_decay)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(
         optimizer, T_max=options.epochs, eta_min=options.learning_rate * options.final_learning_rate_ratio
@@ -430,6 +553,22 @@ def optimise(model, data: PreparedData, terms: LossTerms, options: TrainingOptio
     model.to(device="cpu", dtype=torch.float64)
     freeze(model)
     return history, best[1], stopped_early
+
+
+def _score_only(model, data: PreparedData, terms: LossTerms, options: TrainingOptions, use_rollout: bool):
+    """`optimise`'s result for a model with nothing to train: one "epoch" of validation scores."""
+    dtype, device = DTYPES[options.dtype], torch.device(options.device)
+    model.eval()
+    with torch.no_grad():
+        train_one = float(terms.one_step(model, _to(data.train_samples, device, dtype),
+                                         data.train_targets.to(device, dtype)))  # fmt: skip
+        val_one = float(terms.one_step(model, _to(data.val_samples, device, dtype), data.val_targets.to(device, dtype)))
+        val_roll = float(terms.rollout(model, _to(data.val_windows, device, dtype), data.scales,
+                                       options.rollout_substeps)) if use_rollout else 0.0  # fmt: skip
+    model.to(device="cpu", dtype=torch.float64)
+    freeze(model)
+    total = val_one + options.rollout_weight * val_roll
+    return {"train": [train_one], "val": [total], "val_one": [val_one], "val_roll": [val_roll]}, 0, False
 
 
 def training_report(history, best_epoch, stopped_early, start_time, split, logs, scales, options) -> TrainingReport:

@@ -48,6 +48,7 @@ from torch_gtddp.models.quadrotor import (
 )
 from torch_gtddp.models.vehicles import vehicle_params
 from torch_gtddp.training.features import (
+    AERO_PRODUCT_NAMES,
     ALL_FEATURE_GROUPS,
     BASIC_FEATURE_GROUPS,
     INPUT_DIM,
@@ -73,15 +74,18 @@ class LearnedModelConfig:
             kinematic and motor rows.
         form: "residual" (analytic model plus a learned correction) or "full" (learned
             accelerations).
-        hidden_sizes: widths of the MLP's hidden layers.
+        hidden_sizes: widths of the MLP's hidden layers; () for no network at all (the linear
+            head, if any, is then the whole learned part).
         activation: "silu", "tanh" or "softplus"; smooth, for continuous derivatives.
         wind_input: the features see the airspeed R^T (vel - wind) rather than R^T vel.
         adversary: "control" (v (4,) adds to u) or "wind" (v (3,) is the wind, m/s,
             world frame; needs wind_input).
         features: the feature groups the network reads (`training.features.FEATURE_GROUPS`).
-        linear_head: add a linear map of the same normalised features to the network's
-            output (zero at the start), which extrapolates beyond the training range as the
-            drag terms of ``aero_products`` do.
+        linear_head: add a linear map of the normalised ``aero_products`` (which must be
+            among the features) to the network's output, zero at the start: the drag terms
+            are linear in them, and a linear map extrapolates them beyond the airspeeds of
+            the training flights. The basic features stay out of it, where a linear trend
+            learned from one distribution of flights need not hold in another.
     """
 
     vehicle: str = "rotorpy-hummingbird"
@@ -105,8 +109,8 @@ class LearnedModelConfig:
                 "adversary: 'wind' needs wind_input=True (the model must see the wind), got wind_input=False"
             )
         sizes = tuple(self.hidden_sizes)
-        if not sizes or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in sizes):
-            raise ValueError(f"hidden_sizes: expected a non-empty tuple of positive ints, got {self.hidden_sizes!r}")
+        if not all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in sizes):
+            raise ValueError(f"hidden_sizes: expected a tuple of positive ints, got {self.hidden_sizes!r}")
         object.__setattr__(self, "hidden_sizes", sizes)
         groups = tuple(self.features)
         feature_columns(groups)  # raises ValueError naming an unknown group
@@ -115,6 +119,8 @@ class LearnedModelConfig:
             raise ValueError(f"wind_input: expected a bool, got {self.wind_input!r}")
         if not isinstance(self.linear_head, bool):
             raise ValueError(f"linear_head: expected a bool, got {self.linear_head!r}")
+        if self.linear_head and "aero_products" not in self.features:
+            raise ValueError("linear_head: the linear head reads the aero_products, which features must include")
         vehicle_params(self.vehicle)  # raises ValueError naming an unknown vehicle
 
     def to_dict(self) -> dict:
@@ -160,19 +166,12 @@ class LearnedQuadrotorDynamics(nn.Module):
         columns = feature_columns(config.features)
         self.register_buffer("feature_index", torch.tensor(columns, dtype=torch.long), persistent=False)
         feature_dim = len(columns)
-        layers: list[nn.Module] = []
-        width = feature_dim
-        for size in config.hidden_sizes:
-            layers += [nn.Linear(width, size, dtype=torch.float64), ACTIVATIONS[config.activation]()]
-            width = size
-        last = nn.Linear(width, OUTPUT_DIM, dtype=torch.float64)
-        if config.form == "residual":
-            # Start as the analytic model (plus the mean residual, through output_mean).
-            nn.init.zeros_(last.weight)
-            nn.init.zeros_(last.bias)
-        self.network = nn.Sequential(*layers, last)
+        self.network = mlp(feature_dim, config.hidden_sizes, OUTPUT_DIM, ACTIVATIONS[config.activation],
+                           zero_last=config.form == "residual")  # fmt: skip
+        # The columns of the aero products among the features read (they come last).
+        self.linear_columns = slice(feature_dim - len(AERO_PRODUCT_NAMES), feature_dim)
         if config.linear_head:
-            self.linear_head = nn.Linear(feature_dim, OUTPUT_DIM, dtype=torch.float64)
+            self.linear_head = nn.Linear(len(AERO_PRODUCT_NAMES), OUTPUT_DIM, dtype=torch.float64)
             nn.init.zeros_(self.linear_head.weight)
             nn.init.zeros_(self.linear_head.bias)
         else:
@@ -251,7 +250,7 @@ class LearnedQuadrotorDynamics(nn.Module):
         normalised = (features - self.feature_mean) / self.feature_scale
         raw = self.network(normalised)
         if self.linear_head is not None:
-            raw = raw + self.linear_head(normalised)
+            raw = raw + self.linear_head(normalised[..., self.linear_columns])
         return raw * self.output_scale + self.output_mean
 
     def state_derivative(self, x: Tensor, u_in: Tensor, wind: Tensor) -> Tensor:
@@ -280,12 +279,6 @@ class LearnedQuadrotorDynamics(nn.Module):
         parts = (base[..., :6], accel_world, angular, base[..., 12:])
         return torch.cat([p.expand(*batch_shape, p.shape[-1]) for p in parts], dim=-1)
 
-    def trainable_parameters(self):
-        """The parameters training optimises: the network's and the linear head's."""
-        yield from self.network.parameters()
-        if self.linear_head is not None:
-            yield from self.linear_head.parameters()
-
     def forward(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor | float | None = None) -> Tensor:
         """``F(x, u, v, t)`` for `Problem`; time-invariant, ``t`` is ignored.
 
@@ -306,6 +299,35 @@ class LearnedQuadrotorDynamics(nn.Module):
 
     def extra_repr(self) -> str:
         return f"config={self.config}"
+
+
+class NoNetwork(nn.Module):
+    """The network of a model without one: zeros (..., outputs), no parameters."""
+
+    def __init__(self, outputs: int) -> None:
+        super().__init__()
+        self.outputs = outputs
+
+    def forward(self, features: Tensor) -> Tensor:
+        # zeros_like keeps dtype, device and vmap's batching of the input.
+        return torch.zeros_like(features[..., :1]).expand(*features.shape[:-1], self.outputs)
+
+
+def mlp(inputs: int, hidden_sizes: tuple[int, ...], outputs: int, activation, *, zero_last: bool) -> nn.Module:
+    """A float64 MLP (a `NoNetwork` for ``hidden_sizes == ()``); a zero last layer starts a residual at 0."""
+    if not hidden_sizes:
+        return NoNetwork(outputs)
+    layers: list[nn.Module] = []
+    width = inputs
+    for size in hidden_sizes:
+        layers += [nn.Linear(width, size, dtype=torch.float64), activation()]
+        width = size
+    last = nn.Linear(width, outputs, dtype=torch.float64)
+    if zero_last:
+        # Start as the analytic model (plus the mean residual, through output_mean).
+        nn.init.zeros_(last.weight)
+        nn.init.zeros_(last.bias)
+    return nn.Sequential(*layers, last)
 
 
 def freeze(model: LearnedQuadrotorDynamics) -> LearnedQuadrotorDynamics:

@@ -25,6 +25,10 @@ Two ways to a map (`identify_thrust_map`):
   map came out 3 % low at the top of the commands flown, and within 0.5 % with them. The
   airspeed is the velocity less the logged wind, or the ground velocity without a wind log
   (then the terms are biased by the wind, and the map with them);
+* where the quadratic fit is not convex (a rotor's thrust grows with the square of its
+  speed, so a thrust that bends down with the command is the fit's noise, as over the narrow
+  commands of a gentle flight logged at 50 Hz), the one-parameter map ``s = c2 x^2`` (through
+  the origin: no thrust at zero command) is fitted by least squares instead;
 * hover segments (level, slow, unaccelerated for at least a second) give the hover command
   x_h, as PX4's hover-thrust estimator does: there s = g. Where the flight does not vary the
   command enough for least squares (or its map is not increasing over the commands flown),
@@ -164,7 +168,7 @@ class ThrustMapFit:
 
     Attributes:
         map: the `ThrustMap` taken.
-        method: "least squares" or "hover".
+        method: "least squares", "least squares through the origin" or "hover".
         reason: why the hover map was taken (empty for least squares).
         rmse: RMS of measured minus mapped specific thrust [m/s^2] over the samples.
         r2: the share of the measured specific thrust's variance the map explains.
@@ -176,6 +180,8 @@ class ThrustMapFit:
         aero: the aerodynamic terms fitted beside the map, {"d_z": ..., "d_h": ...}
             (m/s^2 per (unit proxy m/s), per (m/s)^2), empty for the hover map.
         airspeed: where the airspeed came from ("velocity - logged wind" or "ground velocity").
+        logged_hover_thrust: the median of the flight controller's own hover-thrust estimate
+            (PX4 ``hover_thrust_estimate``, in its normalised collective thrust), or None.
     """
 
     map: ThrustMap
@@ -190,6 +196,7 @@ class ThrustMapFit:
     map_hover_command: float
     aero: dict
     airspeed: str
+    logged_hover_thrust: float | None = None
 
     def lines(self) -> tuple[str, ...]:
         """The report `train` prints and saves."""
@@ -203,6 +210,9 @@ class ThrustMapFit:
             f"  aerodynamic terms fitted beside it ({self.airspeed}): {aero}",
             f"  {hover}; the map's hover command {self.map_hover_command:.4f}",
         )
+        if self.logged_hover_thrust is not None:
+            lines += (f"  the flight controller's hover-thrust estimate (normalised collective thrust): "
+                      f"{self.logged_hover_thrust:.4f}",)  # fmt: skip
         return lines + ((f"  {self.reason}",) if self.reason else ())
 
     def to_dict(self) -> dict:
@@ -210,8 +220,8 @@ class ThrustMapFit:
                 "r2": self.r2, "num_samples": self.num_samples, "command_range": list(self.command_range),
                 "hover_command": self.hover_command, "hover_samples": self.hover_samples,
                 "map_hover_command": self.map_hover_command if math.isfinite(self.map_hover_command) else None,
-                "aero": dict(self.aero),
-                "airspeed": self.airspeed}  # fmt: skip
+                "aero": dict(self.aero), "airspeed": self.airspeed,
+                "logged_hover_thrust": self.logged_hover_thrust}  # fmt: skip
 
 
 def _body_axes(quat: Tensor) -> Tensor:
@@ -309,22 +319,33 @@ def identify_thrust_map(logs: list[FlightLog], description: VehicleDescription) 
     low, high = (float(v) for v in torch.quantile(equivalent, torch.tensor([0.01, 0.99], dtype=x.dtype)))
     hover_command = float(equivalent[hover].median()) if hover.any() else None
 
-    reason = ""
+    reason, least_squares = "", "least squares"
     proxy = x.sum(-1) if form == "quadratic" else x.clamp_min(0.0).sqrt().sum(-1)
     aero_columns = torch.stack((air[:, 2] * proxy, (air[:, :2] ** 2).sum(-1)), dim=-1)
     regressors = torch.cat((_regressors(x, form), aero_columns), dim=-1)
     solution = torch.linalg.lstsq(regressors, s.unsqueeze(-1)).solution.squeeze(-1)
     count = 3 if form == "quadratic" else 2
-    fitted = ThrustMap(command, form, tuple(solution[:count].tolist()), pwm_range=description.pwm_range,
-                       mass=description.mass)  # fmt: skip
+    coefficients = solution[:count].tolist()
     aero = {"d_z": float(solution[count]), "d_h": float(solution[count + 1])}
+    if form == "quadratic" and coefficients[0] <= 0:
+        # Concave: fit s = c2 x^2 (the squares' sum) with the aerodynamic terms, through the origin.
+        through_origin = torch.cat((_regressors(x, form)[:, :1], aero_columns), dim=-1)
+        solution = torch.linalg.lstsq(through_origin, s.unsqueeze(-1)).solution.squeeze(-1)
+        coefficients = [float(solution[0]), 0.0, 0.0]
+        aero = {"d_z": float(solution[1]), "d_h": float(solution[2])}
+        regressors, solution = through_origin, solution
+        reason = "the three-term quadratic fit was not convex; the map through the origin, s = c2 x^2, is taken"
+        least_squares = "least squares through the origin"
+    fitted = ThrustMap(command, form, tuple(coefficients), pwm_range=description.pwm_range, mass=description.mass)
+    fallback = ""
     if float(equivalent.std()) < MIN_COMMAND_SPREAD:
-        reason = f"the commands flown vary too little for least squares (std {float(equivalent.std()):.4g})"
+        fallback = f"the commands flown vary too little for least squares (std {float(equivalent.std()):.4g})"
     else:
         grid = torch.linspace(low, high, 50, dtype=x.dtype).unsqueeze(-1).expand(50, motors)
         if not bool((fitted.specific_thrust(grid).diff() > 0).all()):
-            reason = "the least-squares map does not increase over the commands flown"
-    if reason:
+            fallback = "the least-squares map does not increase over the commands flown"
+    if fallback:
+        reason = fallback
         if hover_command is None:
             raise ValueError(f"thrust map: {reason}, and the logs hold no hover segment to take the hover command from")
         per = GRAVITY / motors
@@ -334,7 +355,7 @@ def identify_thrust_map(logs: list[FlightLog], description: VehicleDescription) 
         residual = s - chosen.specific_thrust(x)
         aero = {}
     else:
-        chosen, method = fitted, "least squares"
+        chosen, method = fitted, least_squares
         residual = s - regressors @ solution
     variance = float(((s - s.mean()) ** 2).mean())
     return ThrustMapFit(
@@ -350,4 +371,10 @@ def identify_thrust_map(logs: list[FlightLog], description: VehicleDescription) 
         map_hover_command=chosen.hover_command(),
         aero=aero,
         airspeed=airspeed,
+        logged_hover_thrust=_logged_hover_thrust(logs),
     )
+
+
+def _logged_hover_thrust(logs: list[FlightLog]) -> float | None:
+    values = [log.hover_thrust for log in logs if log.hover_thrust is not None]
+    return float(torch.cat(values).median()) if values else None

@@ -42,6 +42,8 @@ from torch_gtddp.models.translational import (
     STATE_NAMES,
     translational_derivative,
 )
+from torch_gtddp.training.features import smooth_norm
+from torch_gtddp.training.model import mlp
 from torch_gtddp.training.thrust_map import GRAVITY, ThrustMap
 
 RATES_DIM = 3
@@ -56,11 +58,13 @@ FEATURE_NAMES = (
 )  # fmt: skip
 FEATURE_DIM = len(FEATURE_NAMES)
 # Products in which the aerodynamic forces are linear, with sqrt(s) standing for a rotor speed
-# (thrust grows with its square): rotor drag sqrt(s) v_a, frame drag |v_a| v_a, lift, hub motion.
+# (thrust grows with its square): rotor drag sqrt(s) v_a, frame drag |v_a| v_a, lift, hub motion;
+# and s, s^2 themselves, with which a linear head corrects what the identified thrust map misses.
 AERO_PRODUCT_NAMES = (
     tuple(f"sqrt_thrust_x_airspeed_{a}" for a in "xyz") + tuple(f"airspeed_norm_x_airspeed_{a}" for a in "xyz")
     + ("airspeed_x_squared", "airspeed_y_squared", "airspeed_x_times_y")
     + tuple(f"sqrt_thrust_x_body_rate_{a}" for a in "pqr")
+    + ("specific_thrust", "specific_thrust_squared")
 )
 ACTIVATIONS = {"silu": nn.SiLU, "tanh": nn.Tanh, "softplus": nn.Softplus}
 
@@ -70,13 +74,14 @@ class TranslationalConfig:
     """What the translational model is; saved in every checkpoint.
 
     Attributes:
-        hidden_sizes: widths of the MLP's hidden layers.
+        hidden_sizes: widths of the MLP's hidden layers; () for no network (the linear head alone).
         activation: "silu", "tanh" or "softplus".
         wind_input: the features see the airspeed R^T (vel - wind) rather than R^T vel.
         rates_input: the features see the body rates (else zeros).
         gravity: g [m/s^2].
         aero_products: add `AERO_PRODUCT_NAMES` to the features.
-        linear_head: add a linear map of the normalised features to the output (zero at the start).
+        linear_head: add a linear map of the normalised aero products (``aero_products`` must be
+            on) to the output, zero at the start (see `training.model.LearnedModelConfig`).
     """
 
     hidden_sizes: tuple[int, ...] = (64, 64)
@@ -89,14 +94,16 @@ class TranslationalConfig:
 
     def __post_init__(self) -> None:
         sizes = tuple(self.hidden_sizes)
-        if not sizes or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in sizes):
-            raise ValueError(f"hidden_sizes: expected a non-empty tuple of positive ints, got {self.hidden_sizes!r}")
+        if not all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in sizes):
+            raise ValueError(f"hidden_sizes: expected a tuple of positive ints, got {self.hidden_sizes!r}")
         object.__setattr__(self, "hidden_sizes", sizes)
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation: expected one of {tuple(ACTIVATIONS)}, got {self.activation!r}")
         for name in ("wind_input", "rates_input", "aero_products", "linear_head"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}: expected a bool, got {getattr(self, name)!r}")
+        if self.linear_head and not self.aero_products:
+            raise ValueError("linear_head: the linear head reads the aero products: set aero_products=True")
         if not (isinstance(self.gravity, (int, float)) and self.gravity > 0):
             raise ValueError(f"gravity: expected a positive number, got {self.gravity!r}")
 
@@ -127,12 +134,12 @@ def translational_features(x: Tensor, u_in: Tensor, rates: Tensor, wind: Tensor,
 
 
 def translational_aero_products(features: Tensor) -> Tensor:
-    """`AERO_PRODUCT_NAMES` (..., 12) from the basic features (..., 10)."""
-    airspeed, rates = features[..., 0:3], features[..., 6:9]
-    rotor = features[..., 9:10].clamp_min(0.0).sqrt()
+    """`AERO_PRODUCT_NAMES` (..., 14) from the basic features (..., 10)."""
+    airspeed, rates, thrust = features[..., 0:3], features[..., 6:9], features[..., 9:10]
+    rotor = thrust.clamp_min(0.0).sqrt()
     lift = torch.stack((airspeed[..., 0] ** 2, airspeed[..., 1] ** 2, airspeed[..., 0] * airspeed[..., 1]), dim=-1)
-    frame = torch.linalg.vector_norm(airspeed, dim=-1, keepdim=True) * airspeed
-    return torch.cat((rotor * airspeed, frame, lift, rotor * rates), dim=-1)
+    frame = smooth_norm(airspeed) * airspeed
+    return torch.cat((rotor * airspeed, frame, lift, rotor * rates, thrust, thrust * thrust), dim=-1)
 
 
 def analytic_translational_derivative(x: Tensor, u_in: Tensor, gravity: float = GRAVITY) -> Tensor:
@@ -165,17 +172,12 @@ class LearnedTranslationalDynamics(nn.Module):
         self.config = config
         self.thrust_map = thrust_map
         feature_dim = FEATURE_DIM + (len(AERO_PRODUCT_NAMES) if config.aero_products else 0)
-        layers: list[nn.Module] = []
-        width = feature_dim
-        for size in config.hidden_sizes:
-            layers += [nn.Linear(width, size, dtype=torch.float64), ACTIVATIONS[config.activation]()]
-            width = size
-        last = nn.Linear(width, OUTPUT_DIM, dtype=torch.float64)
-        nn.init.zeros_(last.weight)  # start as the analytic model plus the mean residual
-        nn.init.zeros_(last.bias)
-        self.network = nn.Sequential(*layers, last)
+        # A zero last layer: start as the analytic model plus the mean residual.
+        self.network = mlp(feature_dim, config.hidden_sizes, OUTPUT_DIM, ACTIVATIONS[config.activation],
+                           zero_last=True)  # fmt: skip
+        self.linear_columns = slice(FEATURE_DIM, feature_dim)
         if config.linear_head:
-            self.linear_head = nn.Linear(feature_dim, OUTPUT_DIM, dtype=torch.float64)
+            self.linear_head = nn.Linear(len(AERO_PRODUCT_NAMES), OUTPUT_DIM, dtype=torch.float64)
             nn.init.zeros_(self.linear_head.weight)
             nn.init.zeros_(self.linear_head.bias)
         else:
@@ -228,14 +230,8 @@ class LearnedTranslationalDynamics(nn.Module):
         normalised = (self.features(x, u_in, rates, wind) - self.feature_mean) / self.feature_scale
         raw = self.network(normalised)
         if self.linear_head is not None:
-            raw = raw + self.linear_head(normalised)
+            raw = raw + self.linear_head(normalised[..., self.linear_columns])
         return raw * self.output_scale + self.output_mean
-
-    def trainable_parameters(self):
-        """The parameters training optimises: the network's and the linear head's."""
-        yield from self.network.parameters()
-        if self.linear_head is not None:
-            yield from self.linear_head.parameters()
 
     @property
     def feature_names(self) -> tuple[str, ...]:

@@ -18,6 +18,7 @@ logged inputs, position and velocity errors over the analytic model's RMS.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass
@@ -27,7 +28,15 @@ from torch import Tensor
 
 from torch_gtddp.models.quadrotor import rotation_matrix
 from torch_gtddp.training.dataset import central_differences, split_flights
-from torch_gtddp.training.fit import LossTerms, PreparedData, TrainingOptions, optimise, training_report
+from torch_gtddp.training.fit import (
+    LossTerms,
+    PreparedData,
+    TrainingOptions,
+    fit_linear_head,
+    optimise,
+    penalty,
+    training_report,
+)
 from torch_gtddp.training.logs import FlightLog
 from torch_gtddp.training.rollout import rollout_held_inputs
 from torch_gtddp.training.thrust_map import ThrustMap
@@ -40,7 +49,11 @@ from torch_gtddp.training.translational import (
 )
 
 ROLLOUT_GROUPS = (("position", slice(0, 3)), ("velocity", slice(3, 6)))
-DEFAULT_CONFIG = TranslationalConfig()  # frozen: one shared default instance is safe
+# What the ``train`` command builds for logs without rotor speeds: as the 16-state model's default
+# (`training.fit.DEFAULT_MODEL_CONFIG`), the aero products with a linear head fitted in closed form
+# and no network. On simulator logs converted to PX4 topics at 50 Hz it cut the translational
+# error by 83 % (docs/results_flight_logs.md).
+DEFAULT_CONFIG = TranslationalConfig(aero_products=True, linear_head=True, hidden_sizes=())  # frozen: shareable
 DEFAULT_OPTIONS = TrainingOptions()
 
 
@@ -153,11 +166,13 @@ def fit_translational_normalization(model, samples: TranslationalSamples, target
     model.set_normalization(features.mean(0), scale, targets.mean(0), targets.std(dim=0).clamp_min(1e-6))
 
 
-def translational_one_step_loss(model, samples: TranslationalSamples, targets: Tensor) -> Tensor:
-    """Mean squared (network - target) / output_scale."""
+def translational_one_step_loss(
+    model, samples: TranslationalSamples, targets: Tensor, kind: str = "mse", delta: float = 1.0
+) -> Tensor:
+    """`training.fit.penalty` of (network - target) / output_scale."""
     predicted = model.learned_accelerations(samples.x, samples.u[:, :CONTROL_DIM], samples.u[:, CONTROL_DIM:],
                                             samples.wind)  # fmt: skip
-    return (((predicted - targets) / model.output_scale) ** 2).mean()
+    return penalty((predicted - targets) / model.output_scale, kind, delta)
 
 
 def translational_rollout_loss(model, windows: TranslationalWindows, scales: dict, substeps: int) -> Tensor:
@@ -221,6 +236,10 @@ def train_translational(
         train_targets = translational_targets(model, train_samples)
         val_targets = translational_targets(model, val_samples)
         fit_translational_normalization(model, train_samples, train_targets)
+        if options.linear_fit == "huber" and model.linear_head is not None:
+            features = model.features(train_samples.x, train_samples.u[:, :CONTROL_DIM],
+                                      train_samples.u[:, CONTROL_DIM:], train_samples.wind)  # fmt: skip
+            fit_linear_head(model, features, train_targets, options.linear_ridge)
         train_windows = val_windows = None
         scales: dict = {}
         if options.rollout_weight > 0:
@@ -229,7 +248,9 @@ def train_translational(
             scales = analytic_translational_scales(train_windows, config.gravity, options.rollout_substeps)
         data = PreparedData(train_samples, val_samples, train_targets, val_targets, train_windows, val_windows,
                             scales)  # fmt: skip
-        terms = LossTerms(translational_one_step_loss, translational_rollout_loss)
+        one_step = functools.partial(translational_one_step_loss, kind=options.one_step_loss,
+                                     delta=options.huber_delta)  # fmt: skip
+        terms = LossTerms(one_step, translational_rollout_loss)
         history, best, stopped = optimise(model, data, terms, options)
         return model, training_report(history, best, stopped, start, split, logs, scales, options)
     finally:

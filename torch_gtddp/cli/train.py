@@ -56,6 +56,9 @@ def register(commands) -> None:
     p.set_defaults(form="residual")
     p.add_argument("--wind-input", action="store_true", help="the model sees the logged wind (airspeed features)")
     p.add_argument("--adversary", default="control", help="where v acts: control (default) | wind (needs --wind-input)")
+    p.add_argument("--hidden-sizes", type=int, nargs="+", default=None, metavar="N",
+                   help="widths of the network's hidden layers on top of the linear head; 0 for no network "
+                   "(default: the config's)")
     p.add_argument("--epochs", type=int, default=None, help="most epochs (default: TrainingOptions' default)")
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     p.add_argument("--seed", type=int, default=0, help="seed of the split, the weights and the batches")
@@ -115,11 +118,11 @@ def run(args: argparse.Namespace) -> int:
     from torch_gtddp.training.checkpoint import fingerprint_files, save_model
     from torch_gtddp.training.dataset import split_flights
     from torch_gtddp.training.evaluate import evaluate_models, format_table
-    from torch_gtddp.training.fit import TrainingOptions, save_loss_curve, train_model
+    from torch_gtddp.training.fit import DEFAULT_MODEL_CONFIG, TrainingOptions, save_loss_curve, train_model
     from torch_gtddp.training.log_options import model_kind, segments_for_split
     from torch_gtddp.training.model import LearnedModelConfig
     from torch_gtddp.training.thrust_map import identify_thrust_map
-    from torch_gtddp.training.translational import TranslationalConfig
+    from torch_gtddp.training.translational_fit import DEFAULT_CONFIG as DEFAULT_TRANSLATIONAL_CONFIG
     from torch_gtddp.training.translational_fit import train_translational
 
     out = Path(args.out)
@@ -143,9 +146,13 @@ def run(args: argparse.Namespace) -> int:
         extra = {} if args.epochs is None else {"epochs": args.epochs}
         options = TrainingOptions(device=args.device, seed=args.seed, progress=not args.quiet, **extra)
         fit_report = None
+        sizes = {} if args.hidden_sizes is None else {"hidden_sizes": tuple(n for n in args.hidden_sizes if n)}
         if kind == "quadrotor":
-            config = LearnedModelConfig(vehicle=args.vehicle or description.vehicle, form=args.form,
-                                        wind_input=args.wind_input, adversary=args.adversary)  # fmt: skip
+            # The residual's defaults (fitted linear head, no network); the full form needs a network
+            # to give the accelerations themselves, so it starts from the config's own defaults.
+            base = DEFAULT_MODEL_CONFIG if args.form == "residual" else LearnedModelConfig()
+            config = dataclasses.replace(base, vehicle=args.vehicle or description.vehicle, form=args.form,
+                                         wind_input=args.wind_input, adversary=args.adversary, **sizes)  # fmt: skip
             model, report = train_model(pieces, config, options)
         else:
             if args.form == "full" or args.adversary != "control":
@@ -155,7 +162,7 @@ def run(args: argparse.Namespace) -> int:
             split = split_flights(len(pieces), validation=options.validation_fraction, test=options.test_fraction,
                                   seed=options.seed)  # fmt: skip
             fit_report = identify_thrust_map([pieces[i] for i in split.train + split.validation], description)
-            config = TranslationalConfig(wind_input=args.wind_input)
+            config = dataclasses.replace(DEFAULT_TRANSLATIONAL_CONFIG, wind_input=args.wind_input, **sizes)
             model, report = train_translational(pieces, fit_report.map, config, options)
         held_out = [pieces[i] for i in report.split["test"]]
         evaluation = evaluate_models(held_out, model)
@@ -204,11 +211,13 @@ def run(args: argparse.Namespace) -> int:
         f"({', '.join(Path(names[i]).name for i in split['test'])})"
     )
     best = report.best_epoch
-    print(
-        f"{report.epochs_run} epochs in {report.wall_time_s:.1f} s, best epoch {best + 1}, "
-        f"validation loss {report.validation_loss[best]:.4g} "
-        f"(one-step {report.validation_one_step[best]:.4g}, multi-step {report.validation_rollout[best]:.4g})"
-    )
+    losses = (f"validation loss {report.validation_loss[best]:.4g} (one-step {report.validation_one_step[best]:.4g}, "
+              f"multi-step {report.validation_rollout[best]:.4g})")  # fmt: skip
+    if not any(True for _ in model.network.parameters()):
+        print(f"no network: the linear head on the aero products fitted in closed form (robust least squares) in "
+              f"{report.wall_time_s:.1f} s, {losses}")  # fmt: skip
+    else:
+        print(f"{report.epochs_run} epochs in {report.wall_time_s:.1f} s, best epoch {best + 1}, {losses}")
     print("held-out flights:")
     print(format_table(evaluation))
     print(f"wrote {out} and {curve}")
