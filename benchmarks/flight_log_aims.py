@@ -145,6 +145,8 @@ def main(argv=None) -> int:
     parser.add_argument("--options", default="{}", help="JSON overrides of TrainingOptions")
     parser.add_argument("--no-wind-input", action="store_true", help="train without the wind as an input")
     parser.add_argument("--vehicle", default="rotorpy-hummingbird")
+    parser.add_argument("--horizontal-wind", action="store_true",
+                        help="log only the horizontal wind in the CSV forms too, as PX4's estimate (the ULog) does")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args(argv)
     out = Path(args.out)
@@ -165,6 +167,9 @@ def main(argv=None) -> int:
                 paths = write_ulogs(logs, folder, args.rate, w_max)
                 converted[name] = [load_log(p, rate=args.rate) for p in paths]
             else:
+                if args.horizontal_wind:
+                    logs = [dataclasses.replace(log, wind=log.wind * torch.tensor([1.0, 1.0, 0.0], dtype=torch.float64))
+                            for log in logs]  # fmt: skip
                 paths = write_csvs(logs, folder, w_max)
                 (folder / "map.toml").write_text(MAPPING.replace("RATE", repr(float(args.rate))))
                 converted[name] = [load_log(p, mapping=folder / "map.toml") for p in paths]

@@ -294,7 +294,7 @@ def test_units_parse_or_are_refused_by_name():
 
 
 # --------------------------------------------------------------- the thrust map
-def climb_and_hover_log(map_coefficients, *, dt=0.01, seed=0, excite=True):
+def climb_and_hover_log(map_coefficients, *, dt=0.01, seed=0, excite=True, climb=0.0):
     """Vertical flight of a level vehicle whose specific thrust is exactly sum_i c2 x_i^2 + c1 x_i + c0:
     hover at the hover command, climbs and descents by sinusoidal commands, hover again."""
     from torch_gtddp.training.logs import FlightLog
@@ -309,7 +309,7 @@ def climb_and_hover_log(map_coefficients, *, dt=0.01, seed=0, excite=True):
     offsets = rng.uniform(-0.01, 0.01, 4)
     x = hover + amplitude * bumps[:, None] * (1 + offsets) + 0.003 * np.sin(np.outer(t_fine, [3.0, 4.0, 5.0, 6.0]))
     accel = (c2 * x * x + c1 * x + c0).sum(-1) - 9.81
-    vz = np.concatenate(([0.0], np.cumsum(0.5 * (accel[1:] + accel[:-1]) * fine)))
+    vz = climb + np.concatenate(([0.0], np.cumsum(0.5 * (accel[1:] + accel[:-1]) * fine)))
     z = 2.0 + np.concatenate(([0.0], np.cumsum(0.5 * (vz[1:] + vz[:-1]) * fine)))
     step = round(dt / fine)
     t, x, vz, z = t_fine[::step], x[::step], vz[::step], z[::step]
@@ -347,6 +347,14 @@ def test_thrust_map_falls_back_to_the_hover_command_without_excitation():
     assert float(fit.map.specific_thrust(x)) == pytest.approx(9.81 * 0.81 * (fit.hover_command / hover) ** -2,
                                                               rel=1e-9)
     assert fit.hover_command == pytest.approx(hover, rel=2e-3)
+
+
+def test_thrust_map_without_excitation_or_hover_is_fitted_through_the_origin():
+    # A steady 0.5 m/s climb: never a hover segment, commands varying by 0.003 only.
+    log, hover = climb_and_hover_log((25.0, 0.0, 0.0), excite=False, climb=0.5)
+    fit = identify_thrust_map([log], VehicleDescription(command="motors", thrust_map="quadratic"))
+    assert fit.hover_command is None and fit.method == "least squares through the origin"
+    assert fit.map.coefficients[0] == pytest.approx(25.0, rel=2e-3) and fit.map.coefficients[1:] == (0.0, 0.0)
 
 
 def test_vehicle_description_file_and_refusals(tmp_path):

@@ -22,7 +22,7 @@ Two ways to a map (`identify_thrust_map`):
   map, sum_i sqrt(x_i) for an affine one), and translational lift ``d_h |v_xy|^2`` (the
   airspeed across the rotor disc). Without them the map soaks up the drag of climbs and
   the lift of fast flight, which correlate with the command: on rotorpy's hummingbird the
-  map came out 3 % low at the top of the commands flown, and within 0.5 % with them. The
+  map came out 3 % low at the top of the commands flown, and within 1 % with them. The
   airspeed is the velocity less the logged wind, or the ground velocity without a wind log
   (then the terms are biased by the wind, and the map with them);
 * where the quadratic fit is not convex (a rotor's thrust grows with the square of its
@@ -33,7 +33,8 @@ Two ways to a map (`identify_thrust_map`):
   x_h, as PX4's hover-thrust estimator does: there s = g. Where the flight does not vary the
   command enough for least squares (or its map is not increasing over the commands flown),
   the map through the origin with s(x_h) = g is taken instead: ``s = g (x / x_h)^2``
-  (quadratic) or ``g x / x_h`` (affine).
+  (quadratic) or ``g x / x_h`` (affine); without a hover segment, the map through the origin
+  fitted by least squares (one coefficient, determined by any positive commands).
 
 The fit is reported (`ThrustMapFit`): coefficients, RMS residual and R^2 over the samples,
 the range of commands flown, the hover command from hover segments and the one the map
@@ -293,8 +294,7 @@ def identify_thrust_map(logs: list[FlightLog], description: VehicleDescription) 
         the `ThrustMapFit`.
 
     Raises:
-        ValueError: the logs lack the command, or neither least squares nor hover segments
-            can give a map.
+        ValueError: the logs lack the command.
     """
     if not logs:
         raise ValueError("logs: expected at least one flight")
@@ -344,16 +344,25 @@ def identify_thrust_map(logs: list[FlightLog], description: VehicleDescription) 
         grid = torch.linspace(low, high, 50, dtype=x.dtype).unsqueeze(-1).expand(50, motors)
         if not bool((fitted.specific_thrust(grid).diff() > 0).all()):
             fallback = "the least-squares map does not increase over the commands flown"
-    if fallback:
-        reason = fallback
-        if hover_command is None:
-            raise ValueError(f"thrust map: {reason}, and the logs hold no hover segment to take the hover command from")
+    if fallback and hover_command is not None:
         per = GRAVITY / motors
         coefficients = (per / hover_command**2, 0.0, 0.0) if form == "quadratic" else (per / hover_command, 0.0)
         chosen = ThrustMap(command, form, coefficients, pwm_range=description.pwm_range, mass=description.mass)
-        method, reason = "hover", reason + "; the hover map through the origin is taken"
+        method, reason = "hover", fallback + "; the hover map through the origin is taken"
         residual = s - chosen.specific_thrust(x)
         aero = {}
+    elif fallback:
+        # No hover to anchor a map: the one-parameter map through the origin is determined by any
+        # positive commands, however little they vary.
+        column = _regressors(x, form)[:, :1]
+        regressors = torch.cat((column, aero_columns), dim=-1)
+        solution = torch.linalg.lstsq(regressors, s.unsqueeze(-1)).solution.squeeze(-1)
+        coefficients = (float(solution[0]), 0.0, 0.0) if form == "quadratic" else (float(solution[0]), 0.0)
+        chosen = ThrustMap(command, form, coefficients, pwm_range=description.pwm_range, mass=description.mass)
+        aero = {"d_z": float(solution[1]), "d_h": float(solution[2])}
+        method = "least squares through the origin"
+        reason = fallback + " and no hover segment anchors a map: the map through the origin is fitted"
+        residual = s - regressors @ solution
     else:
         chosen, method = fitted, least_squares
         residual = s - regressors @ solution
