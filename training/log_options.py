@@ -20,7 +20,7 @@ from torch_gtddp.training.logs import FlightLog, load_logs, log_paths, split_int
 from torch_gtddp.training.ulog import ULogOptions
 from torch_gtddp.training.vehicle_description import VehicleDescription
 
-KINDS = ("quadrotor", "translational")
+KINDS = ("quadrotor", "estimated", "translational")
 MIN_FLIGHTS = 3  # train, validation and test: one each at least
 DEFAULT_SEGMENT = 20.0  # s, a single long log's pieces
 
@@ -60,11 +60,13 @@ class LogOptions:
 
 
 def model_kind(logs: list[FlightLog], description: VehicleDescription, vehicle: str | None) -> str:
-    """"quadrotor" (the 16-state model) or "translational", for these logs.
+    """"quadrotor" (the 16-state model on logged rotor speeds), "estimated" (the 16-state model on
+    rotor speeds estimated from per-motor commands, `training.rotor_estimate`) or
+    "translational", for these logs.
 
-    The 16-state model needs rotor speeds and their commands in every log and a vehicle preset
-    (``vehicle``, or the description's), and a description that does not ask for another
-    command.
+    Both 16-state kinds need a vehicle preset (``vehicle``, or the description's); "quadrotor"
+    needs rotor speeds and their commands in every log and a description that does not ask
+    for another command, "estimated" per-motor commands (motors or PWM) in every log.
 
     Raises:
         ValueError: the description asks for rotor speeds that the logs lack.
@@ -79,6 +81,11 @@ def model_kind(logs: list[FlightLog], description: VehicleDescription, vehicle: 
         return "quadrotor"
     if description.command is None and rotors and preset is not None:
         return "quadrotor"
+    per_motor = {"motors": "motor_cmd", "pwm": "motor_pwm"}
+    if preset is not None and description.command in (None, *per_motor):
+        wanted = [per_motor[description.command]] if description.command else list(per_motor.values())
+        if any(all(getattr(log, key) is not None for log in logs) for key in wanted):
+            return "estimated"
     return "translational"
 
 

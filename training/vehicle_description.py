@@ -6,6 +6,7 @@
     pwm_range = [1000, 2000]  # us, for command = "pwm": the pulse widths of zero and full command
     thrust_map = "quadratic"  # quadratic | affine: the form of the command -> thrust map fitted
     vehicle = "rotorpy-hummingbird"   # optional: a preset whose analytic 16-state model to use
+    motor_order = [3, 1, 4, 2]  # optional, with a preset: the log's motor for each of its rotors
 
 * ``rotor_speeds``: the log holds rotor speeds and their commands [rad/s]; with a ``vehicle``
   preset the 16-state model is trained, as on our simulator's logs.
@@ -14,6 +15,9 @@
   collective thrust command (PX4 ``vehicle_thrust_setpoint``), with body rates or torques
   logged beside it. For these the translational model is trained (`training.translational`):
   the thrust map from command to force is identified from the log (`training.thrust_map`).
+  With a ``vehicle`` preset (its inertia, geometry, k_F and motors), per-motor commands train
+  the 16-state model instead, on rotor speeds estimated from them (`training.rotor_estimate`,
+  ``motor_order`` mapping the log's motors onto the preset's rotors).
 
 ``command`` may be left out: the first command the logs hold, in the order above, is taken.
 Unknown keys are refused by name.
@@ -33,7 +37,7 @@ COMMANDS = ("rotor_speeds", "motors", "pwm", "collective")
 COMMAND_KEYS = {"rotor_speeds": "rotor_speeds_cmd", "motors": "motor_cmd", "pwm": "motor_pwm",
                 "collective": "thrust_cmd"}  # fmt: skip
 THRUST_MAP_FORMS = ("quadratic", "affine")
-FILE_KEYS = ("mass", "command", "pwm_range", "thrust_map", "vehicle", "name")
+FILE_KEYS = ("mass", "command", "pwm_range", "thrust_map", "vehicle", "motor_order", "name")
 
 
 @dataclass(frozen=True)
@@ -46,6 +50,8 @@ class VehicleDescription:
         pwm_range: (zero, full) pulse widths [us] for ``command = "pwm"``.
         thrust_map: "quadratic" or "affine", the form of the map fitted.
         vehicle: a preset of ``torch_gtddp.models.vehicles.VEHICLES``, or None.
+        motor_order: for each of the preset's rotors, the log's motor (1-based), or None (the
+            same order); see `training.rotor_estimate`.
         name: a label for reports.
     """
 
@@ -54,6 +60,7 @@ class VehicleDescription:
     pwm_range: tuple[float, float] = (1000.0, 2000.0)
     thrust_map: str = "quadratic"
     vehicle: str | None = None
+    motor_order: tuple[int, ...] | None = None
     name: str = ""
 
     def __post_init__(self) -> None:
@@ -72,12 +79,19 @@ class VehicleDescription:
             raise ValueError(f"thrust_map: expected one of {', '.join(THRUST_MAP_FORMS)}, got {self.thrust_map!r}")
         if self.vehicle is not None and self.vehicle not in VEHICLES:
             raise ValueError(f"vehicle: expected one of {', '.join(VEHICLES)} or None, got {self.vehicle!r}")
+        if self.motor_order is not None:
+            order = tuple(self.motor_order)
+            if sorted(order) != [1, 2, 3, 4]:
+                raise ValueError(f"motor_order: expected a permutation of 1, 2, 3, 4, got {self.motor_order!r}")
+            object.__setattr__(self, "motor_order", order)
         if self.command == "rotor_speeds" and self.vehicle is None:
             raise ValueError("command: 'rotor_speeds' trains the 16-state model, which needs a preset (vehicle=)")
 
     def to_dict(self) -> dict:
         return {"mass": self.mass, "command": self.command, "pwm_range": list(self.pwm_range),
-                "thrust_map": self.thrust_map, "vehicle": self.vehicle, "name": self.name}  # fmt: skip
+                "thrust_map": self.thrust_map, "vehicle": self.vehicle,
+                "motor_order": None if self.motor_order is None else list(self.motor_order),
+                "name": self.name}  # fmt: skip
 
     @classmethod
     def from_dict(cls, document: dict, source: str = "<vehicle description>") -> "VehicleDescription":
@@ -88,8 +102,9 @@ class VehicleDescription:
         if unknown:
             raise ValueError(f"{source}: unknown key(s) {unknown}; expected {list(FILE_KEYS)}")
         values = dict(document)
-        if "pwm_range" in values and isinstance(values["pwm_range"], list):
-            values["pwm_range"] = tuple(values["pwm_range"])
+        for key in ("pwm_range", "motor_order"):
+            if isinstance(values.get(key), list):
+                values[key] = tuple(values[key])
         try:
             return cls(**values)
         except ValueError as error:

@@ -52,6 +52,16 @@ def run(args: argparse.Namespace) -> int:
         reading = log_options(args, metadata.get("training", {}).get("log_options"))
         files = reading.paths(args.logs)
         logs = reading.load(files)
+        estimate = metadata.get("training", {}).get("rotor_estimate")
+        if estimate is not None:
+            # The model trained on rotor speeds estimated from the commands: estimate them here too.
+            from torch_gtddp.models.vehicles import vehicle_params
+            from torch_gtddp.training.rotor_estimate import estimated_rotor_log
+            from torch_gtddp.training.thrust_map import ThrustMap
+
+            thrust_map, params = ThrustMap.from_dict(estimate["thrust_map"]), vehicle_params(model.config.vehicle)
+            logs = [log if log.has_rotor_speeds else estimated_rotor_log(log, thrust_map, params,
+                                                                          estimate["motor_order"]) for log in logs]
         results = evaluate_models(logs, model)
     except (ValueError, FileNotFoundError, ImportError) as error:
         print(f"error: {error}", file=sys.stderr)

@@ -1,7 +1,8 @@
 """``python -m torch_gtddp train``: fit a learned model to flight logs, ours or a user's own.
 
 Logs with rotor speeds and their commands, of a vehicle preset (``--vehicle``): the 16-state
-residual model, as on our simulator's logs. Logs without them (a PX4 ULog, a CSV with PWM or
+residual model, as on our simulator's logs; per-motor commands of a preset: the same model on
+rotor speeds estimated from them (`training.rotor_estimate`). Logs without either (a PX4 ULog, a CSV with PWM or
 a normalised thrust command): the translational model, on top of a thrust map identified
 from the logs (`training.thrust_map`); ``--vehicle-description`` or the flags ``--mass``,
 ``--command``, ``--pwm-range``, ``--thrust-map`` say what the command is. The held-out flights
@@ -45,6 +46,9 @@ def register(commands) -> None:
                    help="pulse widths [us] of zero and full command (default 1000 2000)")
     d.add_argument("--thrust-map", choices=("quadratic", "affine"), default=None,
                    help="form of the command -> thrust map (default quadratic)")
+    d.add_argument("--motor-order", type=int, nargs=4, default=None, metavar="M",
+                   help="with --vehicle and per-motor commands: the log's motor (1-based) for each of the "
+                   "preset's rotors (PX4 quad X on rotorpy-hummingbird: 3 1 4 2)")
     d.add_argument("--segment", type=float, default=None, metavar="SECONDS",
                    help="cut every log into segments of this length for the split (default: only when there "
                    "are fewer than 3 logs, into 20 s segments)")
@@ -108,6 +112,8 @@ def vehicle_description(args: argparse.Namespace):
     changes = {name: getattr(args, name) for name in ("mass", "command", "thrust_map") if getattr(args, name)}
     if args.pwm_range is not None:
         changes["pwm_range"] = tuple(args.pwm_range)
+    if args.motor_order is not None:
+        changes["motor_order"] = tuple(args.motor_order)
     if args.vehicle is not None and description.vehicle is None and changes.get("command") == "rotor_speeds":
         changes["vehicle"] = args.vehicle
     return dataclasses.replace(description, **changes) if changes else description
@@ -115,12 +121,14 @@ def vehicle_description(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     """Train and write; 0 on success, 2 on bad input (message on stderr)."""
+    from torch_gtddp.models.vehicles import vehicle_params
     from torch_gtddp.training.checkpoint import fingerprint_files, save_model
     from torch_gtddp.training.dataset import split_flights
     from torch_gtddp.training.evaluate import evaluate_models, format_table
     from torch_gtddp.training.fit import DEFAULT_MODEL_CONFIG, TrainingOptions, save_loss_curve, train_model
     from torch_gtddp.training.log_options import model_kind, segments_for_split
     from torch_gtddp.training.model import LearnedModelConfig
+    from torch_gtddp.training.rotor_estimate import estimated_rotor_log
     from torch_gtddp.training.thrust_map import identify_thrust_map
     from torch_gtddp.training.translational_fit import DEFAULT_CONFIG as DEFAULT_TRANSLATIONAL_CONFIG
     from torch_gtddp.training.translational_fit import train_translational
@@ -147,13 +155,25 @@ def run(args: argparse.Namespace) -> int:
         options = TrainingOptions(device=args.device, seed=args.seed, progress=not args.quiet, **extra)
         fit_report = None
         sizes = {} if args.hidden_sizes is None else {"hidden_sizes": tuple(n for n in args.hidden_sizes if n)}
-        if kind == "quadrotor":
+        if kind == "estimated":
+            # The thrust map from the flights training may see, then rotor speeds from it for every piece.
+            split = split_flights(len(pieces), validation=options.validation_fraction, test=options.test_fraction,
+                                  seed=options.seed)  # fmt: skip
+            per_motor = description if description.command else dataclasses.replace(
+                description, command="motors" if all(p.motor_cmd is not None for p in pieces) else "pwm")
+            fit_report = identify_thrust_map([pieces[i] for i in split.train + split.validation], per_motor)
+            params = vehicle_params(args.vehicle or description.vehicle)
+            pieces = [estimated_rotor_log(p, fit_report.map, params, description.motor_order) for p in pieces]
+            kind_label = "16-state model on estimated rotor speeds"
+        if kind in ("quadrotor", "estimated"):
             # The residual's defaults (fitted linear head, no network); the full form needs a network
             # to give the accelerations themselves, so it starts from the config's own defaults.
             base = DEFAULT_MODEL_CONFIG if args.form == "residual" else LearnedModelConfig()
             config = dataclasses.replace(base, vehicle=args.vehicle or description.vehicle, form=args.form,
                                          wind_input=args.wind_input, adversary=args.adversary, **sizes)  # fmt: skip
             model, report = train_model(pieces, config, options)
+            if kind == "quadrotor":
+                kind_label = f"{config.form} 16-state model"
         else:
             if args.form == "full" or args.adversary != "control":
                 raise ValueError("--full and --adversary wind apply to the 16-state model; these logs train the "
@@ -164,6 +184,7 @@ def run(args: argparse.Namespace) -> int:
             fit_report = identify_thrust_map([pieces[i] for i in split.train + split.validation], description)
             config = dataclasses.replace(DEFAULT_TRANSLATIONAL_CONFIG, wind_input=args.wind_input, **sizes)
             model, report = train_translational(pieces, fit_report.map, config, options)
+            kind_label = "translational model"
         held_out = [pieces[i] for i in report.split["test"]]
         evaluation = evaluate_models(held_out, model)
     except (ValueError, FileNotFoundError, ImportError) as error:
@@ -188,6 +209,9 @@ def run(args: argparse.Namespace) -> int:
             "provenance": {log.source: list(log.provenance) for log in logs if log.provenance},
             "vehicle_description": description.to_dict(),
             "thrust_map_fit": None if fit_report is None else fit_report.to_dict(),
+            # What `evaluate` needs to estimate rotor speeds in new logs as training did.
+            "rotor_estimate": None if kind != "estimated" else {
+                "thrust_map": fit_report.map.to_dict(), "motor_order": description.to_dict()["motor_order"]},
             "held_out_evaluation": evaluation,
         },
         "fingerprint": fingerprint_files(files),
@@ -199,14 +223,15 @@ def run(args: argparse.Namespace) -> int:
     for log in logs:
         for line in log.provenance:
             print(line)
+    if kind == "estimated":
+        print(pieces[0].provenance[-1])
     if segment_note:
         print(segment_note)
     if fit_report is not None:
         print("\n".join(fit_report.lines()))
     split = report.split
-    label = f"{config.form} 16-state model" if kind == "quadrotor" else "translational model"
     print(
-        f"trained {label} ({'with' if args.wind_input else 'without'} wind input) on {len(split['train'])} "
+        f"trained {kind_label} ({'with' if args.wind_input else 'without'} wind input) on {len(split['train'])} "
         f"flights, validated on {len(split['validation'])}, held out {len(split['test'])} "
         f"({', '.join(Path(names[i]).name for i in split['test'])})"
     )

@@ -1,0 +1,87 @@
+"""Rotor speeds estimated from per-motor commands (training/rotor_estimate.py) and the 16-state model
+trained on them from ULogs: against our simulator's own logged rotor speeds."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+from ulog_writer import FlightSignals, write_flight_ulog
+
+from torch_gtddp.cli import evaluate as evaluate_cli
+from torch_gtddp.cli import train as train_cli
+from torch_gtddp.models.vehicles import vehicle_params
+from torch_gtddp.training.checkpoint import load_checkpoint
+from torch_gtddp.training.model import LearnedQuadrotorDynamics
+from torch_gtddp.training.rotor_estimate import estimated_rotor_log
+from torch_gtddp.training.thrust_map import ThrustMap
+
+VEHICLE = "rotorpy-hummingbird"
+P = vehicle_params(VEHICLE)
+W_MAX = P.rotor_speed_max
+# An ESC whose command x sets the rotor speed x w_max: each motor's specific thrust k_F (x w_max)^2 / m.
+TRUE_MAP = ThrustMap("motors", "quadratic", (P.thrust_coefficient * W_MAX**2 / P.mass, 0.0, 0.0))
+
+
+@pytest.fixture(scope="module")
+def flights():
+    from torch_gtddp.training.simulate import simulate_flights
+
+    return [log for log, _ in simulate_flights(4, seed=31, wind="constant", duration=2.0, progress=False)]
+
+
+def as_motor_log(log):
+    """The log as a real vehicle records it: the commands normalised, no rotor speeds."""
+    return dataclasses.replace(log, rotor_speeds=None, rotor_speeds_cmd=None, motor_cmd=log.rotor_speeds_cmd / W_MAX)
+
+
+def test_estimated_rotor_speeds_are_the_simulators_through_the_true_thrust_map(flights):
+    log = flights[0]
+    estimated = estimated_rotor_log(as_motor_log(log), TRUE_MAP, P)
+    torch.testing.assert_close(estimated.rotor_speeds_cmd, log.rotor_speeds_cmd, rtol=1e-12, atol=1e-9)
+    # rotorpy integrates the motors with RK45 at rtol 1e-3; the estimate is their exact solution. The
+    # first sample starts at the command rather than at the logged speed, a difference that decays by
+    # exp(-k_m dt) = exp(-2) a step: five steps on, below the integrator's own error.
+    torch.testing.assert_close(estimated.rotor_speeds[5:], log.rotor_speeds[5:], rtol=3e-3, atol=0.5)
+    # A log whose motors are numbered otherwise: motor_order maps them back.
+    order = (3, 1, 4, 2)  # the log's motor for each rotor
+    shuffled = torch.empty_like(log.rotor_speeds_cmd)
+    for rotor, motor in enumerate(order):
+        shuffled[:, motor - 1] = log.rotor_speeds_cmd[:, rotor]
+    renumbered = dataclasses.replace(as_motor_log(log), motor_cmd=shuffled / W_MAX)
+    again = estimated_rotor_log(renumbered, TRUE_MAP, P, motor_order=order)
+    torch.testing.assert_close(again.rotor_speeds_cmd, log.rotor_speeds_cmd, rtol=1e-12, atol=1e-9)
+    with pytest.raises(ValueError, match="motor_order"):
+        estimated_rotor_log(renumbered, TRUE_MAP, P, motor_order=(1, 1, 2, 3))
+
+
+def test_train_on_ulogs_with_per_motor_commands_and_a_preset_trains_the_16_state_model(flights, tmp_path, capsys):
+    for i, log in enumerate(flights):
+        x = (log.rotor_speeds_cmd / W_MAX).numpy()
+        signals = FlightSignals(log.t.numpy(), log.pos.numpy(), log.vel.numpy(), log.quat.numpy(),
+                                log.body_rates.numpy(), {"motor_cmd": x, "wind": log.wind.numpy()})  # fmt: skip
+        write_flight_ulog(tmp_path / f"flight_{i}.ulg", signals)
+    parser = argparse.ArgumentParser()
+    commands = parser.add_subparsers(dest="command", required=True)
+    train_cli.register(commands)
+    evaluate_cli.register(commands)
+    args = parser.parse_args(["train", "--logs", str(tmp_path), "--out", str(tmp_path / "model.pt"), "--rate", "100",
+                              "--vehicle", VEHICLE, "--command", "motors", "--wind-input", "--quiet"])  # fmt: skip
+    assert args.run(args) == 0
+    out = capsys.readouterr().out
+    assert "16-state model on estimated rotor speeds" in out and "rotor speeds estimated from the motors" in out
+    model, metadata = load_checkpoint(tmp_path / "model.pt")
+    assert isinstance(model, LearnedQuadrotorDynamics)
+    # The identified map is rotorpy's to a few percent at the hover command.
+    hover = torch.full((1, 4), math.sqrt(P.mass * 9.81 / (4 * P.thrust_coefficient)) / W_MAX, dtype=torch.float64)
+    fitted = ThrustMap.from_dict(metadata["training"]["rotor_estimate"]["thrust_map"])
+    assert float(fitted.specific_thrust(hover)) == pytest.approx(9.81, rel=0.03)
+    args = parser.parse_args(["evaluate", "--logs", str(tmp_path / "flight_3.ulg"), "--model",
+                              str(tmp_path / "model.pt")])  # fmt: skip
+    assert args.run(args) == 0
+    table = capsys.readouterr().out
+    assert "angular_accel_rmse" in table and np.isfinite(float(table.split("accel_rmse [m/s^2]")[1].split()[1]))
