@@ -468,7 +468,8 @@ def _tracking_game(path, omega, span, dt, R_u, R_v, adversary, adversary_kind, v
     params = vehicle_params(vehicle)
     factory = dict(dtype=dtype, device=device)
 
-    model = quadrotor_dynamics(model, vehicle, adversary_kind, **factory)
+    model = quadrotor_dynamics(model, vehicle, adversary_kind, task=f"figure8_problem(path={path!r}, model=...)",
+                               **factory)
     m_v_model = model_m_v(model)
     m_v = m_v_model if adversary else 0
 

@@ -47,7 +47,16 @@ from torch_gtddp.models.quadrotor import (
     rotation_matrix,
 )
 from torch_gtddp.models.vehicles import vehicle_params
-from torch_gtddp.training.features import FEATURE_DIM, INPUT_DIM, WIND_DIM, body_frame_features
+from torch_gtddp.training.features import (
+    AERO_PRODUCT_NAMES,
+    ALL_FEATURE_GROUPS,
+    BASIC_FEATURE_GROUPS,
+    INPUT_DIM,
+    WIND_DIM,
+    aero_products,
+    body_frame_features,
+    feature_columns,
+)
 
 FORMS = ("residual", "full")
 ACTIVATIONS = {"silu": nn.SiLU, "tanh": nn.Tanh, "softplus": nn.Softplus}
@@ -65,11 +74,18 @@ class LearnedModelConfig:
             kinematic and motor rows.
         form: "residual" (analytic model plus a learned correction) or "full" (learned
             accelerations).
-        hidden_sizes: widths of the MLP's hidden layers.
+        hidden_sizes: widths of the MLP's hidden layers; () for no network at all (the linear
+            head, if any, is then the whole learned part).
         activation: "silu", "tanh" or "softplus"; smooth, for continuous derivatives.
         wind_input: the features see the airspeed R^T (vel - wind) rather than R^T vel.
         adversary: "control" (v (4,) adds to u) or "wind" (v (3,) is the wind, m/s,
             world frame; needs wind_input).
+        features: the feature groups the network reads (`training.features.FEATURE_GROUPS`).
+        linear_head: add a linear map of the normalised ``aero_products`` (which must be
+            among the features) to the network's output, zero at the start: the drag terms
+            are linear in them, and a linear map extrapolates them beyond the airspeeds of
+            the training flights. The basic features stay out of it, where a linear trend
+            learned from one distribution of flights need not hold in another.
     """
 
     vehicle: str = "rotorpy-hummingbird"
@@ -78,6 +94,8 @@ class LearnedModelConfig:
     activation: str = "silu"
     wind_input: bool = False
     adversary: str = "control"
+    features: tuple[str, ...] = BASIC_FEATURE_GROUPS
+    linear_head: bool = False
 
     def __post_init__(self) -> None:
         if self.form not in FORMS:
@@ -91,23 +109,33 @@ class LearnedModelConfig:
                 "adversary: 'wind' needs wind_input=True (the model must see the wind), got wind_input=False"
             )
         sizes = tuple(self.hidden_sizes)
-        if not sizes or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in sizes):
-            raise ValueError(f"hidden_sizes: expected a non-empty tuple of positive ints, got {self.hidden_sizes!r}")
+        if not all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in sizes):
+            raise ValueError(f"hidden_sizes: expected a tuple of positive ints, got {self.hidden_sizes!r}")
         object.__setattr__(self, "hidden_sizes", sizes)
+        groups = tuple(self.features)
+        feature_columns(groups)  # raises ValueError naming an unknown group
+        object.__setattr__(self, "features", tuple(g for g in ALL_FEATURE_GROUPS if g in groups))
         if not isinstance(self.wind_input, bool):
             raise ValueError(f"wind_input: expected a bool, got {self.wind_input!r}")
+        if not isinstance(self.linear_head, bool):
+            raise ValueError(f"linear_head: expected a bool, got {self.linear_head!r}")
+        if self.linear_head and "aero_products" not in self.features:
+            raise ValueError("linear_head: the linear head reads the aero_products, which features must include")
         vehicle_params(self.vehicle)  # raises ValueError naming an unknown vehicle
 
     def to_dict(self) -> dict:
         """JSON-ready dict; `LearnedModelConfig(**d)` rebuilds it."""
         d = asdict(self)
         d["hidden_sizes"] = list(self.hidden_sizes)
+        d["features"] = list(self.features)
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "LearnedModelConfig":
         d = dict(d)
         d["hidden_sizes"] = tuple(d.get("hidden_sizes", ()))
+        # Checkpoints written before the feature groups existed read the basic features.
+        d["features"] = tuple(d.get("features", BASIC_FEATURE_GROUPS))
         return cls(**d)
 
 
@@ -135,19 +163,21 @@ class LearnedQuadrotorDynamics(nn.Module):
             raise ValueError(f"config: expected a LearnedModelConfig, got {type(config).__name__}")
         self.config = config
         self.analytic = QuadrotorDynamics(vehicle_params(config.vehicle))
-        layers: list[nn.Module] = []
-        width = FEATURE_DIM
-        for size in config.hidden_sizes:
-            layers += [nn.Linear(width, size, dtype=torch.float64), ACTIVATIONS[config.activation]()]
-            width = size
-        last = nn.Linear(width, OUTPUT_DIM, dtype=torch.float64)
-        if config.form == "residual":
-            # Start as the analytic model (plus the mean residual, through output_mean).
-            nn.init.zeros_(last.weight)
-            nn.init.zeros_(last.bias)
-        self.network = nn.Sequential(*layers, last)
-        self.register_buffer("feature_mean", torch.zeros(FEATURE_DIM, dtype=torch.float64))
-        self.register_buffer("feature_scale", torch.ones(FEATURE_DIM, dtype=torch.float64))
+        columns = feature_columns(config.features)
+        self.register_buffer("feature_index", torch.tensor(columns, dtype=torch.long), persistent=False)
+        feature_dim = len(columns)
+        self.network = mlp(feature_dim, config.hidden_sizes, OUTPUT_DIM, ACTIVATIONS[config.activation],
+                           zero_last=config.form == "residual")  # fmt: skip
+        # The columns of the aero products among the features read (they come last).
+        self.linear_columns = slice(feature_dim - len(AERO_PRODUCT_NAMES), feature_dim)
+        if config.linear_head:
+            self.linear_head = nn.Linear(len(AERO_PRODUCT_NAMES), OUTPUT_DIM, dtype=torch.float64)
+            nn.init.zeros_(self.linear_head.weight)
+            nn.init.zeros_(self.linear_head.bias)
+        else:
+            self.linear_head = None
+        self.register_buffer("feature_mean", torch.zeros(feature_dim, dtype=torch.float64))
+        self.register_buffer("feature_scale", torch.ones(feature_dim, dtype=torch.float64))
         self.register_buffer("output_mean", torch.zeros(OUTPUT_DIM, dtype=torch.float64))
         self.register_buffer("output_scale", torch.ones(OUTPUT_DIM, dtype=torch.float64))
         self.register_buffer("wind", torch.zeros(WIND_DIM, dtype=torch.float64), persistent=False)
@@ -165,12 +195,13 @@ class LearnedQuadrotorDynamics(nn.Module):
         """Set the buffers: network input = (features - mean) / scale, output = net * scale + mean.
 
         Args:
-            feature_mean, feature_scale: (17,); scales > 0.
+            feature_mean, feature_scale: (F,), F the number of features read (17 for all); scales > 0.
             output_mean, output_scale: (6,) body-frame (accel, angular accel); scales > 0.
         """
+        feature_dim = self.feature_mean.shape[0]
         for name, value, size in (
-            ("feature_mean", feature_mean, FEATURE_DIM),
-            ("feature_scale", feature_scale, FEATURE_DIM),
+            ("feature_mean", feature_mean, feature_dim),
+            ("feature_scale", feature_scale, feature_dim),
             ("output_mean", output_mean, OUTPUT_DIM),
             ("output_scale", output_scale, OUTPUT_DIM),
         ):
@@ -198,6 +229,15 @@ class LearnedQuadrotorDynamics(nn.Module):
         return other
 
     # ------------------------------------------------------------------ dynamics
+    def features(self, x: Tensor, u_in: Tensor, wind: Tensor) -> Tensor:
+        """The features the network reads (the config's groups), before normalisation. (..., F)."""
+        features = body_frame_features(x, u_in, wind)
+        if "aero_products" in self.config.features:
+            features = torch.cat((features, aero_products(features)), dim=-1)
+        if self.feature_index.shape[0] == features.shape[-1]:
+            return features
+        return features.index_select(-1, self.feature_index)
+
     def learned_accelerations(self, x: Tensor, u_in: Tensor, wind: Tensor) -> Tensor:
         """The network's output in physical units: (..., 6) = body-frame (accel, angular accel).
 
@@ -206,9 +246,12 @@ class LearnedQuadrotorDynamics(nn.Module):
         """
         if not self.config.wind_input:
             wind = torch.zeros_like(wind)  # the model was built blind to the wind
-        features = body_frame_features(x, u_in, wind)
+        features = self.features(x, u_in, wind)
         normalised = (features - self.feature_mean) / self.feature_scale
-        return self.network(normalised) * self.output_scale + self.output_mean
+        raw = self.network(normalised)
+        if self.linear_head is not None:
+            raw = raw + self.linear_head(normalised[..., self.linear_columns])
+        return raw * self.output_scale + self.output_mean
 
     def state_derivative(self, x: Tensor, u_in: Tensor, wind: Tensor) -> Tensor:
         """dx/dt for an input entering the vehicle and an explicit wind.
@@ -256,6 +299,35 @@ class LearnedQuadrotorDynamics(nn.Module):
 
     def extra_repr(self) -> str:
         return f"config={self.config}"
+
+
+class NoNetwork(nn.Module):
+    """The network of a model without one: zeros (..., outputs), no parameters."""
+
+    def __init__(self, outputs: int) -> None:
+        super().__init__()
+        self.outputs = outputs
+
+    def forward(self, features: Tensor) -> Tensor:
+        # zeros_like keeps dtype, device and vmap's batching of the input.
+        return torch.zeros_like(features[..., :1]).expand(*features.shape[:-1], self.outputs)
+
+
+def mlp(inputs: int, hidden_sizes: tuple[int, ...], outputs: int, activation, *, zero_last: bool) -> nn.Module:
+    """A float64 MLP (a `NoNetwork` for ``hidden_sizes == ()``); a zero last layer starts a residual at 0."""
+    if not hidden_sizes:
+        return NoNetwork(outputs)
+    layers: list[nn.Module] = []
+    width = inputs
+    for size in hidden_sizes:
+        layers += [nn.Linear(width, size, dtype=torch.float64), activation()]
+        width = size
+    last = nn.Linear(width, outputs, dtype=torch.float64)
+    if zero_last:
+        # Start as the analytic model (plus the mean residual, through output_mean).
+        nn.init.zeros_(last.weight)
+        nn.init.zeros_(last.bias)
+    return nn.Sequential(*layers, last)
 
 
 def freeze(model: LearnedQuadrotorDynamics) -> LearnedQuadrotorDynamics:
