@@ -17,13 +17,13 @@ import sys
 
 import numpy as np
 
+from torch_gtddp.flight.rotorpy_bridge import rotorpy_quad_params
 from torch_gtddp.models.quadrotor import QuadrotorDynamics
 from torch_gtddp.models.vehicles import vehicle_params
 from torch_gtddp.training.dataset import central_differences, flight_tensors
 from torch_gtddp.training.evaluate import one_step_errors
 from torch_gtddp.training.logs import load_logs
 from torch_gtddp.training.rollout import analytic_derivative
-from torch_gtddp.training.simulate import rotorpy_quad_params
 
 
 def rms(errors: np.ndarray) -> float:

@@ -7,12 +7,13 @@ import math
 import pytest
 import torch
 
+from torch_gtddp.flight.rotorpy_bridge import quaternion_from_euler_zxy
 from torch_gtddp.models.quadrotor import QuadrotorDynamics, rotation_matrix
 from torch_gtddp.models.vehicles import vehicle_params
 from torch_gtddp.training.checkpoint import FORMAT, load_checkpoint, load_model, save_model
 from torch_gtddp.training.dataset import flight_tensors, one_step_samples, rollout_windows, split_flights
 from torch_gtddp.training.fit import TrainingOptions, train_model
-from torch_gtddp.training.logs import FlightLog, quaternion_from_euler_zxy
+from torch_gtddp.training.logs import FlightLog
 from torch_gtddp.training.model import LearnedModelConfig, LearnedQuadrotorDynamics, freeze
 from torch_gtddp.training.rollout import analytic_derivative, rollout_held_inputs
 

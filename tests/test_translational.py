@@ -15,6 +15,7 @@ from ulog_writer import FlightSignals, write_flight_ulog
 from torch_gtddp.cli import evaluate as evaluate_cli
 from torch_gtddp.cli import solve as solve_cli
 from torch_gtddp.cli import train as train_cli
+from torch_gtddp.flight.rotorpy_bridge import quaternion_from_euler_zxy
 from torch_gtddp.models.figure8 import figure8_problem
 from torch_gtddp.models.quadrotor import rotation_matrix
 from torch_gtddp.models.quadrotor_flip import quadrotor_flip_problem
@@ -25,7 +26,7 @@ from torch_gtddp.solver.solve import solve
 from torch_gtddp.training.checkpoint import load_checkpoint, save_model
 from torch_gtddp.training.evaluate import evaluate_models
 from torch_gtddp.training.fit import TrainingOptions
-from torch_gtddp.training.logs import FlightLog, quaternion_from_euler_zxy
+from torch_gtddp.training.logs import FlightLog
 from torch_gtddp.training.model import LearnedModelConfig, LearnedQuadrotorDynamics, freeze
 from torch_gtddp.training.thrust_map import ThrustMap
 from torch_gtddp.training.translational import LearnedTranslationalDynamics, TranslationalConfig

@@ -46,20 +46,25 @@ import json
 import math
 import time
 from dataclasses import dataclass
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 
-from torch_gtddp.models.vehicles import VEHICLES, vehicle_params
+from torch_gtddp.flight.rotorpy_bridge import (
+    DRYDEN_ALTITUDE,
+    DRYDEN_PRE_RUN,
+    build_wind,
+    rotorpy_modules,
+    rotorpy_quad_params,
+    rotorpy_version,
+)
+from torch_gtddp.models.vehicles import VEHICLES
 from torch_gtddp.training.logs import FlightLog, log_from_arrays, save_log
 
 WIND_KINDS = ("none", "constant", "dryden", "mixed", "windy")
 PATH_KINDS = ("circle", "figure_eight", "minsnap", "hover")
 FILE_FORMATS = ("npz", "csv")
 MAX_ATTEMPTS = 10
-DRYDEN_PRE_RUN = 60.0  # s, five horizontal time constants
-DRYDEN_ALTITUDE = 2.0  # m, sets the Dryden length scales
 SPEED_LIMIT = 20.0  # m/s per axis, rotorpy's safety_exit
 SPIN_LIMIT = 100.0  # rad/s per axis, rotorpy's safety_exit
 SETTINGS_FILE = "settings.json"
@@ -137,66 +142,6 @@ def mil_gust_std(intensity: str, altitude: float = DRYDEN_ALTITUDE) -> list[floa
     sigma_w = 0.1 * MIL_W20_KNOTS[intensity] * KNOT
     sigma_horizontal = sigma_w / (0.177 + 0.000823 * altitude / FOOT) ** 0.4
     return [sigma_horizontal, sigma_horizontal, sigma_w]
-
-
-def _rotorpy():
-    """Import rotorpy lazily: it is an optional dependency."""
-    try:
-        import rotorpy  # noqa: F401
-        from rotorpy.controllers.quadrotor_control import SE3Control
-        from rotorpy.vehicles.hummingbird_params import quad_params
-        from rotorpy.vehicles.multirotor import Multirotor
-    except ImportError as error:
-        raise ImportError(
-            f"simulating flights needs rotorpy: pip install 'torch-gtddp[sim]' (or pip install rotorpy) ({error})"
-        ) from error
-    return Multirotor, SE3Control, quad_params
-
-
-def rotorpy_version() -> str:
-    try:
-        return metadata.version("rotorpy")
-    except metadata.PackageNotFoundError:
-        return "unknown"
-
-
-def rotorpy_quad_params(vehicle: str) -> dict:
-    """rotorpy's parameter dict for one of our vehicles.
-
-    Starts from rotorpy's hummingbird dict (for the keys we do not model, such as its
-    controller gains) and writes our preset's physical numbers over it; for
-    ``rotorpy-hummingbird`` the result equals rotorpy's own dict (tests/test_vehicles.py
-    checks that the preset matches it).
-    """
-    _, _, base = _rotorpy()
-    p = vehicle_params(vehicle)
-    params = dict(base)
-    params.update(
-        mass=p.mass,
-        Ixx=p.inertia_xx,
-        Iyy=p.inertia_yy,
-        Izz=p.inertia_zz,
-        Ixy=0.0,
-        Iyz=0.0,
-        Ixz=0.0,
-        num_rotors=4,
-        rotor_pos={f"r{i + 1}": np.array([x, y, 0.0]) for i, (x, y) in enumerate(p.rotor_positions)},
-        rotor_directions=np.array(p.rotor_directions),
-        c_Dx=p.parasitic_drag[0],
-        c_Dy=p.parasitic_drag[1],
-        c_Dz=p.parasitic_drag[2],
-        k_eta=p.thrust_coefficient,
-        k_m=p.moment_coefficient,
-        k_d=p.rotor_drag_coefficient,
-        k_z=p.induced_inflow_coefficient,
-        k_h=p.translational_lift_coefficient,
-        k_flap=p.flapping_coefficient,
-        tau_m=1.0 / p.motor_gain,
-        rotor_speed_min=p.rotor_speed_min,
-        rotor_speed_max=p.rotor_speed_max,
-        motor_noise_std=0.0,
-    )
-    return params
 
 
 # ------------------------------------------------------------------ drawing settings
@@ -323,52 +268,6 @@ def build_trajectory(path: dict):
     return HoverTraj(x0=np.array(path["x0"]))
 
 
-def dryden_unit_std(dt: float, altitude: float = DRYDEN_ALTITUDE) -> np.ndarray:
-    """Stationary standard deviation (3,) [m/s] of rotorpy's Dryden gust per unit ``sig_wind`` at step dt.
-
-    rotorpy's filter (rotorpy/wind/dryden_utils.py, ``GustModelBase.run``) is
-    ``C1 y_k = C4 u_k + C5 u_k-1 + C6 u_k-2 - C2 y_k-1 - C3 y_k-2`` with u uniform on [-1, 1]
-    (variance 1/3); the output variance is 1/3 times the sum of the squared impulse response.
-    """
-    from rotorpy.wind.dryden_utils import DrydenWind
-    from scipy.signal import lfilter
-
-    wind = DrydenWind(0.0, 0.0, 0.0, 1.0, 1.0, 1.0, altitude)
-    stds = []
-    for gust in (wind.wx_gust, wind.wy_gust, wind.wz_gust):
-        if dt > gust.dt:
-            raise ValueError(f"rate: the Dryden filter needs a step <= {gust.dt} s, got {dt}")
-        c1 = 1.0 + 2 * gust.delta / dt + 4 * gust.gamma / dt**2
-        c2 = 2.0 - 8 * gust.gamma / dt**2
-        c3 = 1.0 - 2 * gust.delta / dt + 4 * gust.gamma / dt**2
-        b = np.array([gust.alpha + 2 * gust.beta / dt, 2 * gust.alpha, gust.alpha - 2 * gust.beta / dt]) / c1
-        impulse = np.zeros(int(400.0 / dt))  # 400 s: far beyond the ~12 s time constant
-        impulse[0] = 1.0
-        response = lfilter(b, [1.0, c2 / c1, c3 / c1], impulse)
-        stds.append(math.sqrt(np.sum(response**2) / 3.0))
-    return np.array(stds)
-
-
-def build_wind(wind: dict, dt: float):
-    """The rotorpy wind object of `draw_wind`'s settings; a Dryden gust comes pre-run.
-
-    Uses numpy's global generator (as rotorpy's Dryden filter does); seed it first.
-    """
-    from rotorpy.wind.default_winds import ConstantWind, NoWind
-
-    if wind["kind"] == "none":
-        return NoWind()
-    if wind["kind"] == "constant":
-        return ConstantWind(*wind["wind"])
-    from rotorpy.wind.dryden_winds import DrydenGust
-
-    sig_wind = np.array(wind["gust_std"]) / dryden_unit_std(dt, wind["altitude"])
-    gust = DrydenGust(dt=dt, avg_wind=np.array(wind["avg_wind"]), sig_wind=sig_wind, altitude=wind["altitude"])
-    for _ in range(round(wind["pre_run_s"] / dt)):
-        gust.update(0.0, None)
-    return gust
-
-
 # ------------------------------------------------------------------ flying
 def fly(
     path: dict, wind: dict, *, quad_params: dict, duration: float, rate: float, source: str, settle: float = 0.0
@@ -382,7 +281,7 @@ def fly(
         the log, ``round(duration * rate) + 1`` samples at t_k = k / rate, counted from the
         end of the settling.
     """
-    Multirotor, SE3Control, _ = _rotorpy()
+    Multirotor, SE3Control, _ = rotorpy_modules()
     dt = 1.0 / rate
     skip = round(settle * rate)
     count = round(duration * rate) + 1 + skip

@@ -1,0 +1,157 @@
+"""``python -m torch_gtddp fly PATH``: fly a controller in closed loop on a tracking path, R runs, and report."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from torch_gtddp.flight.cases import CONTROLLERS, TRUTHS, FlightCase, case_settings, fly_case, reference_positions
+from torch_gtddp.flight.rotorpy_bridge import WIND_KINDS, Wind
+from torch_gtddp.models.figure8 import PATHS
+from torch_gtddp.robustness.statistics import mean_confidence_interval
+
+OUTPUTS = ("paths.png", "tracking_error.png", "rotor_speeds.png", "latency.png")
+
+
+def register(commands: argparse._SubParsersAction) -> None:
+    """Add the ``fly`` command to the command line's subcommands."""
+    f = commands.add_parser("fly", help="fly a controller (MPC, an offline policy, or rotorpy's SE3) in closed loop",
+                            description=__doc__)
+    f.add_argument("path", help=f"the path to track: {', '.join(PATHS)}")
+    f.add_argument("--controller", default="mpc", help=f"one of {', '.join(CONTROLLERS)} (default mpc)")
+    f.add_argument("--no-adversary", action="store_true", help="DDP instead of GT-DDP")
+    f.add_argument("--Rv", type=float, default=None, help="the game's R_v in units of R_u (default: the path's, 20)")
+    f.add_argument("--horizon", type=float, default=1.0, help="MPC horizon [s] (a multiple of --dt)")
+    f.add_argument("--resolve-every", type=int, default=1, help="control steps between MPC solves")
+    f.add_argument("--iterations", type=int, default=1, help="MPC iterations per solve (0: to convergence)")
+    f.add_argument("--estimator", choices=("on", "off"), default="on", help="the MPC's disturbance estimate")
+    f.add_argument("--bandwidth", type=float, default=FlightCase.bandwidth, help="the estimate's corner [rad/s]")
+    f.add_argument("--model", default=None, help="plan on a learned model (a train checkpoint)")
+    f.add_argument("--truth", default="rotorpy-batched", help=f"one of {', '.join(TRUTHS)} (default rotorpy-batched)")
+    f.add_argument("--wind", default="none", help=f"one of {', '.join(WIND_KINDS)}")
+    f.add_argument("--wind-vector", type=float, nargs="+", default=None, metavar="V",
+                   help="X Y Z: the constant wind, or the mean of the gusts or the sinusoid [m/s]")
+    f.add_argument("--gust-intensity", type=float, nargs="+", default=None, metavar="S",
+                   help="X Y Z: the Dryden gusts' standard deviation, or the sinusoid's amplitude [m/s]")
+    f.add_argument("--gust-frequency", type=float, nargs="+", default=None, metavar="F",
+                   help="X Y Z: the sinusoid's frequency [Hz] (default 0.2 each)")
+    f.add_argument("--mass-scale", type=float, default=1.0, help="the flown vehicle's mass over the model's")
+    f.add_argument("--sling", action="store_true", help="21 %% of the mass on a 0.57 m cable (our own model)")
+    f.add_argument("--runs", type=int, default=1, help="runs (different start errors and gusts)")
+    f.add_argument("--seed", type=int, default=0, help="seed of the start errors and gusts")
+    f.add_argument("--start-error", type=float, default=0.05, help="start position error per axis, std [m]")
+    f.add_argument("--duration", type=float, default=None, help="flight time [s] (default: one period)")
+    f.add_argument("--dt", type=float, default=0.01, help="control step [s]")
+    f.add_argument("--out", type=Path, default=None, help="folder for the PNGs")
+    f.add_argument("--json", type=Path, default=None, help="write the figures of the runs to this JSON file")
+    f.add_argument("--overwrite", action="store_true", help="replace existing PNGs / JSON")
+    f.add_argument("--quiet", action="store_true", help="no progress bar")
+    f.set_defaults(run=run)
+
+
+def _three(name: str, values: list[float] | None, default=(0.0, 0.0, 0.0)) -> tuple[float, float, float]:
+    if values is None:
+        return default
+    if len(values) != 3:
+        raise ValueError(f"--{name}: expected 3 components X Y Z, got {len(values)}")
+    return tuple(values)
+
+
+def build_case(args: argparse.Namespace) -> FlightCase:
+    """The `FlightCase` of the command line's flags; a ValueError names the bad one."""
+    if args.wind not in WIND_KINDS:
+        raise ValueError(f"--wind: expected one of {WIND_KINDS}, got {args.wind!r}")
+    vector = _three("wind-vector", args.wind_vector)
+    intensity = _three("gust-intensity", args.gust_intensity)
+    frequency = _three("gust-frequency", args.gust_frequency, (0.2, 0.2, 0.2))
+    if args.wind in ("none",) and (args.wind_vector or args.gust_intensity):
+        raise ValueError("--wind-vector, --gust-intensity: given with --wind none")
+    wind = Wind(kind=args.wind, vector=vector, intensity=intensity, frequency=frequency)
+    if args.runs < 1:
+        raise ValueError(f"--runs: expected an integer >= 1, got {args.runs}")
+    if args.iterations < 0:
+        raise ValueError(f"--iterations: expected an integer >= 0 (0: to convergence), got {args.iterations}")
+    if args.path not in PATHS:
+        raise ValueError(f"path: expected one of {tuple(PATHS)}, got {args.path!r}")
+    if args.controller not in CONTROLLERS:
+        raise ValueError(f"--controller: expected one of {CONTROLLERS}, got {args.controller!r}")
+    try:
+        return FlightCase(path=args.path, controller=args.controller, adversary=not args.no_adversary, R_v=args.Rv,
+                          horizon=args.horizon, resolve_every=args.resolve_every,
+                          iterations=None if args.iterations == 0 else args.iterations,
+                          estimator=args.estimator == "on", bandwidth=args.bandwidth, model=args.model,
+                          truth=args.truth, wind=wind, mass_scale=args.mass_scale, sling=args.sling, runs=args.runs,
+                          seed=args.seed, start_error=args.start_error, duration=args.duration, dt=args.dt)
+    except ValueError as error:  # FlightCase names its field; say which flag that is
+        raise ValueError(f"--{str(error).split(':')[0].replace('_', '-')}: {str(error).split(':', 1)[1].strip()}"
+                         if ":" in str(error) else str(error)) from error
+
+
+def flight_report(flight, case: FlightCase) -> dict:
+    """The JSON figures of a flight: per-run RMSE, its mean and 95 % CI, crashes, latency."""
+    rmse = flight.rmse
+    finite = rmse[~flight.crashed]
+    report = {
+        "controller": case.label,
+        "truth": flight.truth,
+        "runs": flight.runs,
+        "rmse_m": [None if not math.isfinite(v) else v for v in rmse.tolist()],
+        "rmse_mean_m": float(finite.mean()) if finite.numel() else None,
+        "rmse_ci95_m": None,
+        "crashed": int(flight.crashed.sum()),
+        "crashed_runs": flight.crashed.nonzero().flatten().tolist(),
+        "wall_time_s": flight.wall_time_s,
+        "case": case_settings(case),
+    }
+    if finite.numel() >= 2:
+        ci = mean_confidence_interval(finite)
+        report["rmse_ci95_m"] = [ci.low, ci.high]
+    latency = flight.stats.get("latency_ms")
+    if latency:
+        values = np.asarray(latency)
+        report["latency_ms"] = {"p50": float(np.percentile(values, 50)), "p99": float(np.percentile(values, 99)),
+                                "max": float(values.max()), "solves": int(values.size),
+                                "per_run_p50": float(np.percentile(values, 50)) / flight.runs}
+    if "failures" in flight.stats:
+        report["solve_failures"] = flight.stats["failures"]
+    return report
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        case = build_case(args)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    planned = ([args.out / name for name in OUTPUTS] if args.out else []) + ([args.json] if args.json else [])
+    clash = [p for p in planned if p.exists()]
+    if clash and not args.overwrite:
+        print(f"error: would overwrite {', '.join(map(str, clash))}; pass --overwrite", file=sys.stderr)
+        return 2
+    flight = fly_case(case, progress=not args.quiet)
+    report = flight_report(flight, case)
+    ci = report["rmse_ci95_m"]
+    mean = report["rmse_mean_m"]
+    print(f"{case.label} on {case.path} in {flight.truth}, wind {case.wind.kind}: {flight.runs} runs, "
+          f"{report['crashed']} crashed, {flight.wall_time_s:.1f} s")
+    print("position RMSE [m]: " + ("-" if mean is None else f"{mean:.4f}")
+          + ("" if ci is None else f" [{ci[0]:.4f}, {ci[1]:.4f}] (95 % CI)"))
+    if "latency_ms" in report:
+        lat = report["latency_ms"]
+        print(f"solve step: median {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms for {flight.runs} runs")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=2))
+        print(f"wrote {args.json}")
+    if args.out:
+        from torch_gtddp.flight.plots import plot_flight
+
+        target = reference_positions(case, flight.t).numpy()
+        for path in plot_flight(flight, target, args.out, f"{case.label} on {case.path}"):
+            print(f"wrote {path}")
+    return 0

@@ -1,0 +1,213 @@
+"""A quadrotor flight case in one frozen dataclass: the path, the controller, the truth and the wind, and `fly_case`.
+
+The command line's ``fly``, the robustness study and the MPC examples all describe their
+flights as `FlightCase` values and fly them with `fly_case`, so that a case means the same
+everywhere and its outcome depends on its fields only (its seed draws the start errors and
+the gusts of every run; the same seed gives every controller the same runs).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from torch_gtddp.feedback_policy import FeedbackPolicy
+from torch_gtddp.flight.controllers import MotorCommands, SE3Controller, quadrotor_policy_controller
+from torch_gtddp.flight.rotorpy_bridge import Wind, wind_series
+from torch_gtddp.flight.runner import Flight, fly
+from torch_gtddp.flight.truths import BatchedRotorpyTruth, RotorpyTruth, quadrotor_model_truth
+from torch_gtddp.models.figure8 import PATHS, figure8_problem, figure8_task
+from torch_gtddp.models.payload import SlingLoad
+from torch_gtddp.models.quadrotor import QuadrotorDynamics
+from torch_gtddp.models.registry import PROBLEMS
+from torch_gtddp.models.vehicles import vehicle_params
+from torch_gtddp.mpc import EstimatorOptions, MPCController, MPCOptions
+from torch_gtddp.solver.solve import solve
+
+CONTROLLERS = ("mpc", "policy", "se3")
+TRUTHS = ("rotorpy", "rotorpy-batched", "model")
+VEHICLE = "rotorpy-hummingbird"
+
+
+@dataclass(frozen=True)
+class FlightCase:
+    """R closed-loop runs of one controller on one path, in one truth and wind.
+
+    Attributes:
+        path: "figure8", "inclined_circle" or "hover" (`torch_gtddp.models.figure8.PATHS`).
+        controller: "mpc" (receding-horizon GT-DDP, or DDP with ``adversary=False``),
+            "policy" (the offline solve over the flight, flown with its gains) or "se3"
+            (rotorpy's SE3Control).
+        adversary: GT-DDP (True, the control-channel game at ``R_v``) or DDP.
+        R_v: the game's weight in units of R_u; None: the path's default (20).
+        horizon, resolve_every, iterations, estimator: the MPC's (`MPCOptions`); the
+            estimate (with its steady target) is on unless ``estimator`` is False, its corner
+            ``bandwidth`` [rad/s].
+        model: a learned model to plan on (a ``train`` checkpoint); None: the analytic model.
+        truth: "rotorpy-batched" (rotorpy's BatchedMultirotor, dopri5), "rotorpy" (its
+            Multirotor run by run, RK45) or "model" (our analytic model, RK4).
+        wind: the wind of every run (gusts differ per run).
+        mass_scale: the flown vehicle's mass over the modelled one (1.21: +21 %).
+        sling: fly the vehicle with ``sling_ratio`` of its mass on a ``sling_length`` m cable
+            (our own model: rotorpy has none), instead of the truth above.
+        runs, seed: runs, and the seed of their start errors and gusts.
+        start_error: standard deviation of each run's initial position error per axis [m].
+        duration: flight time [s]; None: one period of the path.
+        dt: the control step [s] (the rate is 1 / dt).
+    """
+
+    path: str = "figure8"
+    controller: str = "mpc"
+    adversary: bool = True
+    R_v: float | None = None
+    horizon: float = 1.0
+    resolve_every: int = 1
+    iterations: int | None = 1
+    estimator: bool = True
+    bandwidth: float = EstimatorOptions().bandwidth
+    model: str | None = None
+    truth: str = "rotorpy-batched"
+    wind: Wind = Wind()
+    mass_scale: float = 1.0
+    sling: bool = False
+    sling_ratio: float = 0.21
+    sling_length: float = 0.57
+    runs: int = 1
+    seed: int = 0
+    start_error: float = 0.05
+    duration: float | None = None
+    dt: float = 0.01
+
+    def __post_init__(self) -> None:
+        if self.path not in PATHS:
+            raise ValueError(f"path: expected one of {tuple(PATHS)}, got {self.path!r}")
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller: expected one of {CONTROLLERS}, got {self.controller!r}")
+        if self.truth not in TRUTHS:
+            raise ValueError(f"truth: expected one of {TRUTHS}, got {self.truth!r}")
+        if not isinstance(self.runs, int) or isinstance(self.runs, bool) or self.runs < 1:
+            raise ValueError(f"runs: expected an integer >= 1, got {self.runs!r}")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed: expected an integer >= 0, got {self.seed!r}")
+        if not isinstance(self.wind, Wind):
+            raise ValueError(f"wind: expected a Wind, got {type(self.wind).__name__}")
+        for name in ("start_error", "mass_scale", "dt", "horizon", "bandwidth"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
+        steps = self.horizon / self.dt
+        if self.controller == "mpc" and (abs(steps - round(steps)) > 1e-9 * max(1.0, steps) or round(steps) < 1):
+            raise ValueError(f"horizon: expected a whole multiple of dt = {self.dt!r} s, got {self.horizon!r} s")
+        if self.duration is not None and not (math.isfinite(self.duration) and self.duration >= self.dt):
+            raise ValueError(f"duration: expected at least one step of {self.dt} s, got {self.duration!r}")
+
+    @property
+    def flight_time(self) -> float:
+        """The flight's length [s]: ``duration``, or one period of the path to a whole dt below."""
+        if self.duration is not None:
+            return self.duration
+        _, period, omega = PATHS[self.path]
+        return self.dt * math.floor(period(omega) / self.dt + 1e-9)
+
+    @property
+    def label(self) -> str:
+        """A short name of the controller: "SE3", "DDP policy", "GT-DDP-MPC (estimate)", ..."""
+        if self.controller == "se3":
+            return "SE3"
+        player = "GT-DDP" if self.adversary else "DDP"
+        if self.controller == "policy":
+            return f"{player} policy"
+        return f"{player}-MPC ({'estimate' if self.estimator else 'no estimate'})"
+
+
+def reference_positions(case: FlightCase, times: Tensor) -> Tensor:
+    """The path's positions (T, 3) at ``times`` (T,)."""
+    position, _, omega = PATHS[case.path]
+    return position(torch.as_tensor(times, dtype=torch.float64), omega=omega)
+
+
+def start_states(case: FlightCase) -> Tensor:
+    """Every run's first state (R, 16): the path's flatness target at t = 0, its position moved
+    by N(0, start_error^2) per axis from the case's seed."""
+    task = figure8_task(path=case.path, duration=case.dt * 4, dt=case.dt, adversary=False, vehicle=VEHICLE)
+    x0 = task.reference(torch.zeros(1, dtype=torch.float64))[0].expand(case.runs, 16).clone()
+    rng = np.random.default_rng(case.seed)
+    x0[:, :3] += torch.from_numpy(case.start_error * rng.standard_normal((case.runs, 3)))
+    return x0
+
+
+def run_seeds(case: FlightCase) -> list[int]:
+    """One seed per run for its gusts, from the case's seed."""
+    return [int(s) for s in np.random.default_rng(case.seed + 1).integers(0, 2**31, case.runs)]
+
+
+def _planning_model(case: FlightCase):
+    if case.model is None:
+        return None
+    from torch_gtddp.training.checkpoint import load_model
+
+    return load_model(case.model)
+
+
+def sample_times(case: FlightCase) -> Tensor:
+    """The flight's sample times (T,): every dt over ``flight_time``."""
+    return case.dt * torch.arange(int(round(case.flight_time / case.dt)) + 1, dtype=torch.float64)
+
+
+def build_controller(case: FlightCase, runs: int):
+    """The case's controller for ``runs`` runs, in rotor-speed commands."""
+    mixer = QuadrotorDynamics(vehicle_params(VEHICLE))
+    if case.controller == "se3":
+        return SE3Controller(lambda t: reference_positions(case, t), VEHICLE, times=sample_times(case))
+    model = _planning_model(case)
+    R_v = PROBLEMS[case.path if case.path in PROBLEMS else "figure8"].defaults["R_v"] if case.R_v is None else case.R_v
+    integrator = vehicle_params(VEHICLE).stable_integrator(case.dt)
+    if case.controller == "policy":
+        spec = PROBLEMS["figure8"]
+        problem = figure8_problem(path=case.path, dt=case.dt, t_f=case.flight_time, adversary=case.adversary,
+                                  R_v=R_v, vehicle=VEHICLE, model=model)
+        options = spec.solver_options("discrete", {"dt": case.dt, "vehicle": VEHICLE}, integrator=integrator)
+        result = solve(problem, options=options)
+        return quadrotor_policy_controller(FeedbackPolicy.from_result(result), mixer, name=case.label)
+    task = figure8_task(path=case.path, duration=case.flight_time + case.horizon + 4 * case.dt, dt=case.dt,
+                        adversary=case.adversary, R_v=R_v, vehicle=VEHICLE, model=model)
+    base = MPCOptions()
+    options = MPCOptions(horizon=case.horizon, resolve_every=case.resolve_every, iterations=case.iterations,
+                         estimator=EstimatorOptions(bandwidth=case.bandwidth) if case.estimator else None,
+                         solver=dataclasses.replace(base.solver, integrator=integrator))
+    controller = MPCController(task, options, runs=runs)
+    controller.name = case.label
+    return MotorCommands(controller, mixer)
+
+
+def build_truth(case: FlightCase):
+    """The case's truth simulator."""
+    if case.sling:
+        return quadrotor_model_truth(SlingLoad(QuadrotorDynamics(vehicle_params(VEHICLE)), case.sling_ratio,
+                                               case.sling_length), substeps=5)
+    if case.truth == "model":
+        return quadrotor_model_truth(QuadrotorDynamics(vehicle_params(VEHICLE)), substeps=4)
+    if case.truth == "rotorpy":
+        return RotorpyTruth(VEHICLE, mass_scale=case.mass_scale)
+    return BatchedRotorpyTruth(VEHICLE, mass_scale=case.mass_scale)
+
+
+def fly_case(case: FlightCase, *, progress: bool = False) -> Flight:
+    """Fly the case's runs; the flight's ``rmse`` is each run's position RMSE against the path."""
+    wind = wind_series(case.wind, sample_times(case).numpy(), run_seeds(case))
+    flight = fly(build_controller(case, case.runs), build_truth(case), start_states(case), duration=case.flight_time,
+                 rate=1.0 / case.dt, exogenous=wind, reference=lambda t: reference_positions(case, t),
+                 progress=progress)
+    return dataclasses.replace(flight, stats={**flight.stats, "case": case_settings(case)})
+
+
+def case_settings(case: FlightCase) -> dict:
+    """The case's fields, JSON-ready."""
+    settings = dataclasses.asdict(case)
+    settings["wind"] = case.wind.settings()
+    return settings

@@ -1,0 +1,148 @@
+"""The controllers a closed-loop flight can fly: a solved policy, receding-horizon GT-DDP, and rotorpy's SE3.
+
+`Controller` is the protocol the runner calls: ``reset(t0, x0)`` with the runs' first measured
+states, then ``control(t, x)`` once per control step, returning the command the truth takes
+(R, m). For a quadrotor truth that is rotor-speed commands [rad/s]; controllers that plan in
+our models' input (the wrench deviation, eq. 44) are wrapped by `MotorCommands`, which maps
+it through the vehicle's linearised mixer, w_cmd = w_h + A^-1 u / (2 w_h), the same map the
+analytic model uses (the truth clips it to the rotor limits).
+
+- `PolicyController`: an offline solve's u*(t) + K_u(t) (x - x*(t)) (`FeedbackPolicy`);
+- `torch_gtddp.mpc.MPCController`: re-solves from the measured state (it has the protocol's
+  two methods itself);
+- `SE3Controller`: rotorpy's stock geometric controller on the task's path, which commands
+  rotor speeds directly.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Protocol
+
+import numpy as np
+import torch
+from torch import Tensor
+from torch.func import jacfwd, vmap
+
+from torch_gtddp.feedback_policy import FeedbackPolicy
+from torch_gtddp.flight.rotorpy_bridge import rotorpy_modules, rotorpy_quad_params, rotorpy_state
+from torch_gtddp.models.quadrotor import QuadrotorDynamics, wrapped_difference
+
+
+class Controller(Protocol):
+    """What the runner flies."""
+
+    name: str
+
+    def reset(self, t0: float, x: Tensor) -> None:
+        """Start the runs at time ``t0`` from measured states ``x`` (R, n)."""
+
+    def control(self, t: float, x: Tensor) -> Tensor:
+        """The command (R, m) at time ``t`` for the measured states ``x`` (R, n)."""
+
+
+class PolicyController:
+    """A solved policy u = u*(t) + K_u(t) (x - x*(t)), one row per run (or one row for all).
+
+    Args:
+        policy: the `FeedbackPolicy` (R or 1 rows).
+        wrap: maps a state error before the feedback (angles known modulo 2 pi); None: none.
+    """
+
+    def __init__(self, policy: FeedbackPolicy, *, wrap: Callable[[Tensor], Tensor] | None = None,
+                 name: str = "policy"):
+        self.policy, self.wrap, self.name = policy, wrap, name
+
+    def reset(self, t0: float, x: Tensor) -> None:
+        R = x.shape[0]
+        if self.policy.x.shape[0] == 1 and R > 1:
+            self.policy = self.policy.take(torch.zeros(R, dtype=torch.long))
+        if self.policy.x.shape[0] != R:
+            raise ValueError(f"policy: expected 1 or R={R} rows, got {self.policy.x.shape[0]}")
+
+    def control(self, t: float, x: Tensor) -> Tensor:
+        return self.policy.control(t, x.to(self.policy.x.dtype), wrap=self.wrap)
+
+
+class MotorCommands:
+    """A controller that plans in a quadrotor model's input u (the wrench deviation), its command
+    mapped to rotor speeds by the vehicle's linearised mixer (``motor_command_for_input``)."""
+
+    def __init__(self, inner, mixer: QuadrotorDynamics):
+        self.inner, self.mixer = inner, mixer
+        self.name = getattr(inner, "name", type(inner).__name__)
+
+    def reset(self, t0: float, x: Tensor) -> None:
+        self.inner.reset(t0, x)
+
+    def control(self, t: float, x: Tensor) -> Tensor:
+        return self.mixer.motor_command_for_input(self.inner.control(t, x))
+
+    def __getattr__(self, name):  # the inner controller's figures (latency, failures, estimate)
+        return getattr(self.__dict__["inner"], name)
+
+
+def quadrotor_policy_controller(policy: FeedbackPolicy, mixer: QuadrotorDynamics,
+                                name: str = "policy") -> MotorCommands:
+    """An offline quadrotor policy flown in rotor-speed commands, its Euler errors wrapped."""
+    return MotorCommands(PolicyController(policy, wrap=lambda dx: wrapped_difference(dx, torch.zeros_like(dx)),
+                                          name=name), mixer)
+
+
+class SE3Controller:
+    """rotorpy's ``SE3Control`` (its stock geometric controller and gains) on a path, run by run.
+
+    Args:
+        position: the path, times (T,) -> positions (T, 3) [m], differentiable four times in t
+            (the flat outputs' derivatives come from torch.func); yaw held at 0.
+        vehicle: the vehicle whose parameters (and rotorpy's gains) the controller takes.
+        times: the control times, if known: their flat outputs are computed in one call
+            (nested derivatives of the path cost milliseconds a call).
+    """
+
+    name = "SE3"
+
+    def __init__(self, position: Callable[[Tensor], Tensor], vehicle: str = "rotorpy-hummingbird",
+                 times: Tensor | None = None):
+        _, SE3Control, _ = rotorpy_modules()
+        self._controller = SE3Control(rotorpy_quad_params(vehicle))
+        self.position = position
+
+        def p(t: Tensor) -> Tensor:
+            return position(t)
+
+        derivatives = [p]
+        for _ in range(4):
+            derivatives.append(jacfwd(derivatives[-1]))
+        self._derivatives = [vmap(d) for d in derivatives]
+        self._table: dict[float, dict] = {}
+        if times is not None:
+            times = torch.as_tensor(times, dtype=torch.float64)
+            values = [d(times).numpy() for d in self._derivatives]
+            for k, t in enumerate(times.tolist()):
+                self._table[t] = self._flat(*(v[k] for v in values))
+
+    @staticmethod
+    def _flat(x, v, a, j, s) -> dict:
+        return {"x": x, "x_dot": v, "x_ddot": a, "x_dddot": j, "x_ddddot": s, "yaw": 0.0, "yaw_dot": 0.0,
+                "yaw_ddot": 0.0}
+
+    def flat_output(self, t: float) -> dict:
+        """rotorpy's flat output dict at time t (position and its four derivatives, yaw 0)."""
+        if t in self._table:
+            return self._table[t]
+        time = torch.tensor([t], dtype=torch.float64)
+        return self._flat(*(d(time)[0].numpy() for d in self._derivatives))
+
+    def reset(self, t0: float, x: Tensor) -> None:
+        pass
+
+    def control(self, t: float, x: Tensor) -> Tensor:
+        flat = self.flat_output(t)
+        states = rotorpy_state(x.detach().to(dtype=torch.float64, device="cpu"))
+        commands = np.full((x.shape[0], 4), np.nan)
+        for r in range(x.shape[0]):
+            if not torch.isfinite(x[r]).all():
+                continue
+            state = {key: value[r].numpy() for key, value in states.items()}
+            commands[r] = self._controller.update(t, state, flat)["cmd_motor_speeds"]
+        return torch.from_numpy(commands)
