@@ -4,7 +4,7 @@
     python examples/analytic_vs_learned.py --out DIR --logs LOGS   # trains a model on LOGS first
 
 One period of [0.8 cos(w t / 2), 0.6 sin(w t), 1.0], w = 1.256 rad/s, on rotorpy-hummingbird.
-Policies (each u = u*(t) + K_u(t)(x - x*(t)), flown at 100 Hz by torch_gtddp.closed_loop):
+Policies (each u = u*(t) + K_u(t)(x - x*(t)), flown at 100 Hz by torch_gtddp.flight):
 
 * ``analytic GT-DDP``: the control-channel game on the analytic model;
 * ``learned GT-DDP``: the same game on the learned model;
@@ -30,7 +30,8 @@ import numpy as np
 import torch
 
 from torch_gtddp import SolverOptions, solve
-from torch_gtddp.closed_loop import Wind, fly_policy, realized_cost
+from torch_gtddp.flight.rotorpy_bridge import Wind
+from torch_gtddp.flight.solutions import fly_solution, realized_cost
 from torch_gtddp.models.figure8 import figure8_position, figure8_problem
 
 VEHICLE = "rotorpy-hummingbird"
@@ -119,13 +120,12 @@ def main(argv=None) -> int:
     for policy_name, (_, result, per_iteration) in solved.items():
         for wind_name, (wind, seeds) in winds(args.quick).items():
             start = time.perf_counter()
-            flight = fly_policy(result, vehicle=VEHICLE, wind=wind, seeds=seeds, reference=reference)
+            flight = fly_solution(result, vehicle=VEHICLE, wind=wind, seeds=seeds, reference=reference)
             cost = realized_cost(scoring, flight)
             flights[(policy_name, wind_name)] = flight
             rows.append({
                 "policy": policy_name, "wind": wind_name, "runs": len(seeds),
-                "rmse_reference_m": float(flight.rmse_reference.mean()),
-                "rmse_nominal_m": float(flight.rmse_nominal.mean()),
+                "rmse_reference_m": float(flight.rmse.mean()),
                 "cost": float(cost.mean()), "crashed": int(flight.crashed.sum()),
                 "solve_cost": float(result.cost[0]), "solve_status": result.status[0].value,
                 "solve_iterations": int(result.iterations[0]), "solve_s_per_iteration": per_iteration,
@@ -157,9 +157,9 @@ def worst_wind_study(result, quick: bool) -> dict:
              "heading_deg_quartiles": np.percentile(heading, [25, 50, 75]).tolist(), "directions": []}
     for angle in range(0, 360, 90 if quick else 45):
         direction = (math.cos(math.radians(angle)), math.sin(math.radians(angle)), 0.0)
-        flight = fly_policy(result, vehicle=VEHICLE, wind=Wind.constant([size * c for c in direction]),
-                            reference=reference)
-        study["directions"].append({"heading_deg": angle, "rmse_reference_m": float(flight.rmse_reference[0])})
+        flight = fly_solution(result, vehicle=VEHICLE, wind=Wind.constant([size * c for c in direction]),
+                              reference=reference)
+        study["directions"].append({"heading_deg": angle, "rmse_reference_m": float(flight.rmse[0])})
     print(f"worst-case wind: mean {size:.3f} m/s, max {float(speed.max()):.3f} m/s, mean vector "
           f"{np.round(v.mean(0), 3).tolist()}; against that size from each heading: "
           + ", ".join(f"{d['heading_deg']}: {d['rmse_reference_m']:.4f}" for d in study["directions"]), flush=True)

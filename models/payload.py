@@ -3,7 +3,7 @@
 Both wrap `QuadrotorDynamics` (the rotors, the rotational dynamics and the mapping from the
 policy's input u to rotor commands stay the vehicle's own) and change only the
 translational dynamics, so a policy solved on the bare vehicle can be flown against them
-(`torch_gtddp.robustness.rollout.fly`). The disturbance input d enters as the model's v.
+(`torch_gtddp.flight.truths.quadrotor_model_truth`). The disturbance input d enters as the model's v.
 
 * `RigidPayload`: a point mass m_L rigidly at the centre of mass (an unmodelled +21 % mass):
   r_ddot = f R e3 / (m_Q + m_L) - g e3.

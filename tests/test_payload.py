@@ -7,21 +7,22 @@ import math
 import pytest
 import torch
 
-from torch_gtddp.feedback_policy import FeedbackPolicy
+from torch_gtddp.flight.truths import TorchTruth
 from torch_gtddp.models.payload import RigidPayload, SlingLoad
 from torch_gtddp.models.quadrotor import QuadrotorDynamics
 from torch_gtddp.models.vehicles import vehicle_params
-from torch_gtddp.robustness.rollout import fly
 
 F64 = torch.float64
 MODEL = QuadrotorDynamics(vehicle_params("rotorpy-hummingbird"))
 
 
-def _hold(u: torch.Tensor, steps: int, dt: float) -> FeedbackPolicy:
-    """An open-loop policy holding u (4,) for ``steps`` knots."""
-    times = torch.arange(steps + 1, dtype=F64) * dt
-    return FeedbackPolicy(times, torch.zeros(1, steps + 1, 16, dtype=F64), u.expand(1, steps, 4).clone(),
-                          torch.zeros(1, steps, 4, 16, dtype=F64))
+def _held(model, u: torch.Tensor, s0: torch.Tensor, steps: int, dt: float, substeps: int) -> torch.Tensor:
+    """The truth model's states (steps+1, S) from s0 (1, S) with the input u (4,) held, RK4 substeps."""
+    truth = TorchTruth(lambda s, c, d, t: model.rates(s, c, torch.zeros_like(c), t), substeps=substeps)
+    states = [s0]
+    for k in range(steps):
+        states.append(truth.step(states[-1], u[None], torch.zeros(1, 0, dtype=F64), k * dt, dt))
+    return torch.cat(states)
 
 
 def _energy(sling: SlingLoad, s: torch.Tensor, force: torch.Tensor) -> torch.Tensor:
@@ -42,14 +43,13 @@ def test_a_swinging_load_conserves_energy():
     angle = 0.6
     s0[0, 16:19] = torch.tensor([math.sin(angle), 0.0, -math.cos(angle)], dtype=F64)
     s0[0, 19:22] = torch.tensor([0.0, 1.5, 0.0], dtype=F64)  # tangent to the sphere: a conical swing
-    runs = fly(sling, _hold(torch.zeros(4, dtype=F64), 100, 0.01), s0, torch.zeros(1, 100, 4, dtype=F64),
-               substeps=5)
+    states = _held(sling, torch.zeros(4, dtype=F64), s0, 100, 0.01, substeps=5)
     force = torch.tensor([0.0, 0.0, MODEL.params.mass * MODEL.params.gravity], dtype=F64)
-    energy = _energy(sling, runs.states[0], force)
+    energy = _energy(sling, states, force)
     assert float((energy - energy[0]).abs().max()) < 1e-8 * float(energy.abs().max() + 1)
     # The load swings (the test is not of a system at rest), and the cable keeps its length.
-    assert float(runs.states[0, :, 16].abs().max()) > 0.5
-    assert float((runs.states[0, :, 16:19].norm(dim=-1) - 1).abs().max()) < 1e-8
+    assert float(states[:, 16].abs().max()) > 0.5
+    assert float((states[:, 16:19].norm(dim=-1) - 1).abs().max()) < 1e-8
 
 
 def test_the_hanging_equilibrium_is_an_equilibrium():
@@ -69,16 +69,15 @@ def test_a_short_cable_approaches_the_rigid_payload():
     # A pitch manoeuvre: the load swings on the cable, and ever less as the cable shortens.
     u = torch.tensor([0.3, 0.0, 2e-3, 0.0], dtype=F64)
     steps, x = 30, MODEL.hover_state(dtype=F64)[None]
-    policy, d = _hold(u, steps, 0.01), torch.zeros(1, steps, 4, dtype=F64)
-    rigid = fly(RigidPayload(MODEL), policy, x, d, substeps=20)
+    rigid = _held(RigidPayload(MODEL), u, x, steps, 0.01, substeps=20)
     gaps = []
     for length in (0.1, 0.01, 0.001):
         sling = SlingLoad(MODEL, length=length)
-        runs = fly(sling, policy, sling.hanging(x), d, substeps=20)
-        gaps.append(float((runs.x[0, :, :3] - rigid.x[0, :, :3]).norm(dim=-1).max()))
+        flown = sling.observe(_held(sling, u, sling.hanging(x), steps, 0.01, substeps=20))
+        gaps.append(float((flown[:, :3] - rigid[:, :3]).norm(dim=-1).max()))
     # The swing, and with it the gap, shrinks in proportion to the length.
     assert gaps[1] < 0.2 * gaps[0] and gaps[2] < 0.2 * gaps[1] and gaps[2] < 1e-4, gaps
-    moved = float((rigid.x[0, -1, :3] - x[0, :3]).norm())
+    moved = float((rigid[-1, :3] - x[0, :3]).norm())
     assert moved > 0.01  # the manoeuvre does move the vehicle
 
 

@@ -9,12 +9,21 @@ import torch
 
 from torch_gtddp import SolverOptions, solve
 from torch_gtddp.feedback_policy import FeedbackPolicy
-from torch_gtddp.models.pendulum import PendulumDynamics, pendulum_problem
-from torch_gtddp.robustness.pendulum import PendulumRobustnessSettings, run_pendulum_experiment
-from torch_gtddp.robustness.rollout import DynamicsTruth, fly
+from torch_gtddp.flight.controllers import PolicyController
+from torch_gtddp.flight.runner import fly
+from torch_gtddp.models.pendulum import pendulum_problem
+from torch_gtddp.robustness.pendulum import PendulumRobustnessSettings, pendulum_truth, run_pendulum_experiment
 from torch_gtddp.robustness.statistics import mean_confidence_interval, student_t_quantile
 
 F64 = torch.float64
+
+
+def _fly(policy: FeedbackPolicy, x0, d, substeps: int = 1, integrator: str = "rk4", rate_factor: int = 1):
+    """The pendulum flown by ``policy`` with the disturbance torques d (R, N, 1) held per knot;
+    ``rate_factor`` control steps a knot, the feedback read at the knots."""
+    d = d.repeat_interleave(rate_factor, dim=1)
+    return fly(PolicyController(policy, feedback_at_knots=rate_factor > 1), pendulum_truth(substeps, integrator), x0,
+               duration=policy.t_f, rate=rate_factor / policy.dt, exogenous=torch.cat([d, d[:, -1:]], dim=1))
 
 
 @pytest.fixture(scope="module")
@@ -51,19 +60,23 @@ def test_an_undisturbed_run_in_the_solved_model_reproduces_the_nominal(pendulum_
     policy = FeedbackPolicy.from_result(game)
     # The nominal is the saddle point: the maximiser played v*. Played back as the
     # disturbance, with the discrete game's own step (explicit Euler, one step a knot):
-    runs = fly(DynamicsTruth(PendulumDynamics()), policy, game.x[:, 0], game.v, integrator="euler")
+    runs = _fly(policy, game.x[:, 0], game.v, integrator="euler")
     torch.testing.assert_close(runs.x, game.x, rtol=0, atol=1e-12)
-    torch.testing.assert_close(runs.u, game.u, rtol=0, atol=1e-12)
-    # A continuous solution flown continuously, RK4 at 20 substeps a knot: to integration accuracy.
-    # A continuous solution flown with RK4 at 20 substeps a knot. (The continuous maximiser's
-    # v* is piecewise linear and the runner holds a disturbance per interval, so this check
-    # is on DDP's solution, which has none.) What remains is the solver's own: its forward
-    # pass feeds back on a Hermite-interpolated nominal between grid times, which the
-    # piecewise-linear controls it stores do not carry. Measured: 4.9e-3 at dt = 0.1,
-    # 1.6e-4 at 0.05, 8.8e-6 at 0.025 (about dt^4); the runner's integration error is far below.
-    runs = fly(DynamicsTruth(PendulumDynamics()), FeedbackPolicy.from_result(continuous), continuous.x[:, 0],
-               torch.zeros(1, 10, 1, dtype=F64), substeps=20)
-    assert float((runs.x - continuous.x).abs().max()) < 1e-2
+    torch.testing.assert_close(runs.command, game.u, rtol=0, atol=1e-12)
+    # A continuous solution (DDP's: the continuous maximiser's v* is piecewise linear and the
+    # runner holds a disturbance per step) flown by a sampled controller f times the knot
+    # rate, each control step one RK4 step, its feedback read at the knots: holding the
+    # piecewise-linear feed-forward over each step errs by O(dt / f), so the error halves as
+    # f doubles, and its first-order extrapolation lands on the solution up to the solver's own
+    # gap (its forward pass feeds back on a Hermite-interpolated nominal between grid times;
+    # measured 4.9e-3 at dt = 0.1).
+    errors = []
+    for factor in (20, 40, 80):
+        runs = _fly(FeedbackPolicy.from_result(continuous), continuous.x[:, 0], torch.zeros(1, 10, 1, dtype=F64),
+                    rate_factor=factor)
+        errors.append(float((runs.x[:, ::factor] - continuous.x).abs().max()))
+    assert 0.4 < errors[1] / errors[0] < 0.6 and 0.4 < errors[2] / errors[1] < 0.6, errors
+    assert abs(2 * errors[2] - errors[1]) < 1e-2, errors
 
 
 def test_a_batch_of_runs_equals_the_runs_one_by_one(pendulum_policies):
@@ -72,11 +85,10 @@ def test_a_batch_of_runs_equals_the_runs_one_by_one(pendulum_policies):
     d = torch.randn(5, 20, 1, generator=generator, dtype=F64)
     x0 = game.x[:1, 0].expand(5, 2) + 0.05 * torch.randn(5, 2, generator=generator, dtype=F64)
     policy = FeedbackPolicy.from_result(game).take(torch.tensor([0, 1, 0, 1, 1]))
-    batch = fly(DynamicsTruth(PendulumDynamics()), policy, x0, d, substeps=4)
+    batch = _fly(policy, x0, d, substeps=4)
     for r in range(5):
-        one = fly(DynamicsTruth(PendulumDynamics()), policy.take(torch.tensor([r])), x0[r:r + 1], d[r:r + 1],
-                  substeps=4)
-        torch.testing.assert_close(batch.x[r], one.x[0], rtol=1e-13, atol=1e-13)
+        one = _fly(policy.take(torch.tensor([r])), x0[r:r + 1], d[r:r + 1], substeps=4)
+        assert torch.equal(batch.x[r], one.x[0]), r
 
 
 def test_feedback_rejects_a_disturbance_better_than_open_loop(pendulum_policies):
@@ -84,8 +96,8 @@ def test_feedback_rejects_a_disturbance_better_than_open_loop(pendulum_policies)
     d = torch.full((1, 20, 1), 0.5, dtype=F64)
     policy = FeedbackPolicy.from_result(game).take(torch.tensor([0]))
     open_loop = FeedbackPolicy(policy.times, policy.x, policy.u, torch.zeros_like(policy.K))
-    closed = fly(DynamicsTruth(PendulumDynamics()), policy, game.x[:1, 0], d)
-    opened = fly(DynamicsTruth(PendulumDynamics()), open_loop, game.x[:1, 0], d)
+    closed = _fly(policy, game.x[:1, 0], d)
+    opened = _fly(open_loop, game.x[:1, 0], d)
     drift = lambda runs: float((runs.x[0] - game.x[0]).norm(dim=-1).max())  # noqa: E731
     assert drift(closed) < 0.5 * drift(opened)
 

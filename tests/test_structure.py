@@ -114,7 +114,7 @@ def test_the_solver_names_no_formulation():
 
 def test_the_core_imports_no_formulation_solver_or_face():
     above = ("torch_gtddp.solver", "torch_gtddp.discrete", "torch_gtddp.continuous", "torch_gtddp.cli",
-             "torch_gtddp.plotting", "torch_gtddp.closed_loop", "torch_gtddp.robustness")
+             "torch_gtddp.plotting", "torch_gtddp.flight", "torch_gtddp.mpc", "torch_gtddp.robustness")
     files = sorted((ROOT / "torch_gtddp" / "core").glob("*.py"))
     assert len(files) > 8
     for path in files:
@@ -131,8 +131,9 @@ def test_the_import_walk_sees_lazy_and_relative_imports():
 
 
 def test_only_the_command_line_and_closed_loop_flight_import_training():
-    # The modules that import torch_gtddp.training (lazily, inside functions, in closed_loop.py).
-    allowed = ("torch_gtddp.cli", "torch_gtddp.closed_loop", "torch_gtddp.training")
+    # The modules that import torch_gtddp.training (lazily, inside functions: a flight case
+    # planned on a learned model loads it).
+    allowed = ("torch_gtddp.cli", "torch_gtddp.flight", "torch_gtddp.training")
     files = [f for f in _package_files() if not _within(_module_name(f), allowed)]
     assert len(files) > 40
     offenders = {_module_name(f): sorted(n for n in _imports(f) if _within(n, ("torch_gtddp.training",)))

@@ -1,7 +1,7 @@
 """A solved policy read at any time: ``u(t, x) = u*(t) + K_u(t) (x - x*(t))``, for B members at once.
 
-Both closed-loop runners fly this one representation (`torch_gtddp.closed_loop` in rotorpy,
-`torch_gtddp.robustness.rollout` in a torch truth model).
+The closed-loop runner flies it through `torch_gtddp.flight.controllers.PolicyController`,
+in any truth.
 
 How the stored trajectories are read between knots: x*(t) is linear between knots. The
 discrete method's u*_k and K_u,k act over [t_k, t_k+1) (its dynamics hold u over the step), so

@@ -1,5 +1,4 @@
-"""How `train` and `evaluate` read a user's logs: one set of options for every format, and the
-choice of model the logs allow.
+"""How `train` and `evaluate` read a user's logs: one set of options for every format, and the model they allow.
 
 * `LogOptions`: a mapping file for CSVs in another layout, the clock to resample onto, and
   the ULog cut's settings; saved in the checkpoint so that `evaluate` reads new logs as

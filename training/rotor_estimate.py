@@ -1,5 +1,4 @@
-"""Rotor speeds estimated from per-motor commands, so that a known vehicle's 16-state model trains on
-logs without rotor speeds.
+"""Rotor speeds estimated from per-motor commands, for a known vehicle's 16-state model on logs without them.
 
 With per-motor commands (normalised or PWM), the thrust map identified from the log
 (`training.thrust_map`, in m/s^2 per motor) and a vehicle preset (mass, inertia, rotor

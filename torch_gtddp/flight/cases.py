@@ -9,6 +9,7 @@ the gusts of every run; the same seed gives every controller the same runs).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 
@@ -16,6 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torch_gtddp.core.result import SolveResult
 from torch_gtddp.feedback_policy import FeedbackPolicy
 from torch_gtddp.flight.controllers import MotorCommands, SE3Controller, quadrotor_policy_controller
 from torch_gtddp.flight.rotorpy_bridge import Wind, wind_series
@@ -59,6 +61,7 @@ class FlightCase:
         start_error: standard deviation of each run's initial position error per axis [m].
         duration: flight time [s]; None: one period of the path.
         dt: the control step [s] (the rate is 1 / dt).
+        max_iter: the offline policy's iterations; None: the registry's for the path (30).
     """
 
     path: str = "figure8"
@@ -82,6 +85,7 @@ class FlightCase:
     start_error: float = 0.05
     duration: float | None = None
     dt: float = 0.01
+    max_iter: int | None = None
 
     def __post_init__(self) -> None:
         if self.path not in PATHS:
@@ -146,12 +150,12 @@ def run_seeds(case: FlightCase) -> list[int]:
     return [int(s) for s in np.random.default_rng(case.seed + 1).integers(0, 2**31, case.runs)]
 
 
-def _planning_model(case: FlightCase):
-    if case.model is None:
+def _planning_model(path: str | None):
+    if path is None:
         return None
     from torch_gtddp.training.checkpoint import load_model
 
-    return load_model(case.model)
+    return load_model(path)
 
 
 def sample_times(case: FlightCase) -> Tensor:
@@ -159,20 +163,31 @@ def sample_times(case: FlightCase) -> Tensor:
     return case.dt * torch.arange(int(round(case.flight_time / case.dt)) + 1, dtype=torch.float64)
 
 
+@functools.lru_cache(maxsize=16)
+def solved_policy(path: str, adversary: bool, R_v: float, model: str | None, dt: float, t_f: float,
+                  max_iter: int | None = None) -> SolveResult:
+    """The offline solve a "policy" case flies: the path's tracking game (DDP with ``adversary``
+    False) over [0, t_f] from on the path, with the registry's settings; kept for the process,
+    so that the cases of a study that fly one policy solve it once."""
+    spec = PROBLEMS["figure8"]
+    problem = figure8_problem(path=path, dt=dt, t_f=t_f, adversary=adversary, R_v=R_v, vehicle=VEHICLE,
+                              model=None if model is None else _planning_model(model))
+    overrides = {"integrator": vehicle_params(VEHICLE).stable_integrator(dt)}
+    if max_iter is not None:
+        overrides["max_iter"] = max_iter
+    return solve(problem, options=spec.solver_options("discrete", {"dt": dt, "vehicle": VEHICLE}, **overrides))
+
+
 def build_controller(case: FlightCase, runs: int):
     """The case's controller for ``runs`` runs, in rotor-speed commands."""
     mixer = QuadrotorDynamics(vehicle_params(VEHICLE))
     if case.controller == "se3":
         return SE3Controller(lambda t: reference_positions(case, t), VEHICLE, times=sample_times(case))
-    model = _planning_model(case)
+    model = _planning_model(case.model)
     R_v = PROBLEMS[case.path if case.path in PROBLEMS else "figure8"].defaults["R_v"] if case.R_v is None else case.R_v
     integrator = vehicle_params(VEHICLE).stable_integrator(case.dt)
     if case.controller == "policy":
-        spec = PROBLEMS["figure8"]
-        problem = figure8_problem(path=case.path, dt=case.dt, t_f=case.flight_time, adversary=case.adversary,
-                                  R_v=R_v, vehicle=VEHICLE, model=model)
-        options = spec.solver_options("discrete", {"dt": case.dt, "vehicle": VEHICLE}, integrator=integrator)
-        result = solve(problem, options=options)
+        result = solved_policy(case.path, case.adversary, R_v, case.model, case.dt, case.flight_time, case.max_iter)
         return quadrotor_policy_controller(FeedbackPolicy.from_result(result), mixer, name=case.label)
     task = figure8_task(path=case.path, duration=case.flight_time + case.horizon + 4 * case.dt, dt=case.dt,
                         adversary=case.adversary, R_v=R_v, vehicle=VEHICLE, model=model)

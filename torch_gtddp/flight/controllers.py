@@ -46,13 +46,19 @@ class PolicyController:
     Args:
         policy: the `FeedbackPolicy` (R or 1 rows).
         wrap: maps a state error before the feedback (angles known modulo 2 pi); None: none.
+        feedback_at_knots: called faster than the knot rate, read the feedback K_u (x - x*)
+            at the knots only and hold it, the feed-forward u*(t) at every call: between knots
+            x*(t) is only interpolated, and the gains would act on the interpolation's error.
     """
 
     def __init__(self, policy: FeedbackPolicy, *, wrap: Callable[[Tensor], Tensor] | None = None,
-                 name: str = "policy"):
+                 feedback_at_knots: bool = False, name: str = "policy"):
         self.policy, self.wrap, self.name = policy, wrap, name
+        self.feedback_at_knots = feedback_at_knots
+        self._feedback, self._knot = None, None
 
     def reset(self, t0: float, x: Tensor) -> None:
+        self._feedback, self._knot = None, None
         R = x.shape[0]
         if self.policy.x.shape[0] == 1 and R > 1:
             self.policy = self.policy.take(torch.zeros(R, dtype=torch.long))
@@ -60,7 +66,13 @@ class PolicyController:
             raise ValueError(f"policy: expected 1 or R={R} rows, got {self.policy.x.shape[0]}")
 
     def control(self, t: float, x: Tensor) -> Tensor:
-        return self.policy.control(t, x.to(self.policy.x.dtype), wrap=self.wrap)
+        x = x.to(self.policy.x.dtype)
+        if not self.feedback_at_knots:
+            return self.policy.control(t, x, wrap=self.wrap)
+        k = self.policy.interval(t)
+        if k != self._knot:  # the first call in a knot interval, on its knot
+            self._knot, self._feedback = k, self.policy.feedback(t, x, self.wrap, k)
+        return self.policy.feedforward(t, k) + self._feedback
 
 
 class MotorCommands:

@@ -86,12 +86,18 @@ class RotorpyTruth:
     def step(self, state: list[dict], command: Tensor, exogenous: Tensor, t: float, dt: float) -> list[dict]:
         command, wind = command.detach().cpu().numpy(), exogenous.detach().cpu().numpy()
         out = []
-        for r, s in enumerate(state):
-            if not np.isfinite(command[r]).all():  # a crashed run stays where it is
-                out.append(s)
-                continue
-            s = dict(s, wind=np.asarray(wind[r], dtype=float))
-            out.append(self._multirotor.step(s, {"cmd_motor_speeds": command[r]}, dt))
+        # Multirotor.step draws its motor noise from numpy's global generator (zero here, the
+        # parameters' motor_noise_std = 0): the caller's generator is left as it was.
+        saved = np.random.get_state()
+        try:
+            for r, s in enumerate(state):
+                if not np.isfinite(command[r]).all():  # a crashed run stays where it is
+                    out.append(s)
+                    continue
+                s = dict(s, wind=np.asarray(wind[r], dtype=float))
+                out.append(self._multirotor.step(s, {"cmd_motor_speeds": command[r]}, dt))
+        finally:
+            np.random.set_state(saved)
         return out
 
     def sane(self, x: Tensor) -> Tensor:

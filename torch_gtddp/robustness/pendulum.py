@@ -24,8 +24,10 @@ from torch import Tensor
 from torch_gtddp.core.options import SolverOptions
 from torch_gtddp.core.result import SolveResult
 from torch_gtddp.feedback_policy import FeedbackPolicy
+from torch_gtddp.flight.controllers import PolicyController
+from torch_gtddp.flight.runner import fly
+from torch_gtddp.flight.truths import TorchTruth
 from torch_gtddp.models.pendulum import PendulumDynamics, pendulum_problem
-from torch_gtddp.robustness.rollout import DynamicsTruth, fly
 from torch_gtddp.robustness.statistics import mean_confidence_interval
 from torch_gtddp.solver.solve import solve
 
@@ -81,6 +83,14 @@ def disturbances(settings: PendulumRobustnessSettings, kind: str, size: float, n
     return size * torch.randn(shape, generator=generator, dtype=torch.float64)
 
 
+def pendulum_truth(substeps: int, integrator: str = "rk4") -> TorchTruth:
+    """The continuous pendulum as the truth: the command a torque, the exogenous input a
+    disturbance torque added to it (the maximiser's channel)."""
+    dynamics = PendulumDynamics()
+    return TorchTruth(lambda s, u, d, t: dynamics(s, u, d, t), substeps=substeps, integrator=integrator,
+                      name=f"pendulum ({substeps} {integrator} substeps)")
+
+
 def realised_cost(x: Tensor, u: Tensor, dt: float) -> Tensor:
     """sum_k (x_k'Q x_k + u_k'R_u u_k) dt of runs x (R, N+1, 2), u (R, N, 1): (R,)."""
     running = pendulum_problem(adversary=False).running_cost
@@ -105,10 +115,10 @@ def run_pendulum_experiment(
     policy = FeedbackPolicy.concatenate([FeedbackPolicy.from_result(results[n]) for n in names])
     rows = torch.arange(len(names)).repeat_interleave(len(cases) * R)
     x0 = torch.tensor([[math.pi, 0.0]], dtype=torch.float64).expand(d.shape[0], 2)
-    runs = fly(DynamicsTruth(PendulumDynamics()), policy.take(rows), x0, d, substeps=settings.substeps,
-               progress=progress)
+    runs = fly(PolicyController(policy.take(rows)), pendulum_truth(settings.substeps), x0, duration=settings.t_f,
+               rate=1.0 / settings.dt, exogenous=torch.cat([d, d[:, -1:]], dim=1), progress=progress)
     error = runs.x[:, -1].norm(dim=-1).reshape(len(names), len(cases), R)
-    cost = realised_cost(runs.x, runs.u, settings.dt).reshape(len(names), len(cases), R)
+    cost = realised_cost(runs.x, runs.command, settings.dt).reshape(len(names), len(cases), R)
     table = {}
     for c, (label, _, _) in enumerate(cases):
         table[label] = {

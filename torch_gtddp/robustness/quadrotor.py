@@ -23,9 +23,9 @@ value it takes the main table's policy and runs) for one path and case (fixed he
 figure-eight in the 4.4 m/s wind, the paper's fan) and flies it with the same runs, DDP
 being the R_v -> infinity limit. A solve that does not converge is flown all the same (its
 last accepted iterate is a feasible trajectory with gains) and its
-status is reported beside it. rotorpy runs are flown by
-`torch_gtddp.closed_loop.fly_policy` (aero on, 100 Hz); the sling-load runs by the batched
-`torch_gtddp.robustness.rollout.fly` (RK4, 5 substeps a knot).
+status is reported beside it. Every case is a `torch_gtddp.flight.cases.FlightCase` of the
+offline policy: rotorpy's batched simulator (aero on, 100 Hz, dopri5), the sling load our
+own model (RK4, 5 substeps a step); each policy is solved once and flown in every case.
 """
 
 from __future__ import annotations
@@ -34,23 +34,16 @@ import dataclasses
 import time
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import Tensor
 from tqdm import tqdm
 
-from torch_gtddp.closed_loop import RotorpyTruth, Wind, fly_policy
-from torch_gtddp.core.options import SolverOptions
 from torch_gtddp.core.result import SolveResult
-from torch_gtddp.feedback_policy import FeedbackPolicy
-from torch_gtddp.models.figure8 import PATHS, figure8_problem
-from torch_gtddp.models.payload import SlingLoad
-from torch_gtddp.models.quadrotor import QuadrotorDynamics
+from torch_gtddp.flight.cases import FlightCase, fly_case, solved_policy
+from torch_gtddp.flight.rotorpy_bridge import Wind
+from torch_gtddp.models.figure8 import PATHS
 from torch_gtddp.models.registry import PROBLEMS
-from torch_gtddp.models.vehicles import vehicle_params
-from torch_gtddp.robustness.rollout import fly
 from torch_gtddp.robustness.statistics import mean_confidence_interval
-from torch_gtddp.solver.solve import solve
 
 VEHICLE = "rotorpy-hummingbird"
 POLICIES = ("DDP", "GT-DDP")
@@ -94,66 +87,38 @@ class QuadrotorRobustnessSettings:
             raise ValueError(f"runs: expected an integer >= 2, got {self.runs!r}")
 
 
+def case_of(path: str, case: str, adversary: bool, settings: QuadrotorRobustnessSettings,
+            R_v: float | None = None) -> FlightCase:
+    """The flight case of one path, case and policy (``R_v``: the game's weight over R_u; None:
+    the path's default): the offline policy, the same runs (start errors and gusts) for every
+    policy, in rotorpy (batched) or, for the sling load, our own model."""
+    common = dict(path=path, controller="policy", adversary=adversary, R_v=R_v, runs=settings.runs,
+                  seed=settings.seed, start_error=settings.initial_error_std, duration=settings.horizon,
+                  max_iter=settings.max_iter)
+    if case == "wind 4.4 m/s":
+        return FlightCase(**common, wind=Wind.constant((0.0, settings.wind_speed, 0.0)))
+    if case == "dryden":
+        return FlightCase(**common, wind=Wind.dryden(settings.dryden_mean, settings.dryden_intensity))
+    if case == "payload +21 %":
+        return FlightCase(**common, mass_scale=1.0 + settings.payload_ratio)
+    return FlightCase(**common, sling=True, sling_ratio=settings.payload_ratio, sling_length=settings.sling_length)
+
+
 def solve_path(path: str, adversary: bool, settings: QuadrotorRobustnessSettings,
                R_v: float | None = None) -> SolveResult:
-    """The path's DDP or GT-DDP solution from on the path, with the registry's defaults
-    (``R_v``: the game's weight over R_u; None: the registry's default for the path)."""
-    spec = PROBLEMS[path]
-    defaults = spec.defaults
-    R_v = defaults["R_v"] if R_v is None else R_v
-    problem = figure8_problem(path=path, dt=defaults["dt"], t_f=settings.horizon, adversary=adversary,
-                              vehicle=VEHICLE, R_v=R_v)
-    fields = {f.name for f in dataclasses.fields(SolverOptions)}
-    options = {k: v for k, v in defaults.items() if k in fields}
-    options.update(spec.derived_defaults({"dt": defaults["dt"], "vehicle": VEHICLE}))
-    if settings.max_iter is not None:
-        options["max_iter"] = settings.max_iter
-    return solve(problem, options=SolverOptions(**options))
+    """The path's DDP or GT-DDP solution from on the path, with the registry's defaults (the one
+    its flight cases fly: `torch_gtddp.flight.cases.solved_policy`)."""
+    case = case_of(path, settings.cases[0], adversary, settings, R_v)
+    weight = PROBLEMS[path].defaults["R_v"] if R_v is None else R_v
+    return solved_policy(path, adversary, weight, None, case.dt, case.flight_time, settings.max_iter)
 
 
-def initial_errors(settings: QuadrotorRobustnessSettings) -> np.ndarray:
-    """(R, 3) initial position errors [m], the same for every policy and case."""
-    rng = np.random.default_rng(settings.seed)
-    return settings.initial_error_std * rng.standard_normal((settings.runs, 3))
-
-
-def seeds(settings: QuadrotorRobustnessSettings) -> tuple[int, ...]:
-    """One seed per run (the Dryden gusts), derived from the experiment's seed."""
-    return tuple(int(s) for s in np.random.default_rng(settings.seed + 1).integers(0, 2**31, settings.runs))
-
-
-def fly_case(policy: SolveResult, path: str, case: str,
-             settings: QuadrotorRobustnessSettings) -> tuple[Tensor, Tensor]:
-    """Position RMSE [m] (R,) of ``policy``'s runs in ``case`` (NaN for a run that crashed),
-    and run 0's flown positions (T, 3)."""
-    position, _, omega = PATHS[path]
-    reference = lambda t: position(torch.as_tensor(t, dtype=torch.float64), omega=omega).numpy()  # noqa: E731
-    errors = initial_errors(settings)
-    if case == "sling load":
-        return _fly_sling(policy, path, errors, settings)
-    if case == "wind 4.4 m/s":
-        truth, wind = RotorpyTruth(VEHICLE), Wind.constant((0.0, settings.wind_speed, 0.0))
-    elif case == "dryden":
-        truth, wind = RotorpyTruth(VEHICLE), Wind.dryden(settings.dryden_mean, settings.dryden_intensity)
-    else:
-        truth, wind = RotorpyTruth(VEHICLE, mass_scale=1.0 + settings.payload_ratio), Wind()
-    flights = fly_policy(policy, truth=truth, vehicle=VEHICLE, wind=wind, seeds=seeds(settings),
-                         initial_errors=errors, reference=reference)
-    return flights.rmse_reference, flights.x[0, :, :3]
-
-
-def _fly_sling(policy: SolveResult, path: str, errors: np.ndarray,
-               settings: QuadrotorRobustnessSettings) -> tuple[Tensor, Tensor]:
-    sling = SlingLoad(QuadrotorDynamics(vehicle_params(VEHICLE)), settings.payload_ratio, settings.sling_length)
-    R = errors.shape[0]
-    x0 = policy.x[:1, 0].expand(R, 16).clone()
-    x0[:, :3] += torch.as_tensor(errors, dtype=x0.dtype)
-    d = torch.zeros(R, policy.u.shape[1], 4, dtype=x0.dtype)
-    runs = fly(sling, FeedbackPolicy.from_result(policy), sling.hanging(x0), d, substeps=5)
-    position, _, omega = PATHS[path]
-    target = position(runs.times, omega=omega)
-    rmse = ((runs.x[..., :3] - target) ** 2).sum(-1).mean(-1).sqrt()
-    return torch.where(torch.isfinite(rmse), rmse, torch.nan), runs.x[0, :, :3]
+def fly_policy_case(path: str, case: str, adversary: bool, settings: QuadrotorRobustnessSettings,
+                    R_v: float | None = None) -> tuple[Tensor, Tensor]:
+    """Position RMSE [m] (R,) of a policy's runs in ``case`` (NaN for a run that crashed), and run
+    0's flown positions (T, 3)."""
+    flight = fly_case(case_of(path, case, adversary, settings, R_v))
+    return torch.where(flight.crashed, torch.nan, flight.rmse), flight.x[0, :, :3]
 
 
 def _solve_summary(result: SolveResult) -> dict:
@@ -188,9 +153,9 @@ def run_quadrotor_experiment(settings: QuadrotorRobustnessSettings = QuadrotorRo
         report["table"][path], report["flown"][path] = {}, {}
         for case in settings.cases:
             rmse, flown = {}, {}
-            for name, result in solved.items():
+            for name in solved:
                 started = time.perf_counter()
-                rmse[name], run = fly_case(result, path, case, settings)
+                rmse[name], run = fly_policy_case(path, case, name == "GT-DDP", settings)
                 report["timing"]["fly_s"] += time.perf_counter() - started
                 flown[name] = _positions(run)
                 bar.update()
@@ -223,7 +188,7 @@ def run_rv_sweep(settings: QuadrotorRobustnessSettings, ddp_rmse: dict | None = 
         result = solve_path(path, False, settings)
         timing["solve_s"] += time.perf_counter() - started
         started = time.perf_counter()
-        ddp, _ = fly_case(result, path, case, settings)
+        ddp, _ = fly_policy_case(path, case, False, settings)
         timing["fly_s"] += time.perf_counter() - started
     sweep = {"path": path, "case": case, "DDP": _rmse_cell(ddp), "points": []}
     for weight in settings.rv_sweep:
@@ -234,7 +199,7 @@ def run_rv_sweep(settings: QuadrotorRobustnessSettings, ddp_rmse: dict | None = 
             result = solve_path(path, True, settings, R_v=float(weight))
             timing["solve_s"] += time.perf_counter() - started
             started = time.perf_counter()
-            rmse, _ = fly_case(result, path, case, settings)
+            rmse, _ = fly_policy_case(path, case, True, settings, float(weight))
             timing["fly_s"] += time.perf_counter() - started
         row = _summarise({"DDP": ddp, "GT-DDP": rmse})["GT-DDP"]
         sweep["points"].append({"R_v": float(weight), "solve": _solve_summary(result), **row})

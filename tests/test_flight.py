@@ -1,4 +1,4 @@
-"""The closed-loop runner: against rotorpy's own behaviour, determinism per seed, chunking, and feedback."""
+"""The closed-loop runner: against rotorpy's own behaviour, determinism per seed, chunking, feedback and wind."""
 
 from __future__ import annotations
 
@@ -9,18 +9,14 @@ import pytest
 import torch
 
 from torch_gtddp import SolverOptions, solve
-from torch_gtddp.closed_loop import (
-    ModelTruth,
-    Wind,
-    concatenate,
-    fly_policy,
-    realized_cost,
-    wrap_angles,
-)
 from torch_gtddp.core.result import SolveResult
 from torch_gtddp.feedback_policy import FeedbackPolicy
+from torch_gtddp.flight.rotorpy_bridge import Wind, rotorpy_quad_params
+from torch_gtddp.flight.runner import concatenate
+from torch_gtddp.flight.solutions import fly_solution, realized_cost
+from torch_gtddp.flight.truths import BatchedRotorpyTruth, quadrotor_model_truth
 from torch_gtddp.models.figure8 import figure8_position, figure8_problem
-from torch_gtddp.models.quadrotor import QuadrotorDynamics
+from torch_gtddp.models.quadrotor import QuadrotorDynamics, wrapped_difference
 from torch_gtddp.models.vehicles import vehicle_params
 
 
@@ -61,11 +57,11 @@ def test_the_policy_holds_discrete_knots_and_interpolates_continuous_ones():
     assert float(linear.control(5.0, state)[0, 0]) == pytest.approx(4.0)  # held past t_f
 
 
-def test_wrap_angles_only_wraps_the_euler_entries():
-    dx = torch.zeros(16, dtype=torch.float64)
-    dx[4] = -2 * math.pi + 0.1  # a measured pitch of 0.1 against a nominal 2 pi (the flip)
-    dx[0] = 7.0
-    out = wrap_angles(dx)
+def test_the_wrapped_difference_only_wraps_the_euler_entries():
+    x, x_bar = torch.zeros(16, dtype=torch.float64), torch.zeros(16, dtype=torch.float64)
+    x[4], x_bar[4] = 0.1, 2 * math.pi  # a measured pitch of 0.1 against a nominal 2 pi (the flip)
+    x[0] = 7.0
+    out = wrapped_difference(x, x_bar)
     assert float(out[4]) == pytest.approx(0.1) and float(out[0]) == 7.0
 
 
@@ -76,9 +72,11 @@ def test_bad_inputs_name_the_argument(solved):
     with pytest.raises(ValueError, match="member"):
         FeedbackPolicy.from_result(result, 3)
     with pytest.raises(ValueError, match="seeds"):
-        fly_policy(result, truth="rotorpy-no-aero", seeds=[-1])
+        fly_solution(result, truth="rotorpy-no-aero", seeds=[-1])
     with pytest.raises(ValueError, match="initial_errors"):
-        fly_policy(result, truth="rotorpy-no-aero", seeds=[0, 1], initial_errors=np.zeros((1, 3)))
+        fly_solution(result, truth="rotorpy-no-aero", seeds=[0, 1], initial_errors=np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="truth"):
+        fly_solution(result, truth="gazebo")
 
 
 # ------------------------------------------------------------------------- truths
@@ -86,15 +84,15 @@ def test_own_model_as_truth_reproduces_the_discrete_rollout(solved):
     # One rk4 step per 10 ms with the command held is the solver's own step map (eq. 25 with
     # rk4): the runner's loop, mixer and its inverse reproduce the nominal to rounding.
     _, result = solved
-    truth = ModelTruth(QuadrotorDynamics(vehicle_params("rotorpy-hummingbird")), substeps=1)
-    flight = fly_policy(result, truth=truth, duration=0.3)
+    truth = quadrotor_model_truth(QuadrotorDynamics(vehicle_params("rotorpy-hummingbird")), substeps=1)
+    flight = fly_solution(result, truth=truth, duration=0.3)
     assert torch.allclose(flight.x[0], result.x[0, :31], atol=1e-9, rtol=0)
 
 
 def test_rotorpy_without_aero_reproduces_the_nominal(solved, tmp_path):
     pytest.importorskip("rotorpy")
     problem, result = solved
-    flight = fly_policy(result, truth="rotorpy-no-aero", reference=reference)
+    flight = fly_solution(result, truth="rotorpy-no-aero", reference=reference)
     # rotorpy integrates the same rigid body and motors (RK45) with the same command held
     # over each 10 ms step as the discrete model does; what is left is rk4's error on the
     # 5 ms motors (k_m dt = 2) times the command's change per step, and RK45's tolerance.
@@ -102,15 +100,18 @@ def test_rotorpy_without_aero_reproduces_the_nominal(solved, tmp_path):
     # 100 steps) would leave, and 1e-3 of the tracking errors of interest.
     error = (flight.x[0, :, :3] - result.x[0, :, :3]).norm(dim=-1)
     assert error.max() < 1e-4
-    assert float(flight.rmse_reference[0]) < 1e-4
+    assert float(flight.rmse[0]) < 1e-4
     assert not bool(flight.crashed[0])
     # Its realised cost is the solve's own cost (same trajectory and inputs, v = 0).
     assert float(realized_cost(problem, flight)[0]) == pytest.approx(float(result.cost[0]), rel=1e-2, abs=1e-8)
     # A saved result flies exactly as the one in memory.
     path = result.save(tmp_path / "figure8.pt")
-    again = fly_policy(path, truth="rotorpy-no-aero", reference=reference)
-    assert torch.equal(again.x, flight.x) and torch.equal(again.motor_command, flight.motor_command)
-    assert torch.equal(fly_policy(SolveResult.load(path), truth="rotorpy-no-aero").x, flight.x)
+    again = fly_solution(path, truth="rotorpy-no-aero", reference=reference)
+    assert torch.equal(again.x, flight.x) and torch.equal(again.command, flight.command)
+    assert torch.equal(fly_solution(SolveResult.load(path), truth="rotorpy-no-aero").x, flight.x)
+    # rotorpy's batched simulator (torchdiffeq's dopri5 over each step) flies the same flight.
+    batched = fly_solution(result, truth=BatchedRotorpyTruth(aero=False), reference=reference)
+    assert float((batched.x[0, :, :3] - flight.x[0, :, :3]).norm(dim=-1).max()) < 1e-5
 
 
 def test_runs_are_deterministic_per_seed_and_chunkable(solved):
@@ -120,39 +121,36 @@ def test_runs_are_deterministic_per_seed_and_chunkable(solved):
     errors = np.array([[0.0, 0.05, 0.0], [0.03, 0.0, 0.0], [0.0, 0.0, 0.02]])
     before = np.random.get_state()[1].copy()
     kwargs = dict(wind=gusts, duration=0.2, reference=reference)
-    whole = fly_policy(result, seeds=[3, 4, 3], initial_errors=errors, **kwargs)
+    whole = fly_solution(result, seeds=[3, 4, 3], initial_errors=errors, **kwargs)
     assert np.array_equal(np.random.get_state()[1], before)  # numpy's global generator is restored
-    parts = concatenate([fly_policy(result, seeds=[3], initial_errors=errors[:1], **kwargs),
-                         fly_policy(result, seeds=[4, 3], initial_errors=errors[1:], **kwargs)])
-    for name in ("x", "u", "motor_command", "wind", "rmse_nominal", "rmse_reference"):
+    parts = concatenate([fly_solution(result, seeds=[3], initial_errors=errors[:1], **kwargs),
+                         fly_solution(result, seeds=[4, 3], initial_errors=errors[1:], **kwargs)])
+    for name in ("x", "command", "exogenous", "rmse"):
         assert torch.equal(getattr(whole, name), getattr(parts, name)), name
-    assert parts.seeds == (3, 4, 3)
     # Seeds 3 and 4 draw different gusts; the same seed the same ones.
-    assert not torch.equal(whole.wind[0], whole.wind[1])
-    assert torch.equal(whole.wind[0], whole.wind[2])
+    assert not torch.equal(whole.exogenous[0], whole.exogenous[1])
+    assert torch.equal(whole.exogenous[0], whole.exogenous[2])
 
 
 def test_feedback_reduces_an_initial_position_error(solved):
     pytest.importorskip("rotorpy")
     _, result = solved
     offset = np.array([[0.0, 0.1, 0.0]])
-    closed = fly_policy(result, truth="rotorpy-no-aero", initial_errors=offset)
-    opened = fly_policy(result, truth="rotorpy-no-aero", initial_errors=offset, feedback=False)
+    closed = fly_solution(result, truth="rotorpy-no-aero", initial_errors=offset, reference=reference)
+    opened = fly_solution(result, truth="rotorpy-no-aero", initial_errors=offset, feedback=False, reference=reference)
     final_closed = float((closed.x[0, -1, :3] - result.x[0, -1, :3]).norm())
     final_open = float((opened.x[0, -1, :3] - result.x[0, -1, :3]).norm())
     # Open loop, nothing removes the offset (the dynamics are translation-invariant): it stays
     # 0.1 m. The policy's K_u halves it within the second (measured: ~0.04 m).
     assert final_open == pytest.approx(0.1, abs=0.01)
     assert final_closed < 0.6 * final_open
-    assert float(closed.rmse_nominal[0]) < float(opened.rmse_nominal[0])
+    assert float(closed.rmse[0]) < float(opened.rmse[0])
 
 
 def test_the_wind_model_adds_no_force_in_still_air_at_rest():
     pytest.importorskip("rotorpy")
     from rotorpy.vehicles.multirotor import Multirotor
     from scipy.spatial.transform import Rotation
-
-    from torch_gtddp.training.simulate import rotorpy_quad_params
 
     params = rotorpy_quad_params("rotorpy-hummingbird")
     with_aero = Multirotor(params, aero=True, control_abstraction="cmd_motor_speeds")
@@ -178,3 +176,26 @@ def test_the_wind_model_adds_no_force_in_still_air_at_rest():
     # And a headwind does (the check is not blind).
     rng = np.random.default_rng(7)
     assert not np.allclose(rates(with_aero, drift, np.zeros(3))[3:6], carried[3:6], atol=1e-6)
+
+
+def test_the_wind_reaches_rotorpy_and_degrades_the_tracking(solved):
+    # The same policy and start in still air and in a 4 m/s crosswind, aero on, in both rotorpy
+    # truths: the wind pushes the vehicle off the path, by the drag a model without it cannot
+    # plan for, and the two simulators agree on it.
+    _, result = solved
+    still = fly_solution(result, truth="rotorpy", reference=reference)
+    for truth in ("rotorpy", "rotorpy-batched"):
+        windy = fly_solution(result, truth=truth, wind=Wind.constant((0.0, 4.0, 0.0)), reference=reference)
+        assert torch.allclose(windy.exogenous[0], torch.tensor([0.0, 4.0, 0.0], dtype=torch.float64))
+        assert float(windy.rmse[0]) > 5 * float(still.rmse[0]) and float(windy.rmse[0]) > 0.01, truth
+    # rotorpy's drag pulls the vehicle downwind (+y), not just anywhere.
+    assert float(windy.x[0, -1, 1] - still.x[0, -1, 1]) > 0.01
+
+
+def test_rotorpys_se3_controller_tracks_the_eight_in_still_air():
+    pytest.importorskip("rotorpy")
+    from torch_gtddp.flight.cases import FlightCase, fly_case
+
+    flight = fly_case(FlightCase(controller="se3", runs=2, duration=1.0, start_error=0.0, truth="rotorpy"))
+    # rotorpy's stock gains: centimetres, not decimetres, on one second of the eight from on the path.
+    assert not bool(flight.crashed.any()) and float(flight.rmse.max()) < 0.05
