@@ -66,7 +66,8 @@ def fly_solution(
             raise ValueError(f"initial_errors: expected shape ({R}, 3) or ({R}, 16), got {tuple(given.shape)}")
         errors[:, : given.shape[1]] = given
     if isinstance(truth, str):
-        truths = {"rotorpy": lambda: RotorpyTruth(vehicle), "rotorpy-no-aero": lambda: RotorpyTruth(vehicle, aero=False),
+        truths = {"rotorpy": lambda: RotorpyTruth(vehicle),
+                  "rotorpy-no-aero": lambda: RotorpyTruth(vehicle, aero=False),
                   "rotorpy-batched": lambda: BatchedRotorpyTruth(vehicle)}
         if truth not in truths:
             raise ValueError(f"truth: expected a Truth or one of {tuple(truths)}, got {truth!r}")
