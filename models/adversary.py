@@ -27,10 +27,16 @@ class WithoutAdversary(nn.Module):
         super().__init__()
         self.model = model
         self.model_m_v = m_v
+        self.time_invariant = bool(getattr(model, "time_invariant", False))
+        own = getattr(model, "jacobians", None)
+        if callable(own):  # the model's own Jacobians, F_v empty
+            self.jacobians = lambda x, u, v, t, *p: own(x, u, self._zeros(u), t)[:2] + (v.new_zeros(*x.shape, 0),)
+
+    def _zeros(self, u: Tensor) -> Tensor:
+        return torch.zeros(*u.shape[:-1], self.model_m_v, dtype=u.dtype, device=u.device)
 
     def forward(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor) -> Tensor:
-        zeros = torch.zeros(*u.shape[:-1], self.model_m_v, dtype=u.dtype, device=u.device)
-        return self.model(x, u, zeros, t)
+        return self.model(x, u, self._zeros(u), t)
 
 
 def with_adversary_kind(model: nn.Module, kind: str) -> nn.Module:

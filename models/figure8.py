@@ -242,8 +242,10 @@ class TrackingRunningCost(nn.Module):
         x (M, n), u (M, m_u), v (M, m_v), t (M,), in closed form (the target depends on t only)."""
         Q, R_u, R_v = (_symmetric_half(W) for W in (self.Q, self.R_u, self.R_v))
         x_ref, u_ref = self.reference(t)
-        gradient = torch.cat([(x - x_ref) @ Q, (u - u_ref) @ R_u, -(v @ R_v)], dim=-1)  # symmetric
-        return self.forward(x, u, v, t), gradient, torch.block_diag(Q, R_u, -R_v).to(x.dtype)
+        e, du = x - x_ref, u - u_ref
+        e_Q, du_R, v_R = e @ Q, du @ R_u, v @ R_v  # Q, R symmetric: e'Qe = (eQ)e
+        value = 0.5 * ((e * e_Q).sum(-1) + (du * du_R).sum(-1) - (v * v_R).sum(-1))
+        return value, torch.cat([e_Q, du_R, -v_R], dim=-1), torch.block_diag(Q, R_u, -R_v).to(x.dtype)
 
 
 class TrackingTerminalCost(nn.Module):
@@ -278,7 +280,9 @@ class ReferenceTerminalCost(nn.Module):
     def expansion(self, x: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """phi (B,), its gradient (B, n) and its constant Hessian (n, n) at the horizon's end t."""
         Q_f = _symmetric_half(self.Q_f)
-        return self.forward(x, t), (x - self.reference(t)[0]) @ Q_f, Q_f.to(x.dtype)
+        e = x - self.reference(t)[0]
+        e_Q = e @ Q_f
+        return 0.5 * (e * e_Q).sum(-1), e_Q, Q_f.to(x.dtype)
 
 
 def tracking_weights(dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu") -> tuple[Tensor, Tensor]:

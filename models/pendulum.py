@@ -19,6 +19,8 @@ class PendulumDynamics(nn.Module):
     on the same channel; with ``m_v = 0`` the disturbance input is empty.
     """
 
+    time_invariant = True  # t is ignored
+
     def __init__(self, mass: float = 1.0, length: float = 0.5, damping: float = 0.1, gravity: float = 9.81):
         super().__init__()
         self.mass, self.length, self.damping, self.gravity = mass, length, damping, gravity

@@ -426,6 +426,8 @@ class QuadrotorDynamics(torch.nn.Module):
     control_dim = CONTROL_DIM
     # Closed-form F_x, F_u, F_v, used by the solver instead of torch.func (tested against it).
     jacobians = quadrotor_jacobians
+    # t is ignored: a batch of knots may be evaluated in one call, each at its own time.
+    time_invariant = True
 
     def __init__(self, params: QuadrotorParams = QuadrotorParams(), input: str = "wrench") -> None:
         super().__init__()

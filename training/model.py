@@ -154,6 +154,8 @@ class LearnedQuadrotorDynamics(nn.Module):
             wind input (zeros = still air); not saved in checkpoints, set with `with_wind`.
     """
 
+    time_invariant = True  # t is ignored
+
     state_dim = STATE_DIM
     control_dim = INPUT_DIM
 

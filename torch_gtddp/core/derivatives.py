@@ -124,17 +124,21 @@ def step_jacobians(
     A (M, n, n), B_u (M, n, m_u), B_v (M, n, m_v) of x_{k+1} = step(x_k, u_k, v_k, t_k);
     with ``with_value`` to (x_{k+1} (M, n), A, B_u, B_v): the stages the chain rule needs
     are most of the step's own (a multiple-shooting nominal's defects come with them).
-    ``batched``: ``dynamics`` broadcasts over the leading dim (a per-point t included), so
-    the stage values are direct calls rather than vmapped ones.
+    ``batched``: ``dynamics`` broadcasts over leading dims (`Problem.batched`); with a
+    ``time_invariant`` attribute that is True (t ignored) the stage values of all the knots
+    are then one direct call instead of a vmapped one.
     """
     own = supplied(dynamics, "jacobians")
     if own is None:
         return None
     nodes, weights = _STAGES[integrator]
-    rate = dynamics if batched else vmap(dynamics)
+    rate = dynamics if batched and getattr(dynamics, "time_invariant", False) else vmap(dynamics)
 
     def jacobians(x: Tensor, u: Tensor, v: Tensor, t: Tensor, *p: Tensor) -> tuple[Tensor, ...]:
-        eye = torch.eye(x.shape[-1], dtype=x.dtype, device=x.device).expand(*x.shape, x.shape[-1])
+        # With every knot of a batch at once the tensors are large (B N n n): each stage is one
+        # fused product d k_i = F_x,i (I + c_i dt d k_{i-1}) = F_x,i + c_i dt F_x,i d k_{i-1}
+        # and the sum is accumulated in place, where separate sums and scalings were each a
+        # pass over memory (a B = 100 receding-horizon step spent most of its time in them).
         total = k = dk = slope = None
         for i, (c, w) in enumerate(zip(nodes, weights)):
             # x_i = x + c_i dt k_{i-1} and its derivative in (x, u, v); k_i = F(x_i, u, v).
@@ -143,16 +147,29 @@ def step_jacobians(
             if i == 0:
                 dk = (F_x, F_u, F_v)
             else:
-                dk = (F_x @ (eye + (c * dt) * dk[0]), F_x @ ((c * dt) * dk[1]) + F_u,
-                      F_x @ ((c * dt) * dk[2]) + F_v)
-            total = tuple(w * d for d in dk) if total is None else tuple(a + w * d for a, d in zip(total, dk))
+                h = c * dt
+                dk = (_fused_chain(F_x, dk[0], h), F_u + h * (F_x @ dk[1]), F_v + h * (F_x @ dk[2]))
+            if total is None:
+                total = tuple((w * d).contiguous() for d in dk)
+            else:
+                for a, d in zip(total, dk):
+                    a.add_(d, alpha=w)
             if i + 1 < len(nodes) or with_value:  # stage values: between rk4's stages, and for the step's value
                 k = rate(x_i, u, v, t + c * dt, *p)
                 slope = w * k if slope is None else slope + w * k
-        jac = (eye + dt * total[0], dt * total[1], dt * total[2])
+        A = total[0].mul_(dt)
+        A.diagonal(dim1=-2, dim2=-1).add_(1.0)
+        jac = (A, total[1].mul_(dt), total[2].mul_(dt))
         return (x + dt * slope, *jac) if with_value else jac
 
     return jacobians
+
+
+def _fused_chain(F_x: Tensor, dk: Tensor, h: float) -> Tensor:
+    """F_x (I + h dk) = F_x + h F_x dk for (..., n, n) stacks, as one fused batched product."""
+    if F_x.ndim == 3:
+        return torch.baddbmm(F_x, F_x, dk, alpha=h)
+    return F_x + h * (F_x @ dk)
 
 
 def cost_expansion(

@@ -79,7 +79,7 @@ def _linearization(problem: Problem, x_bar: Tensor, u: Tensor, v: Tensor, params
                    integrator: str) -> tuple[Tensor, ...]:
     t = problem.times[:-1]
     x = x_bar[:, :-1]
-    chain = step_jacobians(problem.dynamics, integrator, problem.dt, with_value=True)
+    chain = step_jacobians(problem.dynamics, integrator, problem.dt, with_value=True, batched=problem.batched)
     if chain is None:
         step = STEP_MAPS[integrator](problem.dynamics, problem.dt)
         A, B_u, B_v = dynamics_jacobians(step, x, u, v, t, params)
@@ -89,7 +89,16 @@ def _linearization(problem: Problem, x_bar: Tensor, u: Tensor, v: Tensor, params
         x_next, A, B_u, B_v = (a.reshape(B, N, *a.shape[1:]) for a in chain(*flatten_knots(x, u, v, t, params)))
     _, grad, hess = cost_expansion(problem.running_cost, x, u, v, t, params)
     _, V_x, V_xx = terminal_expansion(problem.terminal_cost, x_bar[:, -1], params)
-    return torch.cat([A, B_u, B_v], dim=-1), x_next - x_bar[:, 1:], grad * problem.dt, hess * problem.dt, V_x, V_xx
+    return (torch.cat([A, B_u, B_v], dim=-1), x_next - x_bar[:, 1:], grad * problem.dt, _scaled(hess, problem.dt),
+            V_x, V_xx)
+
+
+def _scaled(hess: Tensor, dt: float) -> Tensor:
+    """hess * dt, a constant Hessian broadcast to every knot kept a broadcast view (at B = 100,
+    N = 100 its copy would be 46 MB written and read a step)."""
+    if hess.ndim == 4 and hess.stride(0) == 0 and hess.stride(1) == 0:
+        return (hess[:1, :1] * dt).expand_as(hess)
+    return hess * dt
 
 
 def uses_numba(kernel: str, problem: Problem, options: SolverOptions) -> bool:

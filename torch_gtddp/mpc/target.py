@@ -19,6 +19,8 @@ the deviation is asked to stay put while the reference moves on. Each update tak
 steps on it from the last target (one a control step: the estimate moves slowly, and the
 iterate follows it as the real-time iteration follows its optimum); the tilt a 0.8 m/s^2
 push needs is 0.08 rad, where a single linearised step misses the balance by 0.03 m/s^2.
+Where the system is singular (a direction the constraints leave free and the cost does not
+weigh), that member's target is not moved.
 """
 
 from __future__ import annotations
@@ -31,12 +33,17 @@ from torch_gtddp.mpc.task import Task
 
 
 class SteadyTarget:
-    """The target deviation (dx (R, n), du (R, m_u)) of R runs, kept between updates."""
+    """The target deviation (dx (R, n), du (R, m_u)) of R runs, kept between updates.
 
-    def __init__(self, task: Task, runs: int, *, dtype: torch.dtype = torch.float64, device="cpu"):
+    ``every``: the updates that take a Newton step (the others return the target as it is):
+    the estimate follows the disturbance with a time constant of ten or more control steps,
+    so a step every fifth costs a fifth and lags by a fraction of that.
+    """
+
+    def __init__(self, task: Task, runs: int, *, every: int = 5, dtype: torch.dtype = torch.float64, device="cpu"):
         if not task.tracked_rows or not task.disturbance_rows:
             raise ValueError("task: a steady target needs tracked_rows and disturbance_rows")
-        self.task = task
+        self.task, self.every, self._calls = task, every, 0
         factory = dict(dtype=dtype, device=device)
         self.deviation = torch.zeros(runs, task.n + task.m_u, **factory)
         n, rows, tracked = task.n, task.disturbance_rows, task.tracked_rows
@@ -48,30 +55,41 @@ class SteadyTarget:
 
     def reset(self) -> None:
         self.deviation.zero_()
+        self._calls = 0
 
     def update(self, t: float, estimate: Tensor, steps: int = 1) -> tuple[Tensor, Tensor]:
-        """``steps`` Newton steps towards the target at time ``t`` for the estimates (R, n_d);
-        returns (dx (R, n), du (R, m_u))."""
+        """``steps`` Newton steps towards the target at time ``t`` for the estimates (R, n_d), on
+        every ``every``-th call; returns (dx (R, n), du (R, m_u))."""
         task, n, m_u = self.task, self.task.n, self.task.m_u
+        self._calls += 1
+        if (self._calls - 1) % self.every:
+            return self.deviation[:, :n], self.deviation[:, n:]
         R = estimate.shape[0]
         time = torch.tensor([t], dtype=estimate.dtype, device=estimate.device)
-        x_r, u_r = (a.to(estimate)[None].expand(R, 1, -1) for a in task.reference(time))
-        v = torch.zeros(R, 1, task.m_v, dtype=estimate.dtype, device=estimate.device)
-        W = cost_expansion(task.running_cost, x_r[:1], u_r[:1], v[:1], time)[2][0, 0, : n + m_u, : n + m_u]
-        rate_r = evaluate_at_knots(task.dynamics, x_r, u_r, v, time)[:, 0]
+        x_r, u_r = (a.to(estimate).expand(R, -1) for a in task.reference(time))
+        v = torch.zeros(R, task.m_v, dtype=estimate.dtype, device=estimate.device)
+        W = cost_expansion(task.running_cost, x_r[:1, None], u_r[:1, None], v[:1, None], time)[2][0, 0, : n + m_u,
+                                                                                                  : n + m_u]
+        rates = self._rates(x_r, u_r, v, time)
         disturbance = estimate @ self._E
         for _ in range(steps):
             z = self.deviation
-            x, u = x_r + z[:, None, :n], u_r + z[:, None, n:]
-            F_x, F_u, _ = dynamics_jacobians(task.dynamics, x, u, v, time)
-            residual = evaluate_at_knots(task.dynamics, x, u, v, time)[:, 0] + disturbance - rate_r
+            x, u = x_r + z[:, :n], u_r + z[:, n:]
+            F_x, F_u, _ = dynamics_jacobians(task.dynamics, x[:, None], u[:, None], v[:, None], time)
+            residual = self._rates(x, u, v, time) + disturbance - rates
             G = torch.cat([torch.cat([F_x[:, 0], F_u[:, 0]], dim=-1), self._C.expand(R, -1, -1)], dim=-2)
             k = G.shape[-2]
             kkt = torch.cat([torch.cat([W.expand(R, -1, -1), G.mT], dim=-1),
                              torch.cat([G, torch.zeros(R, k, k, dtype=G.dtype, device=G.device)], dim=-1)], dim=-2)
             rhs = torch.cat([-(z @ W), -residual, -(z @ self._C_t)], dim=-1)  # W symmetric
-            # A direction the constraints leave free and the cost does not weigh (a yaw the
-            # tracked rows do not see) makes the system singular: take the least-norm step.
-            step = torch.linalg.lstsq(kkt, rhs.unsqueeze(-1), driver="gelsd" if kkt.is_cpu else None).solution
-            self.deviation = torch.where(torch.isfinite(step[:, : n + m_u, 0]), z + step[:, : n + m_u, 0], z)
+            step = torch.linalg.solve_ex(kkt, rhs.unsqueeze(-1), check_errors=False).result[:, : n + m_u, 0]
+            # A target the constraints leave free in a direction the cost does not weigh makes
+            # the system singular: that member's target stays where it was.
+            self.deviation = torch.where(torch.isfinite(step).all(-1, keepdim=True), z + step, z)
         return self.deviation[:, :n], self.deviation[:, n:]
+
+    def _rates(self, x: Tensor, u: Tensor, v: Tensor, time: Tensor) -> Tensor:
+        """F at one shared time for the members (R, n): one direct call for batched dynamics."""
+        if self.task.batched:
+            return self.task.dynamics(x, u, v, time[0])
+        return evaluate_at_knots(self.task.dynamics, x[:, None], u[:, None], v[:, None], time)[:, 0]

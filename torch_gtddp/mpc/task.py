@@ -122,6 +122,7 @@ class _Dynamics(nn.Module):
         own = supplied(fn, "jacobians")
         if own is not None:
             self.jacobians = lambda x, u, v, t, *p: own(x, u, v, t + self.clock)
+        self.time_invariant = bool(getattr(fn, "time_invariant", False))
 
     def forward(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor, *p: Tensor) -> Tensor:
         out = self.fn(x, u, v, t + self.clock)
