@@ -1,0 +1,109 @@
+"""One receding-horizon control step on the figure-eight: its wall time at B = 1 and B = 100, per horizon and budget.
+
+    python benchmarks/mpc_latency.py [--out out/benchmark] [--sizes 1,100] [--horizons 0.5,1,2]
+        [--iterations 1,2] [--modes plain,compiled] [--steps 200] [--threads 1] [--overwrite]
+
+A step is what `MPCController.control` does at a solve: the estimate's update, the shift of
+the last solution, the iterations and the first control (its ``latency_ms``). The plant is
+our own analytic model (RK4), outside the timing; the controller is GT-DDP-MPC on rotorpy's
+hummingbird at dt = 0.01 with the estimate and its steady target. Each case first flies
+``--warmup`` steps (numba's first call loads its cached machine code; ``compiled`` runs the
+derivatives through torch.compile, whose first call compiles), then times ``--steps``.
+"plain" is the default path: PyTorch derivatives and the numba kernels. Writes
+``mpc_latency.json`` and prints median and p99 per step, and per run and step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from timing import load_average, machine_info, output_path, table, write_json  # noqa: E402
+
+from torch_gtddp.discrete.discretization import rk4_step  # noqa: E402
+from torch_gtddp.models.figure8 import figure8_task  # noqa: E402
+from torch_gtddp.models.quadrotor import QuadrotorDynamics  # noqa: E402
+from torch_gtddp.models.vehicles import vehicle_params  # noqa: E402
+from torch_gtddp.mpc import MPCController, MPCOptions  # noqa: E402
+
+VEHICLE = "rotorpy-hummingbird"
+DT = 0.01
+
+
+def time_case(B: int, horizon: float, iterations: int, mode: str, steps: int, warmup: int) -> dict:
+    task = figure8_task(duration=(warmup + steps) * DT + horizon + 0.1, dt=DT, vehicle=VEHICLE)
+    base = MPCOptions()
+    options = MPCOptions(horizon=horizon, iterations=iterations,
+                         solver=dataclasses.replace(base.solver, compile=mode == "compiled"))
+    controller = MPCController(task, options, runs=B)
+    plant = rk4_step(QuadrotorDynamics(vehicle_params(VEHICLE)), DT)
+    x = task.reference(torch.zeros(1, dtype=torch.float64))[0].expand(B, 16).clone()
+    x[:, :3] += 0.02 * torch.randn(B, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    started = time.perf_counter()
+    controller.reset(0.0, x)
+    first = time.perf_counter() - started
+    zero = torch.zeros((), dtype=torch.float64)
+    for k in range(warmup + steps):
+        u = controller.control(k * DT, x)
+        x = plant(x, u, torch.zeros_like(u), zero)
+    latency = np.asarray(controller.latency_ms[warmup:])
+    feedback = np.asarray(controller.feedback_ms[warmup:])
+    return {"B": B, "horizon_s": horizon, "knots": int(round(horizon / DT)), "iterations": iterations, "mode": mode,
+            "median_ms": float(np.median(latency)), "p99_ms": float(np.percentile(latency, 99)),
+            "max_ms": float(latency.max()), "per_run_median_ms": float(np.median(latency)) / B,
+            "feedback_median_ms": float(np.median(feedback)), "first_solve_s": first, "steps": int(latency.size),
+            "failures": int(controller.failures.sum())}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", default="out/benchmark", help="output folder for mpc_latency.json")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing mpc_latency.json")
+    parser.add_argument("--sizes", default="1,100", help="runs B per batched step")
+    parser.add_argument("--horizons", default="0.5,1,2", help="horizons [s]")
+    parser.add_argument("--iterations", default="1,2", help="real-time iterations per step")
+    parser.add_argument("--modes", default="plain,compiled", help="plain and/or compiled")
+    parser.add_argument("--steps", type=int, default=200, help="timed steps at B = 1 (a tenth of it, at least "
+                                                              "20, at larger B)")
+    parser.add_argument("--warmup", type=int, default=10, help="untimed steps first")
+    parser.add_argument("--threads", type=int, default=1, help="torch.set_num_threads")
+    args = parser.parse_args(argv)
+    path = output_path(args.out, "mpc_latency.json", args.overwrite)
+    if path is None:
+        return 2
+    torch.set_num_threads(args.threads)
+    record = {"machine": machine_info(torch.device("cpu")), "load_average_start": load_average(), "cases": [],
+              "settings": vars(args)}
+    rows = []
+    for mode in args.modes.split(","):
+        for B in (int(b) for b in args.sizes.split(",")):
+            for horizon in (float(h) for h in args.horizons.split(",")):
+                for iterations in (int(i) for i in args.iterations.split(",")):
+                    steps = args.steps if B == 1 else max(20, args.steps // 10)
+                    case = time_case(B, horizon, iterations, mode, steps, args.warmup)
+                    record["cases"].append(case)
+                    rows.append([mode, str(B), f"{horizon:g} s ({case['knots']})", str(iterations),
+                                 f"{case['median_ms']:.2f}", f"{case['p99_ms']:.2f}",
+                                 f"{case['per_run_median_ms']:.3f}", f"{case['feedback_median_ms']:.3f}",
+                                 f"{case['first_solve_s']:.1f} s"])
+                    print(table(["mode", "B", "horizon", "iterations", "median ms", "p99 ms", "per run ms",
+                                 "feedback ms", "first solve"], rows[-1:]), flush=True)
+                    write_json(path, record)
+    record["load_average_end"] = load_average()
+    write_json(path, record)
+    print()
+    print(table(["mode", "B", "horizon", "iterations", "median ms", "p99 ms", "per run ms", "feedback ms",
+                 "first solve"], rows))
+    print(f"\nwrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
