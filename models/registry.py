@@ -18,6 +18,7 @@ from torch_gtddp.models.translational_tracking import translational_tracking_pro
 from torch_gtddp.models.vehicles import vehicle_params
 
 SOLVER_FIELDS = tuple(f.name for f in dataclasses.fields(SolverOptions))
+WRENCH_NAMES = ("thrust", "roll moment", "pitch moment", "yaw moment")  # the quadrotor's input deviation
 RV_FIGURE8 = 20.0  # the figure-eight maximiser's weight, in units of the minimiser's (see figure8_problem)
 
 
@@ -37,6 +38,7 @@ class ProblemSpec:
             integrator a vehicle's motors need at a dt); they come before ``defaults``.
         method_defaults: solver defaults for one method only, by method name; they come
             after ``defaults``.
+        control_names: plot labels of the control components.
     """
 
     factory: Callable[..., Problem]
@@ -45,6 +47,17 @@ class ProblemSpec:
     describe_member: Callable[[Problem, int], str]
     derived_defaults: Callable[[dict], dict] = field(default=lambda settings: {})
     method_defaults: dict = field(default_factory=dict)
+    control_names: Sequence[str] | None = None
+
+    def target(self, problem: Problem):
+        """The target states (N+1, n) at the knots, for plots: a tracking problem's reference,
+        or the goal its costs pull towards; None when the costs name neither."""
+        running = problem.running_cost
+        reference = getattr(running, "reference", None)
+        if callable(reference):
+            return reference(problem.times)[0]
+        goal = getattr(running, "x_goal", getattr(problem.terminal_cost, "x_goal", None))
+        return None if goal is None else goal.expand(problem.num_steps + 1, -1)
 
     def solver_defaults(self, method: str, settings: dict) -> dict:
         """Every default of this problem for ``method``, given the factory's ``settings``:
@@ -84,8 +97,9 @@ PROBLEMS: dict[str, ProblemSpec] = {
     "pendulum": ProblemSpec(
         factory=pendulum_problem,
         state_names=("theta [rad]", "theta_dot [rad/s]"),
-        defaults=dict(dt=0.01, t_f=1.0, R_v=1.0, spread=0.5, gamma=0.8, max_iter=100),
+        defaults=dict(dt=0.01, t_f=1.0, R_v=1.0, spread=0.5, max_iter=100),
         describe_member=_pendulum_member,
+        control_names=("torque",),
     ),
     "quadrotor": ProblemSpec(
         factory=quadrotor_flip_problem,
@@ -97,6 +111,7 @@ PROBLEMS: dict[str, ProblemSpec] = {
                       step_rule="backtracking", regularization="adaptive",
                       ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6),
         describe_member=_quadrotor_member,
+        control_names=WRENCH_NAMES,
         derived_defaults=_stable_integrator("grasp"),
         # Continuous time: the first policies from hover ask for wrenches of 1e4-1e6, and a
         # rollout under them escapes; mu_u must climb to about 10 before a step holds, so it
@@ -117,6 +132,7 @@ PROBLEMS: dict[str, ProblemSpec] = {
                       step_rule="backtracking", regularization="adaptive",
                       ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6),
         describe_member=_quadrotor_member,
+        control_names=WRENCH_NAMES,
         derived_defaults=_stable_integrator("rotorpy-hummingbird"),
     ),
     "inclined_circle": ProblemSpec(
@@ -127,6 +143,7 @@ PROBLEMS: dict[str, ProblemSpec] = {
                       step_rule="backtracking", regularization="adaptive",
                       ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6),
         describe_member=_quadrotor_member,
+        control_names=WRENCH_NAMES,
         derived_defaults=_stable_integrator("rotorpy-hummingbird"),
     ),
     # The tracking paths on the translational model (state pos, vel; input thrust and attitude),
@@ -143,6 +160,7 @@ PROBLEMS: dict[str, ProblemSpec] = {
                       step_rule="backtracking", regularization="adaptive",
                       ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6),
         describe_member=_quadrotor_member,
+        control_names=WRENCH_NAMES,
     ),
     "inclined_circle_translational": ProblemSpec(
         factory=functools.partial(translational_tracking_problem, path="inclined_circle"),
@@ -152,6 +170,7 @@ PROBLEMS: dict[str, ProblemSpec] = {
                       step_rule="backtracking", regularization="adaptive",
                       ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6),
         describe_member=_quadrotor_member,
+        control_names=WRENCH_NAMES,
     ),
 }
 

@@ -48,7 +48,7 @@ def test_remark2_is_switched_per_member():
 
 def test_pendulum_members_end_as_alone_to_the_ode_tolerance():
     rtol, atol = 1e-5, 1e-7
-    options = SolverOptions(method="continuous", gamma=0.8, max_iter=20, rtol=rtol, atol=atol)
+    options = SolverOptions.paper(method="continuous", max_iter=20, rtol=rtol, atol=atol)
     problem = pendulum_problem(dt=0.05, batch=2, spread=1.0)
     whole = solve(problem, options=options)
     assert all(s is Status.CONVERGED for s in whole.status), whole.messages

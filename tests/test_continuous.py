@@ -195,7 +195,7 @@ def test_a_member_without_a_saddle_point_fails_alone():
 # The paper's pendulum game (Sec. V.A.1).
 # ---------------------------------------------------------------------------------------
 
-CONTINUOUS = SolverOptions(method="continuous", gamma=0.8, max_iter=20)  # default tolerances
+CONTINUOUS = SolverOptions.paper(method="continuous", max_iter=20)  # default tolerances
 DISCRETE_DTS = (0.01, 0.005, 0.0025)
 
 
@@ -206,7 +206,7 @@ def continuous_pendulum():
 
 @pytest.fixture(scope="module")
 def discrete_pendulums():
-    options = SolverOptions(method="discrete", gamma=0.8, max_iter=50)
+    options = SolverOptions.paper(method="discrete", max_iter=50)
     return {dt: solve(pendulum_problem(dt=dt), options=options) for dt in DISCRETE_DTS}
 
 

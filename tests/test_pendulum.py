@@ -13,7 +13,7 @@ from torch_gtddp.models.pendulum import pendulum_problem
 @pytest.mark.parametrize("dt", [0.05, 0.01])
 def test_paper_pendulum_converges_to_a_saddle_point(dt):
     problem = pendulum_problem(dt=dt)
-    result = solve(problem, options=SolverOptions(gamma=0.8, max_iter=20, tol_control=1e-9))
+    result = solve(problem, options=SolverOptions.paper(max_iter=20, tol_control=1e-9))
     assert result.status == (Status.CONVERGED,), result.messages
     assert int(result.iterations[0]) <= 20
     # Both players act on one torque channel: stationarity of the Hamiltonian in u and v

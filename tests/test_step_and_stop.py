@@ -26,7 +26,7 @@ def test_pendulum_reaches_the_fixed_rules_optimum_in_fewer_iterations(adversary)
     theta0 = math.pi + torch.tensor([0.0, -0.25, 0.25], dtype=F64)
     problem = pendulum_problem(dt=0.01, theta0=theta0, adversary=adversary)
     # The paper's fixed gamma = 0.8, run far past its own tolerances: the reference optimum.
-    paper = solve(problem, options=SolverOptions(gamma=0.8, max_iter=200, tol_cost=1e-15, tol_control=1e-12))
+    paper = solve(problem, options=SolverOptions.paper(max_iter=200, tol_cost=1e-15, tol_control=1e-12))
     fast = solve(problem, options=FAST)
     assert all(s is Status.CONVERGED for s in fast.status), fast.messages
     torch.testing.assert_close(fast.cost, paper.cost, rtol=1e-8, atol=0)
@@ -40,8 +40,8 @@ def test_pendulum_reaches_the_fixed_rules_optimum_in_fewer_iterations(adversary)
 
 def test_the_expected_change_stop_also_applies_to_the_fixed_rule():
     problem = pendulum_problem(dt=0.05)
-    paper = solve(problem, options=SolverOptions(gamma=0.8, max_iter=200, tol_cost=1e-15, tol_control=1e-12))
-    stopped = solve(problem, options=SolverOptions(gamma=0.8, tol_expected=1e-10))
+    paper = solve(problem, options=SolverOptions.paper(max_iter=200, tol_cost=1e-15, tol_control=1e-12))
+    stopped = solve(problem, options=SolverOptions.paper(tol_expected=1e-10))
     assert stopped.status == (Status.CONVERGED,)
     torch.testing.assert_close(stopped.cost, paper.cost, rtol=1e-8, atol=0)
 
@@ -63,7 +63,7 @@ def test_lq_game_reaches_the_riccati_saddle_point_and_stops():
     )
     P0, _ = _riccati_reference(*_game())
     value = 0.5 * torch.einsum("bi,ij,bj->b", x0, torch.tensor(np.asarray(P0)), x0)
-    fixed = solve(problem, options=SolverOptions(gamma=0.8, max_iter=200, tol_cost=1e-15, tol_control=1e-12))
+    fixed = solve(problem, options=SolverOptions.paper(max_iter=200, tol_cost=1e-15, tol_control=1e-12))
     fast = solve(problem, options=FAST)
     assert all(s is Status.CONVERGED for s in fast.status), fast.messages
     torch.testing.assert_close(fast.cost, value, rtol=1e-8, atol=0)

@@ -8,7 +8,7 @@ from torch_gtddp.models.pendulum import pendulum_problem
 
 def test_backtracking_reaches_the_same_saddle_point_as_fixed_steps():
     problem = pendulum_problem(dt=0.05, batch=3)
-    fixed = solve(problem, options=SolverOptions(gamma=0.8, tol_control=1e-9))
+    fixed = solve(problem, options=SolverOptions.paper(tol_control=1e-9))
     back = solve(problem, options=SolverOptions(gamma=1.0, step_rule="backtracking", tol_control=1e-9))
     assert all(s is Status.CONVERGED for s in back.status), back.messages
     torch.testing.assert_close(back.cost, fixed.cost, rtol=1e-9, atol=0)

@@ -10,7 +10,7 @@ import torch
 from torch_gtddp import SolverOptions, Status, solve
 from torch_gtddp.models.pendulum import pendulum_problem
 
-DISCRETE = SolverOptions(gamma=0.8, max_iter=50)
+DISCRETE = SolverOptions.paper(max_iter=50)
 
 
 @pytest.fixture(scope="module")

@@ -18,8 +18,14 @@ def _members(batch: int) -> range:
     return range(0, batch, max(1, -(-batch // MAX_LINES)))
 
 
-def plot_result(result: SolveResult, out_dir: Path, state_names: Sequence[str], prefix: str = "") -> list[Path]:
+def plot_result(result: SolveResult, out_dir: Path, state_names: Sequence[str], prefix: str = "",
+                target=None, control_names: Sequence[str] | None = None) -> list[Path]:
     """Write ``states.png``, ``controls.png`` and ``cost.png`` into ``out_dir``.
+
+    Args:
+        target: the target states (N+1, n) at the knots (a tracking problem's reference, or a
+            goal), drawn dashed; None: none.
+        control_names: labels of the control components (u and v share them); None: u[i], v[i].
 
     Returns the paths written.
     """
@@ -39,22 +45,33 @@ def plot_result(result: SolveResult, out_dir: Path, state_names: Sequence[str], 
             ax.axis("off")
             continue
         for b in members:
-            ax.plot(t, x[b, :, i], lw=1)
+            ax.plot(t, x[b, :, i], lw=1, label=f"member {b}")
+        if target is not None:
+            ax.plot(t, target[:, i], "k--", lw=1, label="target")
         ax.set_title(state_names[i] if i < len(state_names) else f"x[{i}]")
         ax.set_xlabel("t [s]")
-    fig.tight_layout()
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper right", fontsize=7, ncol=min(len(labels), 6))
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
     paths.append(_save(fig, out_dir / f"{prefix}states.png"))
 
     players = [("u (minimiser)", u)] + ([("v (maximiser)", v)] if v.shape[-1] else [])
     fig = Figure(figsize=(5 * len(players), 3.2))
     axes = fig.subplots(1, len(players), squeeze=False)
+    styles = ("-", "--", ":", "-.")
     for ax, (name, c) in zip(axes.flat, players):
         tc = t[: c.shape[1]]
-        for b in members:
+        letter = name[0]
+        for k, b in enumerate(members):
             for j in range(c.shape[-1]):
-                ax.plot(tc, c[b, :, j], lw=1, drawstyle="steps-post" if c.shape[1] < len(t) else "default")
+                component = control_names[j] if control_names is not None and j < len(control_names) \
+                    else f"{letter}[{j}]"
+                ax.plot(tc, c[b, :, j], lw=1, ls=styles[j % len(styles)], color=f"C{k % 10}",
+                        drawstyle="steps-post" if c.shape[1] < len(t) else "default",
+                        label=f"{component}, member {b}" if len(members) > 1 else component)
         ax.set_title(name)
         ax.set_xlabel("t [s]")
+        ax.legend(fontsize=6, ncol=2)
     fig.tight_layout()
     paths.append(_save(fig, out_dir / f"{prefix}controls.png"))
 
@@ -62,7 +79,8 @@ def plot_result(result: SolveResult, out_dir: Path, state_names: Sequence[str], 
     fig = Figure(figsize=(5, 3.2))
     ax = fig.subplots()
     for b in members:
-        ax.plot(range(history.shape[1]), history[b], marker="o", ms=3, lw=1)
+        ax.plot(range(history.shape[1]), history[b], marker="o", ms=3, lw=1, label=f"member {b}")
+    ax.legend(fontsize=7)
     ax.set_xlabel("iteration")
     ax.set_ylabel("cost J")
     ax.set_title(f"cost per iteration ({result.method})")

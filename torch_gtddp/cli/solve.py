@@ -32,7 +32,10 @@ PROBLEM_SETTINGS = ("dt", "t_f", "R_v", "spread")
 # The SolverOptions fields the command sets; None means the problem's default, else the option's.
 SOLVER_SETTINGS = ("method", "max_iter", "gamma", "step_rule", "forward_pass", "integrator", "compile",
                    "compile_chunk", "regularization", "ode_solver", "rtol", "atol", "backtracks", "max_state",
-                   "mu_init", "tol_control")
+                   "mu_init", "tol_control", "tol_expected")
+# --preset paper: the paper's step rule, regularisation and discretisation (`SolverOptions.paper`)
+# over the problem's defaults; flags given on the command line still win.
+PAPER_FIELDS = ("gamma", "step_rule", "tol_expected", "regularization", "integrator")
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -58,6 +61,12 @@ def register(commands: argparse._SubParsersAction) -> None:
     s.add_argument("--rtol", type=float, default=None, help="continuous method's relative tolerance")
     s.add_argument("--atol", type=float, default=None, help="continuous method's absolute tolerance")
     s.add_argument("--max-iter", type=int, default=None)
+    s.add_argument("--tol-expected", type=float, default=None,
+                   help="the expected-change stop (relative; 0: off); default: the problem's, else 1e-10")
+    s.add_argument("--preset", choices=("default", "paper"), default="default",
+                   help="paper: the paper's fixed gamma = 0.8, Remark 2 alone and explicit Euler over the "
+                        "problem's defaults (SolverOptions.paper); default: the faster settings that reach "
+                        "the same optimum")
     s.add_argument("--backtracks", type=int, default=None, help="most halvings of gamma per iteration (backtracking)")
     s.add_argument("--max-state", type=float, default=None, help="a rollout beyond this |x| has escaped (diverged)")
     s.add_argument("--mu-init", type=float, default=None,
@@ -159,6 +168,9 @@ def build_options(spec: ProblemSpec, args: argparse.Namespace) -> SolverOptions:
     method = METHODS[args.method]
     plain = SolverOptions()
     defaults = spec.solver_defaults(args.method, problem_settings(spec, args))
+    if getattr(args, "preset", "default") == "paper":
+        paper = SolverOptions.paper()
+        defaults = {**defaults, **{name: getattr(paper, name) for name in PAPER_FIELDS}}
     chosen = {}
     for name in SOLVER_SETTINGS:
         given = getattr(args, name.replace("-", "_"), None)
@@ -192,7 +204,7 @@ def run(args: argparse.Namespace) -> int:
     result = solve(problem, options=options, progress=None if args.quiet else _print_progress)
     print(summary_table(result, problem, spec, args))
     if args.out is not None:
-        for path in _write_plots(result, args.out, spec):
+        for path in _write_plots(result, args.out, spec, problem):
             print(f"wrote {path}")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
@@ -208,10 +220,12 @@ def _planned_outputs(args: argparse.Namespace) -> list[Path]:
     return plots + [p for p in (args.json, args.save) if p is not None]
 
 
-def _write_plots(result: SolveResult, out: Path, spec: ProblemSpec) -> list[Path]:
+def _write_plots(result: SolveResult, out: Path, spec: ProblemSpec, problem: Problem) -> list[Path]:
     from torch_gtddp.plotting import plot_result
 
-    return plot_result(result, out, spec.state_names)
+    target = spec.target(problem)
+    return plot_result(result, out, spec.state_names, target=None if target is None else target.detach().cpu().numpy(),
+                       control_names=spec.control_names)
 
 
 def _print_progress(iteration: int, cost: torch.Tensor, running: int) -> None:

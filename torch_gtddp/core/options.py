@@ -21,14 +21,15 @@ class SolverOptions:
     Attributes:
         method: "discrete" (Sec. III, eqs. 25-37) or "continuous" (Sec. II, eqs. 8-19).
         max_iter: most iterations (backward pass + forward pass) per batch member.
-        gamma: step multiplier on the feed-forward terms, in (0, 1]; the paper uses 0.8 with
-            the fixed rule (the default). Under "backtracking" it is the first multiplier tried.
-        step_rule: "fixed" takes gamma every iteration (the paper's rule, the default);
-            "backtracking" halves it, up to ``backtracks`` times, until the actual cost
-            change agrees with the local model's prediction (see `torch_gtddp.solver.step`).
-            From gamma = 1 that is a full step wherever the model agrees: with
-            ``tol_expected=1e-10`` the pendulum reaches the fixed rule's optimum (to 1e-8) in
-            4-5 iterations where the paper's gamma = 0.8 takes 14, and mpc.pytorch 9.
+        gamma: step multiplier on the feed-forward terms, in (0, 1]; under "backtracking" the
+            first multiplier tried (default 1: the full step). The paper uses a fixed 0.8
+            (`SolverOptions.paper`).
+        step_rule: "backtracking" (the default) halves gamma, up to ``backtracks`` times,
+            until the actual cost change agrees with the local model's prediction (see
+            `torch_gtddp.solver.step`); from gamma = 1 that is a full step wherever the model
+            agrees, and with ``tol_expected`` the pendulum reaches the paper rule's optimum
+            (to 1e-8) in 4-5 iterations where the paper's fixed gamma = 0.8 takes 14, and
+            mpc.pytorch 9. "fixed" takes gamma every iteration (the paper's rule).
         backtracks: most halvings of gamma per iteration under "backtracking".
         model_agreement: accepted |actual - predicted change| relative to the size of the
             predicted terms, under "backtracking"; a change that agrees to J's own accuracy
@@ -38,9 +39,12 @@ class SolverOptions:
             linearised dx under du = l_u + K_u dx, then u_bar += gamma*du.
         integrator: discrete step map, "euler" (the paper, eq. 25) or "rk4".
         tol_cost: convergence needs |J_new - J_old| <= tol_cost * |J_old| ...
-        tol_control: ... and max|u_new - u_old| + max|v_new - v_old| <= tol_control.
-            Tolerances below 100 machine epsilons of the problem's dtype are raised to that.
-        tol_expected: a second way to converge, for any step rule (0, the default, turns it
+        tol_control: ... and max|u_new - u_old| + max|v_new - v_old| <= tol_control times
+            the controls' own size (1 + their largest |u|, |v|). Tolerances below 100 machine
+            epsilons of the problem's dtype are raised to that. A member whose cost no longer
+            changes beyond rounding (a relative change of at most 10 N eps, N the knots: the
+            rounding of a sum of N stage costs) has converged whatever its control step.
+        tol_expected: a second way to converge, for any step rule (default 1e-10; 0 turns it
             off): after an accepted step whose backward pass predicted a relative change
             |E| <= tol_expected * |J| (E = `Policy.expected_change`, the local model's
             change for a full step) and whose actual relative change was at most
@@ -83,15 +87,15 @@ class SolverOptions:
 
     method: str = "discrete"
     max_iter: int = 100
-    gamma: float = 0.8
-    step_rule: str = "fixed"
+    gamma: float = 1.0
+    step_rule: str = "backtracking"
     backtracks: int = 10
     model_agreement: float = 0.5
     forward_pass: str = "nonlinear"
     integrator: str = "euler"
     tol_cost: float = 1e-10
     tol_control: float = 1e-7
-    tol_expected: float = 0.0
+    tol_expected: float = 1e-10
     xi_u: float = 1e-8
     xi_v: float = 1e-8
     max_state: float = 1e8
@@ -104,6 +108,14 @@ class SolverOptions:
     mu_min: float = 1e-2
     mu_max: float = 1e10
     mu_init: float = 0.0
+
+    @classmethod
+    def paper(cls, **overrides) -> SolverOptions:
+        """The paper's settings: a fixed gamma = 0.8, Remark 2's clamps alone, explicit Euler
+        (eq. 25), and no expected-change stop; ``overrides`` over them. They reach the
+        defaults' optimum (tested to 1e-8 on the pendulum) in more iterations."""
+        return cls(**{"gamma": 0.8, "step_rule": "fixed", "tol_expected": 0.0, "regularization": "remark2",
+                      "integrator": "euler", **overrides})
 
     def __post_init__(self) -> None:
         require_choice("forward_pass", self.forward_pass, FORWARD_PASSES)

@@ -6,7 +6,7 @@ from torch import Tensor
 
 from torch_gtddp.core.options import SolverOptions
 from torch_gtddp.core.result import Status
-from torch_gtddp.solver.state import CODES, SolverState
+from torch_gtddp.solver.state import CODES, REASONS, SolverState
 
 
 def describe_members(
@@ -84,7 +84,8 @@ def _diverged(options: SolverOptions, iteration: int) -> str:
 def _ending(status: Status, b: int, state: SolverState, options: SolverOptions) -> str:
     figures = f"relative cost change {float(state.change[b]):.1e}, control step {float(state.step[b]):.1e}"
     if status is Status.CONVERGED:
-        return f"converged in {int(state.iterations[b])} iterations ({figures})"
+        test = REASONS[int(state.reason[b])]
+        return f"converged in {int(state.iterations[b])} iterations by the {test} test ({figures})"
     return f"reached max_iter={options.max_iter} ({figures})"
 
 

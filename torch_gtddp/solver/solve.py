@@ -56,6 +56,7 @@ def solve(
     started = time.perf_counter()
     eps = torch.finfo(problem.dtype).eps
     tol_cost, tol_control = max(options.tol_cost, 100 * eps), max(options.tol_control, 100 * eps)
+    rounding = 10 * problem.num_steps * eps  # a sum of N stage costs rounds to about N eps of itself
     adaptive = options.regularization == "adaptive"
 
     if warm_start is None:
@@ -80,7 +81,7 @@ def solve(
             policy = method.backward(problem, old, params, options)
             new, new_cost, gamma = take_step(method, problem, old, old_cost, policy, params, options)
         accepted = state.update(idx, it, policy, new, new_cost, gamma, options.max_state, tol_cost, tol_control,
-                                options.tol_expected)
+                                options.tol_expected, rounding)
         if adaptive:
             relax_after_step(state.mu_u, state.mu_v, idx, accepted, gamma, options)
 

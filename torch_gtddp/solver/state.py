@@ -14,6 +14,8 @@ from torch_gtddp.core.trajectory import Policy, Trajectory
 RUNNING = 0
 CODES: tuple[Status | None, ...] = (None, Status.CONVERGED, Status.MAX_ITERATIONS, Status.DIVERGED, Status.STALLED)
 CONVERGED, MAX_ITERATIONS, DIVERGED, STALLED = (CODES.index(s) for s in CODES[1:])
+# Which test a converged member met, as an index into REASONS.
+REASONS = ("", "cost and control step", "expected change", "cost at rounding")
 
 
 @dataclass
@@ -30,6 +32,7 @@ class SolverState:
         step: the last control step max|du| + max|dv|.
         clamped_u, clamped_v: knot-iterations where Remark 2 clamped Theta_uu / Theta_vv.
         mu_u, mu_v: the adaptive state-space regularisation (zero unless it is on).
+        reason: for a converged member, the index in `REASONS` of the test it met.
     """
 
     nominal: Trajectory
@@ -43,6 +46,7 @@ class SolverState:
     clamped_v: Tensor
     mu_u: Tensor
     mu_v: Tensor
+    reason: Tensor
 
     @staticmethod
     def start(nominal: Trajectory, cost: Tensor, max_state: float, mu_u: float = 0.0) -> "SolverState":
@@ -63,6 +67,7 @@ class SolverState:
             clamped_v=zeros.clone(),
             mu_u=torch.full_like(cost, mu_u),
             mu_v=torch.zeros_like(cost),
+            reason=zeros.clone(),
         )
 
     def running(self) -> Tensor:
@@ -81,12 +86,15 @@ class SolverState:
         tol_cost: float,
         tol_control: float,
         tol_expected: float = 0.0,
+        rounding: float = 0.0,
     ) -> Tensor:
         """Record iteration ``iteration`` of members ``idx``: a step to ``new`` (cost
         ``new_cost``) taken with ``gamma`` (0: none accepted) under ``policy``.
 
-        A member converges on an accepted step that meets ``tol_cost`` and ``tol_control``,
-        or, with ``tol_expected`` > 0, `expected_change_converged`. A diverged member
+        A member converges on an accepted step that meets ``tol_cost`` and ``tol_control``
+        (times the controls' size, 1 + their largest entry), or, with ``tol_expected`` > 0,
+        `expected_change_converged`, or whose relative cost change is at most ``rounding``
+        (the cost's own rounding: nothing beyond it moves). A diverged member
         (non-finite pass or a state beyond ``max_state``) and a stalled one keep their old
         nominal. Returns which of ``idx`` accepted their step (bool).
         """
@@ -96,16 +104,24 @@ class SolverState:
         old_cost = self.cost[idx]
         tiny = torch.finfo(old_cost.dtype).tiny
         self.change[idx] = (new_cost - old_cost).abs() / old_cost.abs().clamp_min(tiny)
-        self.step[idx] = largest_step(self.nominal.select(idx), new)
+        old = self.nominal.select(idx)
+        self.step[idx] = largest_step(old, new)
+        scale = 1.0 + control_size(old)
         self.nominal = self.nominal.scatter(idx[accepted], new.select(accepted))
         self.cost[idx[accepted]] = new_cost[accepted]
         self.iterations[idx] = iteration
         self.clamped_u[idx] += policy.clamped_u
         self.clamped_v[idx] += policy.clamped_v
-        done = accepted & (self.change[idx] <= tol_cost) & (self.step[idx] <= tol_control)
+        tests = torch.zeros_like(idx)
+        both = accepted & (self.change[idx] <= tol_cost) & (self.step[idx] <= tol_control * scale)
+        tests = torch.where(both, 1, tests)
         if tol_expected > 0:
             E = policy.expected_change
-            done |= accepted & expected_change_converged(E, old_cost, self.change[idx], tol_expected)
+            expected = accepted & expected_change_converged(E, old_cost, self.change[idx], tol_expected)
+            tests = torch.where(expected & (tests == 0), 2, tests)
+        tests = torch.where(accepted & (self.change[idx] <= rounding) & (tests == 0), 3, tests)
+        done = tests > 0
+        self.reason[idx[done]] = tests[done]
         self.code[idx[done]] = CONVERGED
         self.code[idx[stalled]] = STALLED
         self.code[idx[diverged]] = DIVERGED
@@ -128,6 +144,15 @@ def expected_change_converged(expected: Tensor, cost: Tensor, change: Tensor, to
     tol = max(tol, 100 * torch.finfo(cost.dtype).eps)
     tiny = torch.finfo(cost.dtype).tiny
     return (expected.abs() <= tol * cost.abs().clamp_min(tiny)) & (change <= tol)
+
+
+def control_size(nominal: Trajectory) -> Tensor:
+    """max_k |u| + max_k |v| per member, (B,): the size a control step is measured against."""
+    total = torch.zeros(nominal.u.shape[0], dtype=nominal.u.dtype, device=nominal.u.device)
+    for c in (nominal.u, nominal.v):
+        if c.shape[-1]:
+            total = total + c.abs().flatten(1).amax(dim=1)
+    return torch.nan_to_num(total)
 
 
 def largest_step(old: Trajectory, new: Trajectory) -> Tensor:
