@@ -110,3 +110,17 @@ def test_control_bounds_from_the_command_line(tmp_path, capsys):
     assert main(["solve", "pendulum", "--u-bounds", "1", "2", "3", "--quiet"]) == 2
     assert "u_bounds: expected LO HI" in capsys.readouterr().err
     assert main(["solve", "pendulum", "--rotor-limits", "--quiet"]) == 2
+
+
+def test_main_command_defaults_reach_the_paper_presets_costs(tmp_path, capsys):
+    # The README's main command, and the same with the paper's fixed gamma = 0.8 and its rule.
+    reports = {}
+    for name, extra in (("default", []), ("paper", ["--preset", "paper"])):
+        reports[name] = tmp_path / f"{name}.json"
+        assert main(["solve", "pendulum", "--batch", "8", "--quiet", "--json", str(reports[name]), *extra]) == 0
+    default, paper = (json.loads(reports[name].read_text()) for name in ("default", "paper"))
+    assert default["status"] == paper["status"] == ["converged"] * 8
+    for mine, theirs in zip(default["cost"], paper["cost"], strict=True):
+        assert abs(mine - theirs) <= 1e-8 * abs(theirs), (mine, theirs)
+    assert sum(default["iterations"]) < sum(paper["iterations"])
+    capsys.readouterr()

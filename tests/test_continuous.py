@@ -385,9 +385,10 @@ def test_backtracking_accepts_full_steps_on_the_lq_game_and_the_pendulum(game):
         method="continuous", gamma=1.0, step_rule="backtracking", regularization="adaptive"))
     assert pendulum.status == (Status.CONVERGED,)
     assert all(g == 1.0 for g in pendulum.stats["gamma_mean"])
-    assert float(pendulum.cost[0]) == pytest.approx(3.82965, rel=5e-3)
-    # The paper's fixed gamma = 0.8 takes 13 iterations here (README); full steps take fewer.
-    assert int(pendulum.iterations[0]) < 13
+    # The paper's fixed gamma = 0.8 reaches the same saddle point, in more iterations.
+    paper = solve(pendulum_problem(dt=0.05), options=SolverOptions.paper(method="continuous", tol_cost=1e-12))
+    assert float(pendulum.cost[0]) == pytest.approx(float(paper.cost[0]), rel=1e-6)
+    assert int(pendulum.iterations[0]) < int(paper.iterations[0])
 
 
 def test_adaptive_regularisation_damps_a_conjugate_point_away_and_says_so():

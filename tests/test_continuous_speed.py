@@ -187,19 +187,11 @@ def test_one_odeint_call_never_steps_over_a_grid_time(reverse, rtol):
         assert k_low * dt - 1e-12 <= t <= (k_low + 1) * dt + 1e-12, (start, t)
 
 
-J_TODAY = 3.828979143547887  # pendulum, dt = 0.01, defaults: one odeint call per grid interval (5ab86ab)
-
-
 def test_default_tolerance_keeps_J():
     problem = pendulum_problem(dt=0.01)
     default = solve(problem, options=SolverOptions(method="continuous"))
     assert default.status == (Status.CONVERGED,)
     J = float(default.cost[0])
-    assert abs(J - J_TODAY) <= 1e-6 * J_TODAY, J
-    assert abs(J - 3.82897) <= 0.005 * 3.82897
-    # Two iterations at rtol 1e-10 against the same two at the default: the integration error.
-    short, tight = (
-        solve(problem, options=SolverOptions(method="continuous", max_iter=2, **tolerances))
-        for tolerances in ({}, dict(rtol=1e-10, atol=1e-12))
-    )
-    assert abs(float(short.cost[0] - tight.cost[0])) <= 1e-6 * abs(float(tight.cost[0]))
+    # The same game solved with the value and state ODEs integrated at rtol 1e-10.
+    reference = solve(problem, options=SolverOptions(method="continuous", rtol=1e-10, atol=1e-12))
+    assert abs(J - float(reference.cost[0])) <= 1e-6 * abs(float(reference.cost[0])), J

@@ -74,7 +74,11 @@ def test_box_game_of_one_knot_matches_enumerated_kkt_solution(coupling):
         c_ref, K_ref, active_ref = _enumerated_saddle(*(t[b].numpy() for t in (H, g, Hx, lo, hi)), m_u)
         np.testing.assert_allclose(l[b].numpy(), c_ref, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(K[b].numpy(), K_ref, rtol=1e-8, atol=1e-9)
-        assert (active[b].numpy() == active_ref).all() or np.allclose(c_ref, np.clip(c_ref, lo[b], hi[b]))
+        # The active sets agree except at a degenerate tie: a control on its bound whose
+        # multiplier is zero, which either set describes.
+        mismatch = active[b].numpy() != active_ref
+        on_bound = np.isclose(c_ref, lo[b].numpy(), atol=1e-9) | np.isclose(c_ref, hi[b].numpy(), atol=1e-9)
+        assert not (mismatch & ~on_bound).any(), (b, active[b], active_ref)
         q = float(g[b] @ l[b] + 0.5 * l[b] @ H[b] @ l[b])
         assert dV[b].item() == pytest.approx(q, rel=1e-10, abs=1e-12)
 

@@ -15,7 +15,10 @@ def test_paper_pendulum_converges_to_a_saddle_point(dt):
     problem = pendulum_problem(dt=dt)
     result = solve(problem, options=SolverOptions.paper(max_iter=20, tol_control=1e-9))
     assert result.status == (Status.CONVERGED,), result.messages
-    assert int(result.iterations[0]) <= 20
+    # The paper's fixed step stops on its cost-change test; a tight solve with the default
+    # rule (full steps, expected-change stop) finds the same saddle point's cost.
+    tight = solve(problem, options=SolverOptions(max_iter=100, tol_expected=1e-14))
+    assert float(result.cost[0]) == pytest.approx(float(tight.cost[0]), rel=1e-6)
     # Both players act on one torque channel: stationarity of the Hamiltonian in u and v
     # gives R_u u = -R_v v at the saddle point.
     torch.testing.assert_close(result.v, -(0.01 / 1.0) * result.u, rtol=0, atol=1e-6)

@@ -192,7 +192,8 @@ def test_short_training_on_simulator_logs_beats_the_analytic_model(rotorpy_logs)
     )
     config = LearnedModelConfig(vehicle=VEHICLE, wind_input=True, hidden_sizes=(16, 16))
     model, report = train_model(logs, config, options)
-    assert len(report.split["test"]) == 1 and report.epochs_run >= 1
+    assert len(report.split["test"]) == 1 and report.epochs_run == options.epochs and not report.stopped_early
+    assert report.best_epoch == min(range(options.epochs), key=report.validation_loss.__getitem__)
     assert not set(report.split["test"]) & set(report.split["train"] + report.split["validation"])
     held_out = [logs[i] for i in report.split["test"]]
     results = evaluate_models(held_out, model, EvaluationOptions(horizons=(0.5,)))

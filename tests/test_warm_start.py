@@ -10,7 +10,7 @@ import torch
 from torch_gtddp import SolverOptions, Status, solve
 from torch_gtddp.models.pendulum import pendulum_problem
 
-DISCRETE = SolverOptions.paper(max_iter=50)
+DISCRETE = SolverOptions(max_iter=50)
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +26,10 @@ def test_a_solution_warm_started_from_itself_is_already_converged(swing_up):
     # Tracking a trajectory from its own start leaves x - x_w = 0: the same rollout exactly.
     torch.testing.assert_close(again.cost_history[:, 0], solved.cost, rtol=1e-14, atol=0)
     assert again.iterations.tolist() == [1, 1, 1]
-    torch.testing.assert_close(again.u, solved.u, rtol=0, atol=1e-7)
+    # The expected-change stop (1e-10) leaves a last step of order sqrt(1e-10) in u; one more
+    # iteration moves u by no more than that, and lowers the cost by no more than the tolerance.
+    torch.testing.assert_close(again.u, solved.u, rtol=0, atol=1e-5)
+    assert bool((again.cost >= solved.cost - 1e-9).all())
 
 
 def test_warm_start_from_another_start_state_begins_at_this_problems_x0(swing_up):

@@ -21,6 +21,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import Tensor
 
+from torch_gtddp.core.checks import require_int, require_positive
 from torch_gtddp.core.options import SolverOptions
 from torch_gtddp.core.result import SolveResult
 from torch_gtddp.feedback_policy import FeedbackPolicy
@@ -49,6 +50,17 @@ class PendulumRobustnessSettings:
     substeps: int = 10
     max_iter: int = 200
     solver: dict = field(default_factory=dict)  # extra SolverOptions fields
+
+    def __post_init__(self) -> None:
+        # Two runs at least: a confidence interval needs a spread.
+        require_int("runs", self.runs, 2)
+        for name in ("substeps", "max_iter"):
+            require_int(name, getattr(self, name), 1)
+        for name in ("dt", "t_f"):
+            require_positive(name, getattr(self, name))
+        for name in ("R_v_values", "noise_std"):
+            for value in getattr(self, name):
+                require_positive(name, value)
 
     def cases(self) -> list[tuple[str, str, float]]:
         """(label, kind, size) of each disturbance case, the undisturbed one first."""
