@@ -1,4 +1,4 @@
-"""The flip with rotor-speed limits (issue 11): DDP and GT-DDP, with and without the box.
+"""The flip with rotor-speed limits: DDP and GT-DDP, with and without the box.
 
     python examples/quadrotor_flip_limits.py [--dt 0.05] [--max-iter 50] [--gamma 0.5]
 

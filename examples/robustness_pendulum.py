@@ -1,4 +1,4 @@
-"""GT-DDP against DDP on the pendulum under torque noise and bias, Monte Carlo (issue 13, part 1).
+"""GT-DDP against DDP on the pendulum under torque noise and bias, Monte Carlo.
 
     python examples/robustness_pendulum.py --out out/robustness_pendulum [--runs 1000] [--seed 0]
 

@@ -81,7 +81,7 @@ def _options_of(argv, monkeypatch):
 def test_continuous_integrator_flags_and_problem_defaults_reach_the_solver(monkeypatch, capsys):
     quadrotor = _options_of(["solve", "quadrotor", "--method", "continuous", "--quiet"], monkeypatch)
     # The quadrotor's stiff value ODEs get its own integrator; its step rule and adaptive
-    # regularisation apply to the continuous method too (issue 10, item 1).
+    # regularisation apply to the continuous method too.
     assert (quadrotor.ode_solver, quadrotor.rtol, quadrotor.atol) == ("rosenbrock23", 1e-4, 1e-6)
     assert (quadrotor.step_rule, quadrotor.regularization) == ("backtracking", "adaptive")
     # Its continuous-only defaults (the registry's method_defaults), which the command overrides.

@@ -1,4 +1,4 @@
-"""Control limits for both players (issue 11): the box game of one knot, control-limited DDP
+"""Control limits for both players: the box game of one knot, control-limited DDP
 and GT-DDP, the flip in rotor-speed coordinates with the vehicle's limits.
 
 References are independent of the code under test: every active set of a small box game

@@ -141,7 +141,7 @@ def test_reduced_gtddp_flip_loops_2_pi_against_the_adversary():
 
 
 def test_reduced_continuous_flip_lowers_the_cost_over_50x_and_loops_2_pi():
-    # Issue 10's reduced flip: continuous GT-DDP from hover with the registry's settings for
+    # The reduced flip: continuous GT-DDP from hover with the registry's settings for
     # the quadrotor (mu_init = 10 among them), on a 1.5 s horizon at dt = 0.02 and rtol 1e-3;
     # 12 iterations take about 55 s (after 11 the loop ends 98 mm from the origin, after 12
     # 80 mm: a margin for rounding, which moves this path by a few 1e-3). The hover cost in
