@@ -15,7 +15,7 @@ _S = "sess" + "ion"
 _FIX = "the " + "fix"
 PATTERNS = [
     r"\bis" + r"sue\s*#?\d+",  # a tracker's item by number
-    r"(?<![\w#&/])#" + r"\d+\b(?!\])",  # "#12" as a reference
+    r"(?<![\w#&/])#" + r"\d+\b(?!\])",  # a hash sign and a number, as a reference
     r"\b(this|previous|last|earlier|that) (st" + r"op|" + _S + r"|rou" + r"nd)('s)?\b",
     r"\b(previous|earlier) (st" + r"op|" + _S + r"|rou" + r"nd)s\b",
     r"\bst" + r"ops? \d+\b",
@@ -59,7 +59,7 @@ def test_the_patterns_catch_what_they_are_for_and_spare_ordinary_words():
     def caught(text):
         return any(p.search(text) for p in COMPILED)
 
-    for text in ("see is" "sue 10", "as in #12", "this st" "op's run", "two st" "ops ago", "a " + _S,
+    for text in ("see is" "sue 10", "as in #" "12", "this st" "op's run", "two st" "ops ago", "a " + _S,
                  "the second rou" "nd", "an earlier measure" "ment", "bef" "ore the fix"):
         assert caught(text), text
     for text in ("early stopping on validation", "the stop criterion", "it stops the member",
