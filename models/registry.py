@@ -105,7 +105,7 @@ PROBLEMS: dict[str, ProblemSpec] = {
         factory=quadrotor_flip_problem,
         state_names=QUADROTOR_STATE_NAMES,
         # With the paper's fixed gamma and Remark 2 alone the discrete flip diverges at
-        # iteration 2 (README); backtracking with adaptive regularisation completes it. The
+        # iteration 2 (docs/results.md); backtracking with adaptive regularisation completes it. The
         # continuous value ODEs are stiff (modes near 1e4 1/s): dopri5 takes 2e-4 s steps.
         defaults=dict(dt=0.01, t_f=2.0, R_v=5e-4, spread=0.5, gamma=0.5, max_iter=50,
                       step_rule="backtracking", regularization="adaptive",

@@ -386,7 +386,7 @@ def test_backtracking_accepts_full_steps_on_the_lq_game_and_the_pendulum(game):
     assert pendulum.status == (Status.CONVERGED,)
     assert all(g == 1.0 for g in pendulum.stats["gamma_mean"])
     assert float(pendulum.cost[0]) == pytest.approx(3.82965, rel=5e-3)
-    # The paper's fixed gamma = 0.8 takes 13 iterations here (README); full steps take fewer.
+    # The paper's fixed gamma = 0.8 takes 13 iterations here (docs/results.md); full steps take fewer.
     assert int(pendulum.iterations[0]) < 13
 
 

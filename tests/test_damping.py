@@ -59,7 +59,7 @@ def test_adaptive_leaves_a_well_posed_game_as_the_paper_solves_it():
 
 
 def test_adaptive_damps_the_maximiser_where_the_discrete_game_has_no_saddle_point():
-    # dt = 0.05, R_v = 0.0082: Theta_vv is not negative definite (README, R_v sweep).
+    # dt = 0.05, R_v = 0.0082: Theta_vv is not negative definite (docs/results.md, R_v sweep).
     problem = pendulum_problem(dt=0.05, R_v=0.0082)
     paper = solve(problem, options=SolverOptions(max_iter=40))
     assert paper.status[0] is Status.NO_SADDLE_POINT

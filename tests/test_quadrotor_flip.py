@@ -129,12 +129,12 @@ def test_reduced_ddp_flip_lowers_the_cost_over_100x_and_loops_2_pi():
 
 
 def test_reduced_gtddp_flip_loops_2_pi_against_the_adversary():
-    # The game's value stays above the DDP optimum: the maximiser pushes back (README).
+    # The game's value stays above the DDP optimum: the maximiser pushes back (docs/results.md).
     problem = quadrotor_flip_problem(dt=0.02)
     result = solve(problem, options=SolverOptions(max_iter=10, gamma=0.5, **ROBUST))
     _check_flip(problem, result, reduction=50)
     assert float(result.v.abs().max()) > 1e-3  # the maximiser is active
-    assert float(result.x[0, :, 12:].min()) > 0  # no rotor reverses (the DDP optimum does: README)
+    assert float(result.x[0, :, 12:].min()) > 0  # no rotor reverses (the DDP optimum does: docs/results.md)
     # In discrete time Theta_vv = -R_v dt + B_v' V_xx B_v is not negative definite here, and
     # the result says so rather than hiding it behind the regularisation.
     assert result.status[0].value == "no_saddle_point" and "mu_v" in result.messages[0]

@@ -335,7 +335,7 @@ def maximiser_at_least(mu_u: Tensor, mu_v: Tensor) -> tuple[Tensor, Tensor]:
     is): the loss shows up only as a conjugate point, the value escaping to infinity. On the
     flip, whose players share one channel, mu_u = 10 with mu_v = 0 escapes from hover, and
     so does mu_u = 5 with mu_v = 2.5 along the second iterate, where (5, 5) and (20, 20)
-    step well (README). The
+    step well (docs/results.md). The
     discrete method needs no such floor: its saddle check raises mu_v knot by knot.
     """
     return mu_u, torch.maximum(mu_v, mu_u)

@@ -5,7 +5,7 @@ solves of problems with the same model classes and sizes reuse inductor's kernel
 batch size (the running batch shrinks as members converge) compiles once more and makes
 that dimension dynamic, whose kernels are somewhat slower; after
 ``torch._dynamo.config.recompile_limit`` (8) recompilations a function runs eagerly again,
-with a warning. Figures: the README, from ``benchmarks/batch_scaling.py --compile``.
+with a warning. Figures: docs/results.md, from ``benchmarks/batch_scaling.py --compile``.
 
 The knot recursion and the policy rollout are compiled ``SolverOptions.compile_chunk``
 knots at a time (`compiled_chunk`): a compiled call has a fixed cost of tens of

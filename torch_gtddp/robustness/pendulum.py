@@ -1,6 +1,6 @@
 """The pendulum game against DDP under torque disturbances: Monte Carlo over noise and bias.
 
-Settings are fixed here, before any outcome was looked at (README): the paper's swing-up
+Settings are fixed here, before any outcome was looked at (docs/results.md): the paper's swing-up
 (x0 = [pi, 0], R_u = 0.01, t_f = 1, dt = 0.01), GT-DDP at the paper's R_v = 1 and at smaller
 R_v down to the discrete convergence limit (0.011), each against DDP. Every policy flies
 the same draws (common random numbers), through the continuous pendulum integrated by RK4

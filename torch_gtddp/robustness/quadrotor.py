@@ -1,6 +1,6 @@
 """GT-DDP against DDP on the paper's two tracking paths, flown in rotorpy and with a sling load.
 
-Settings are fixed here, before any outcome was looked at (README). Each path (the
+Settings are fixed here, before any outcome was looked at (docs/results.md). Each path (the
 figure-eight and the inclined circle, `torch_gtddp.models.figure8`) is solved once with DDP
 and once with GT-DDP (the control-channel game at the problem's default R_v) on the analytic
 model of rotorpy's hummingbird, by the discrete method (RK4, dt = 0.01, the registry's
