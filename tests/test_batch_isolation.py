@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import pytest
 import torch
 
 from torch_gtddp import SolverOptions, Status, solve
@@ -46,6 +47,7 @@ def test_remark2_is_switched_per_member():
     assert not torch.allclose(per_member[0][1:], _LocalGame(n, m_u, None, 1e-8, 1e-8)(*(x[1:] for x in args))[0])
 
 
+@pytest.mark.outcome
 def test_pendulum_members_end_as_alone_to_the_ode_tolerance():
     rtol, atol = 1e-5, 1e-7
     options = SolverOptions.paper(method="continuous", max_iter=20, rtol=rtol, atol=atol)

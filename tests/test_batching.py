@@ -3,6 +3,7 @@
 import dataclasses
 import math
 
+import pytest
 import torch
 
 from torch_gtddp import Problem, SolverOptions, Status, solve
@@ -11,6 +12,7 @@ from torch_gtddp.models.pendulum import PendulumDynamics, pendulum_problem
 OPTIONS = SolverOptions(max_iter=30)
 
 
+@pytest.mark.outcome
 def test_batch_of_eight_equals_eight_single_solves():
     theta0 = math.pi + torch.linspace(-0.6, 0.6, 8, dtype=torch.float64)
     batch = solve(pendulum_problem(theta0=theta0), options=OPTIONS)
@@ -45,6 +47,7 @@ def _exploding_pendulum(blow_up):
     )
 
 
+@pytest.mark.outcome
 def test_a_blown_up_member_is_marked_diverged_and_the_others_are_unchanged():
     calm = solve(_exploding_pendulum(blow_up=False), options=OPTIONS)
     mixed = solve(_exploding_pendulum(blow_up=True), options=OPTIONS)

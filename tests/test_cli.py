@@ -4,9 +4,12 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from torch_gtddp.cli import main
 
 
+@pytest.mark.outcome
 def test_solve_pendulum_writes_plots_and_json(tmp_path, capsys):
     out, report = tmp_path / "plots", tmp_path / "result.json"
     code = main(["solve", "pendulum", "--dt", "0.05", "--batch", "3", "--out", str(out), "--json", str(report)])
@@ -23,6 +26,7 @@ def test_solve_pendulum_writes_plots_and_json(tmp_path, capsys):
     assert data["wall_time_s"] > 0
 
 
+@pytest.mark.outcome
 def test_existing_outputs_are_not_overwritten_without_asking(tmp_path, capsys):
     report = tmp_path / "result.json"
     report.write_text("keep me")
@@ -49,6 +53,7 @@ def test_compile_with_the_continuous_method_is_refused_by_name_before_solving(mo
     assert "compile: True is not available with method='continuous'" in capsys.readouterr().err
 
 
+@pytest.mark.outcome
 def test_module_entry_point_runs():
     done = subprocess.run(
         [sys.executable, "-m", "torch_gtddp", "solve", "pendulum", "--dt", "0.05", "--quiet", "--dtype", "float32"],
@@ -112,6 +117,7 @@ def test_control_bounds_from_the_command_line(tmp_path, capsys):
     assert main(["solve", "pendulum", "--rotor-limits", "--quiet"]) == 2
 
 
+@pytest.mark.outcome
 def test_main_command_defaults_reach_the_paper_presets_costs(tmp_path, capsys):
     # The README's main command, and the same with the paper's fixed gamma = 0.8 and its rule.
     reports = {}

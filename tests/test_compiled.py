@@ -1,7 +1,6 @@
 """``SolverOptions(compile=True)`` computes what the plain path computes; its algebra is exact."""
 
 import dataclasses
-import math
 
 import pytest
 import torch
@@ -44,29 +43,25 @@ def _assert_same_solve(plain, fused):
         torch.testing.assert_close(getattr(fused, name), getattr(plain, name), rtol=1e-10, atol=1e-10)
 
 
-def test_compiled_game_equals_the_plain_path_while_members_converge_apart():
-    # Starts spread over +-0.6 rad converge after different numbers of iterations, so the
-    # running batch shrinks and the compiled functions see several batch sizes.
-    problem = pendulum_problem(theta0=math.pi + torch.linspace(-0.6, 0.6, 8, dtype=torch.float64))
-    options = SolverOptions(max_iter=30, step_rule="backtracking")
-    plain = solve(problem, options=options)
-    fused = solve(problem, options=dataclasses.replace(options, compile=True))
-    assert len(set(plain.iterations.tolist())) > 1
-    _assert_same_solve(plain, fused)
-
-
-def test_compiled_per_sample_model_with_params_keeps_a_divergence_local():
+@pytest.mark.outcome
+def test_compiled_game_equals_the_plain_path_while_members_converge_apart_and_one_diverges():
+    # A per-sample model with parameters; starts spread over +-0.6 rad converge after
+    # different numbers of iterations, so the running batch shrinks and the compiled
+    # functions see several batch sizes; member 3's dynamics escape in finite time.
     problem = _exploding_pendulum(blow_up=True)
     options = SolverOptions(max_iter=30)
     plain = solve(problem, options=options)
     fused = solve(problem, options=dataclasses.replace(options, compile=True))
-    assert fused.status[3] is Status.DIVERGED
     others = [b for b in range(8) if b != 3]
+    assert fused.status[3] is Status.DIVERGED
     assert all(fused.status[b] is Status.CONVERGED for b in others)
+    assert len(set(plain.iterations[others].tolist())) > 1
+    assert plain.status == fused.status and torch.equal(plain.iterations, fused.iterations)
     for name in FIELDS:
         torch.testing.assert_close(getattr(fused, name)[others], getattr(plain, name)[others], rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.outcome
 def test_compiled_chunks_of_knots_equal_the_plain_path():
     # Chunks of 8 knots over 20 (two of 8, one of 4, so both chunk shapes are exercised) at
     # B = 1, with the full-step rule and the expected-change stop of the low-latency path.

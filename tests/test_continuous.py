@@ -175,6 +175,7 @@ def _conjugate_point_game() -> Problem:
     )
 
 
+@pytest.mark.outcome
 def test_a_member_without_a_saddle_point_fails_alone():
     # dx/dt = u + v, L = x^2 + u^2 - r v^2: -dP/dt = 1 - (1 - 1/r) P^2. For r = 0.2 the value
     # escapes to infinity at t_f - pi/4 (a conjugate point, no saddle point); r = 5 is fine.
@@ -210,6 +211,7 @@ def discrete_pendulums():
     return {dt: solve(pendulum_problem(dt=dt), options=options) for dt in DISCRETE_DTS}
 
 
+@pytest.mark.outcome
 def test_pendulum_converges_within_ten_iterations(continuous_pendulum):
     result = continuous_pendulum
     assert result.status == (Status.CONVERGED,), result.messages
@@ -231,6 +233,7 @@ def test_pendulum_converges_within_ten_iterations(continuous_pendulum):
     assert max(c / e for c, e in zip(result.stats["derivative_calls_backward"], nfe_b)) < 0.1
 
 
+@pytest.mark.outcome
 def test_discrete_value_approaches_the_continuous_one_at_first_order(continuous_pendulum, discrete_pendulums):
     J_c = float(continuous_pendulum.cost[0])
     for result in discrete_pendulums.values():
@@ -321,6 +324,7 @@ def test_curvature_that_turns_indefinite_along_the_trajectory_is_rejected(block)
         solve(problem, options=SolverOptions(method="continuous"))
 
 
+@pytest.mark.outcome
 def test_warm_start_from_the_discrete_solution_reaches_the_continuous_one(continuous_pendulum, discrete_pendulums):
     warm = solve(pendulum_problem(dt=0.01), options=CONTINUOUS, warm_start=discrete_pendulums[0.01])
     assert warm.status == (Status.CONVERGED,), warm.messages
@@ -377,6 +381,7 @@ def test_damping_in_the_value_odes_solves_the_regularised_game(game):
     assert _relative(damped.K[1].numpy(), plain.K[1].numpy()) > 1e-2
 
 
+@pytest.mark.outcome
 def test_backtracking_accepts_full_steps_on_the_lq_game_and_the_pendulum(game):
     lq = solve(game.problem(dt=0.01), options=SolverOptions(method="continuous", gamma=1.0,
                                                              step_rule="backtracking", max_iter=3))
@@ -391,6 +396,7 @@ def test_backtracking_accepts_full_steps_on_the_lq_game_and_the_pendulum(game):
     assert int(pendulum.iterations[0]) < int(paper.iterations[0])
 
 
+@pytest.mark.outcome
 def test_adaptive_regularisation_damps_a_conjugate_point_away_and_says_so():
     # The game of `test_a_member_without_a_saddle_point_fails_alone`, r = 0.2: its value
     # escapes at t_f - pi/4. Damped (L_uu = 2 + mu_u, L_vv = -2 r - mu_v), with V = p x^2,

@@ -187,6 +187,7 @@ def test_one_odeint_call_never_steps_over_a_grid_time(reverse, rtol):
         assert k_low * dt - 1e-12 <= t <= (k_low + 1) * dt + 1e-12, (start, t)
 
 
+@pytest.mark.outcome
 def test_default_tolerance_keeps_J():
     problem = pendulum_problem(dt=0.01)
     default = solve(problem, options=SolverOptions(method="continuous"))

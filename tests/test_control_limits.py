@@ -51,6 +51,7 @@ def _enumerated_saddle(H, g, Hx, lo, hi, m_u):
     return found[0]
 
 
+@pytest.mark.outcome
 @pytest.mark.parametrize("coupling", [0.3, 30.0])
 def test_box_game_of_one_knot_matches_enumerated_kkt_solution(coupling):
     # Strong coupling (30) makes the active-set iterations cycle on many members: the

@@ -45,6 +45,7 @@ def test_damped_knot_uses_each_players_shifted_value_hessian():
         np.testing.assert_allclose(K[b].numpy(), reference[:, 1:], rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.outcome
 def test_adaptive_leaves_a_well_posed_game_as_the_paper_solves_it():
     problem = pendulum_problem(batch=4)
     options = SolverOptions(max_iter=40, step_rule="backtracking")
@@ -58,6 +59,7 @@ def test_adaptive_leaves_a_well_posed_game_as_the_paper_solves_it():
         torch.testing.assert_close(getattr(adaptive, name), getattr(paper, name), rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.outcome
 def test_adaptive_damps_the_maximiser_where_the_discrete_game_has_no_saddle_point():
     # dt = 0.05, R_v = 0.0082: Theta_vv is not negative definite (docs/results.md, R_v sweep).
     problem = pendulum_problem(dt=0.05, R_v=0.0082)
@@ -100,6 +102,7 @@ def test_mu_init_must_be_zero_or_within_the_mu_range():
         SolverOptions(mu_init=1e11)
 
 
+@pytest.mark.outcome
 def test_mu_init_starts_the_damping_and_leaves_the_optimum_alone():
     problem = pendulum_problem()
     options = dict(step_rule="backtracking", regularization="adaptive", gamma=1.0, tol_expected=1e-10, max_iter=60)

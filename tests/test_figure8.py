@@ -123,6 +123,7 @@ def hover_to_goal(model, goal_x: float = 0.2, t_f: float = 0.4, dt: float = 0.01
     return Problem(dynamics, running, terminal, n=16, m_u=4, m_v=m_v, t_f=t_f, dt=dt, x0=x0)
 
 
+@pytest.mark.outcome
 def test_gt_ddp_on_a_learned_model_in_both_channels():
     pytest.importorskip("torch_gtddp.training.model")
     control = drag_model()

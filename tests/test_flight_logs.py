@@ -338,6 +338,7 @@ def test_thrust_map_recovers_a_known_quadratic_map_from_hover_and_climb_segments
     assert abs(fit.aero["d_z"]) < 0.05 and fit.rmse < 0.02  # no drag in this flight
 
 
+@pytest.mark.outcome
 def test_thrust_map_falls_back_to_the_hover_command_without_excitation():
     log, hover = climb_and_hover_log((20.0, 1.5, 0.2), excite=False)
     fit = identify_thrust_map([log], VehicleDescription(command="motors", thrust_map="quadratic"))

@@ -96,6 +96,7 @@ def test_quadratic_costs_expansions_equal_torch_func(m_v):
         torch.testing.assert_close(a, b, **TOL)
 
 
+@pytest.mark.outcome
 def test_a_solve_with_supplied_derivatives_equals_one_by_torch_func():
     problem = pendulum_problem(dt=0.05, batch=3)
     options = SolverOptions(gamma=1.0, step_rule="backtracking", tol_expected=1e-10)

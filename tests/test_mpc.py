@@ -157,6 +157,7 @@ def test_lq_mpc_with_the_tasks_horizon_reproduces_the_offline_closed_loop(game):
     assert int(controller.failures.sum()) == 0
 
 
+@pytest.mark.outcome
 def test_the_real_time_iteration_converges_to_the_solvers_saddle_point_with_and_without_bounds():
     # The real-time iteration's fixed point is the horizon's saddle point: from the same
     # first guess, iterated in place, it lands where `solve` does.
@@ -201,6 +202,7 @@ def _plant(dt, push=None):
     return advance
 
 
+@pytest.mark.outcome
 @pytest.mark.parametrize("adversary", [True, False])
 def test_the_shifted_warm_start_of_a_converged_solution_is_converged_after_one_iteration(adversary):
     # The figure-eight flown on its target by the undisturbed model. The target is not a

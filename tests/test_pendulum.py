@@ -10,6 +10,7 @@ from torch_gtddp.discrete.method import initial
 from torch_gtddp.models.pendulum import pendulum_problem
 
 
+@pytest.mark.outcome
 @pytest.mark.parametrize("dt", [0.05, 0.01])
 def test_paper_pendulum_converges_to_a_saddle_point(dt):
     problem = pendulum_problem(dt=dt)
@@ -55,6 +56,7 @@ def test_initial_trajectory_is_the_zero_control_rollout():
     torch.testing.assert_close(cost, torch.tensor([torch.pi**2], dtype=torch.float64))
 
 
+@pytest.mark.outcome
 def test_float32_converges_to_the_float64_solution():
     double = solve(pendulum_problem(dt=0.01), options=SolverOptions())
     single = solve(pendulum_problem(dt=0.01, dtype=torch.float32), options=SolverOptions())

@@ -83,6 +83,7 @@ def test_registry_entry():
     assert spec.solver_options("discrete", {"dt": 0.01}).mu_init == 0.0
 
 
+@pytest.mark.outcome
 def test_cli_solve_quadrotor_writes_json(tmp_path, capsys):
     path = tmp_path / "flip.json"
     assert main(["solve", "quadrotor", "--dt", "0.05", "--max-iter", "5", "--quiet", "--json", str(path)]) == 0
@@ -128,6 +129,7 @@ def test_reduced_ddp_flip_lowers_the_cost_over_100x_and_loops_2_pi():
     _check_flip(problem, result, reduction=100)
 
 
+@pytest.mark.outcome
 def test_reduced_gtddp_flip_loops_2_pi_against_the_adversary():
     # The game's value stays above the DDP optimum: the maximiser pushes back (docs/results.md).
     problem = quadrotor_flip_problem(dt=0.02)
@@ -140,6 +142,7 @@ def test_reduced_gtddp_flip_loops_2_pi_against_the_adversary():
     assert result.status[0].value == "no_saddle_point" and "mu_v" in result.messages[0]
 
 
+@pytest.mark.outcome
 def test_reduced_continuous_flip_lowers_the_cost_over_50x_and_loops_2_pi():
     # The reduced flip: continuous GT-DDP from hover with the registry's settings for
     # the quadrotor (mu_init = 10 among them), on a 1.5 s horizon at dt = 0.02 and rtol 1e-3;

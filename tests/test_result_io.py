@@ -22,6 +22,7 @@ def solved():
     return problem, solve(problem, options=options)
 
 
+@pytest.mark.outcome
 def test_a_saved_result_loads_equal(solved, tmp_path):
     problem, result = solved
     path = result.save(tmp_path / "result.pt")
@@ -66,6 +67,7 @@ def test_files_that_are_not_results_are_refused(solved, tmp_path):
         SolveResult.load(truncated)
 
 
+@pytest.mark.outcome
 def test_solve_save_writes_a_result_the_command_refuses_to_replace(tmp_path, capsys):
     path = tmp_path / "pendulum.pt"
     assert main(["solve", "pendulum", "--dt", "0.05", "--quiet", "--save", str(path)]) == 0

@@ -117,16 +117,14 @@ def test_the_experiment_is_deterministic_for_a_seed():
     assert none["ci_low"] == pytest.approx(none["ci_high"], abs=1e-12)
 
 
-def test_the_quadrotor_experiment_runs_both_policies_and_is_deterministic():
+def test_the_quadrotor_experiment_runs_both_policies_and_its_sweep_meets_ddp():
     pytest.importorskip("rotorpy")
     from torch_gtddp.robustness.quadrotor import QuadrotorRobustnessSettings, run_quadrotor_experiment
 
     settings = QuadrotorRobustnessSettings(paths=("figure8",), cases=("wind 4.4 m/s", "sling load"), runs=2,
                                            horizon=0.3, max_iter=2, rv_sweep=(20.0, 1e6))
-    first, again = run_quadrotor_experiment(settings), run_quadrotor_experiment(settings)
-    assert first["table"] == again["table"]
-    flights = lambda report: [{k: v for k, v in p.items() if k != "solve"} for p in report["rv_sweep"]["points"]]  # noqa: E731
-    assert flights(first) == flights(again)
+    # Flights are deterministic per seed (tests/test_flight.py); one run of the experiment.
+    first = run_quadrotor_experiment(settings)
     # At R_v = 1e6 R_u the maximiser can do nothing: the sweep's end meets DDP (R_v -> infinity),
     # run by run, to 1e-6 of the RMSE.
     default, far = first["rv_sweep"]["points"]

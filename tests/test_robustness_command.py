@@ -10,6 +10,7 @@ from torch_gtddp.cli import main
 from torch_gtddp.robustness.pendulum import PendulumRobustnessSettings
 
 
+@pytest.mark.outcome
 def test_pendulum_robustness_command_writes_a_consistent_table(tmp_path, capsys):
     out = tmp_path / "robustness"
     assert main(["robustness", "pendulum", "--runs", "4", "--out", str(out)]) == 0

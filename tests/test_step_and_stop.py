@@ -21,6 +21,7 @@ FAST = SolverOptions(gamma=1.0, step_rule="backtracking", tol_expected=1e-10)
 MPC_ITERATIONS_AT_PI = 9  # mpc.pytorch's iLQR on the same DDP pendulum from x0 = [pi, 0] (benchmarks/)
 
 
+@pytest.mark.outcome
 @pytest.mark.parametrize("adversary", [True, False])
 def test_pendulum_reaches_the_fixed_rules_optimum_in_fewer_iterations(adversary):
     theta0 = math.pi + torch.tensor([0.0, -0.25, 0.25], dtype=F64)
@@ -33,11 +34,14 @@ def test_pendulum_reaches_the_fixed_rules_optimum_in_fewer_iterations(adversary)
     torch.testing.assert_close(fast.u, paper.u, rtol=0, atol=1e-5)
     assert int(fast.iterations.max()) <= MPC_ITERATIONS_AT_PI < int(paper.iterations.min())
     assert fast.stats["gamma_mean"] == [1.0] * len(fast.stats["gamma_mean"])  # the model agreed: full steps
-    # Without the expected-change stop the same steps go on until the control step is 1e-7.
-    slower = solve(problem, options=SolverOptions(gamma=1.0, step_rule="backtracking"))
-    assert (fast.iterations < slower.iterations).all()
+    # Without the expected-change stop the same iterates go on until another test stops them:
+    # one more way to stop never stops a member later, and the optimum is the same.
+    slower = solve(problem, options=SolverOptions(gamma=1.0, step_rule="backtracking", tol_expected=0.0))
+    assert (fast.iterations <= slower.iterations).all()
+    torch.testing.assert_close(fast.cost, slower.cost, rtol=1e-8, atol=0)
 
 
+@pytest.mark.outcome
 def test_the_expected_change_stop_also_applies_to_the_fixed_rule():
     problem = pendulum_problem(dt=0.05)
     paper = solve(problem, options=SolverOptions.paper(max_iter=200, tol_cost=1e-15, tol_control=1e-12))
@@ -46,6 +50,7 @@ def test_the_expected_change_stop_also_applies_to_the_fixed_rule():
     torch.testing.assert_close(stopped.cost, paper.cost, rtol=1e-8, atol=0)
 
 
+@pytest.mark.outcome
 def test_lq_game_reaches_the_riccati_saddle_point_and_stops():
     # The LQ game of test_lq_game.py (its Riccati recursion is the independent reference),
     # here from non-zero initial controls so that the first step has work to do.

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 import torch
 
 from tests.test_evaluate import BODY_ACCEL, VEHICLE, make_synthetic_logs
@@ -47,6 +48,7 @@ def test_train_writes_a_model_that_evaluate_and_solve_reload(tmp_path, capsys):
     capsys.readouterr()
 
 
+@pytest.mark.outcome
 def test_the_best_epoch_is_restored_when_patience_runs_out():
     logs = make_synthetic_logs(SEEDS, duration=1.0)
     config = LearnedModelConfig(vehicle=VEHICLE, hidden_sizes=(8,))

@@ -177,6 +177,7 @@ def rotorpy_logs() -> list[FlightLog]:
     return [log for log, _ in simulate_flights(5, seed=11, wind="constant", duration=2.0, progress=False)]
 
 
+@pytest.mark.outcome
 def test_short_training_on_simulator_logs_beats_the_analytic_model(rotorpy_logs):
     from torch_gtddp.training.evaluate import EvaluationOptions, evaluate_models
 

@@ -141,6 +141,7 @@ def test_tasks_that_need_the_16_state_model_refuse_a_translational_one_by_name()
         translational_tracking_problem(model=sixteen)
 
 
+@pytest.mark.outcome
 def test_tracking_game_on_the_translational_model_converges_and_tracks():
     spec = PROBLEMS["figure8_translational"]
     settings = {"dt": 0.02, "t_f": 1.0}

@@ -19,6 +19,7 @@ def swing_up():
     return problem, solve(problem, options=DISCRETE)
 
 
+@pytest.mark.outcome
 def test_a_solution_warm_started_from_itself_is_already_converged(swing_up):
     problem, solved = swing_up
     assert all(s is Status.CONVERGED for s in solved.status), solved.messages

@@ -20,6 +20,7 @@ best epoch's weights are returned), everything seeded.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import time
@@ -384,8 +385,15 @@ def train_model(
         (model, report): the model at its best validation epoch, float64, on the CPU, in
         eval mode with frozen parameters; and the `TrainingReport`.
     """
-    if not isinstance(config, LearnedModelConfig):
-        raise ValueError(f"config: expected a LearnedModelConfig, got {type(config).__name__}")
+    check_training_inputs(logs, config, LearnedModelConfig, options)
+    with training_threads(options):
+        return _train(logs, config, options)
+
+
+def check_training_inputs(logs: list[FlightLog], config, config_type: type, options: TrainingOptions) -> None:
+    """Refuse, by argument, what a training entry point cannot train on."""
+    if not isinstance(config, config_type):
+        raise ValueError(f"config: expected a {config_type.__name__}, got {type(config).__name__}")
     if not isinstance(options, TrainingOptions):
         raise ValueError(f"options: expected a TrainingOptions, got {type(options).__name__}")
     if not isinstance(logs, (list, tuple)) or not all(isinstance(log, FlightLog) for log in logs):
@@ -393,13 +401,18 @@ def train_model(
     if config.wind_input and any(log.wind is None for log in logs):
         missing = [log.source for log in logs if log.wind is None][:3]
         raise ValueError(f"logs: wind_input=True needs logged wind, missing in {missing}")
-    previous_threads = torch.get_num_threads()
+
+
+@contextlib.contextmanager
+def training_threads(options: TrainingOptions):
+    """torch's thread count set to ``options.threads`` (0: left alone) while training, then restored."""
+    previous = torch.get_num_threads()
     if options.threads:
         torch.set_num_threads(options.threads)
     try:
-        return _train(logs, config, options)
+        yield
     finally:
-        torch.set_num_threads(previous_threads)
+        torch.set_num_threads(previous)
 
 
 @dataclass(frozen=True)

@@ -32,10 +32,12 @@ from torch_gtddp.training.fit import (
     LossTerms,
     PreparedData,
     TrainingOptions,
+    check_training_inputs,
     fit_linear_head,
     optimise,
     penalty,
     training_report,
+    training_threads,
 )
 from torch_gtddp.training.logs import FlightLog
 from torch_gtddp.training.rollout import rollout_held_inputs
@@ -211,19 +213,8 @@ def train_translational(
         (model, `training.fit.TrainingReport`); the model float64, CPU, eval mode, frozen,
         carrying ``thrust_map``.
     """
-    if not isinstance(config, TranslationalConfig):
-        raise ValueError(f"config: expected a TranslationalConfig, got {type(config).__name__}")
-    if not isinstance(options, TrainingOptions):
-        raise ValueError(f"options: expected a TrainingOptions, got {type(options).__name__}")
-    if not isinstance(logs, (list, tuple)) or not all(isinstance(log, FlightLog) for log in logs):
-        raise ValueError("logs: expected a list of FlightLog")
-    if config.wind_input and any(log.wind is None for log in logs):
-        missing = [log.source for log in logs if log.wind is None][:3]
-        raise ValueError(f"logs: wind_input=True needs logged wind, missing in {missing}")
-    previous_threads = torch.get_num_threads()
-    if options.threads:
-        torch.set_num_threads(options.threads)
-    try:
+    check_training_inputs(logs, config, TranslationalConfig, options)
+    with training_threads(options):
         start = time.perf_counter()
         torch.manual_seed(options.seed)
         split = split_flights(len(logs), validation=options.validation_fraction, test=options.test_fraction,
@@ -253,5 +244,3 @@ def train_translational(
         terms = LossTerms(one_step, translational_rollout_loss)
         history, best, stopped = optimise(model, data, terms, options)
         return model, training_report(history, best, stopped, start, split, logs, scales, options)
-    finally:
-        torch.set_num_threads(previous_threads)
