@@ -382,16 +382,16 @@ def test_damping_in_the_value_odes_solves_the_regularised_game(game):
 
 
 @pytest.mark.outcome
-def test_backtracking_accepts_full_steps_on_the_lq_game_and_the_pendulum(game):
+def test_backtracking_accepts_full_steps_on_the_lq_game_and_the_pendulum(game, continuous_pendulum):
     lq = solve(game.problem(dt=0.01), options=SolverOptions(method="continuous", gamma=1.0,
                                                              step_rule="backtracking", max_iter=3))
     assert lq.stats["gamma_mean"][0] == 1.0
-    pendulum = solve(pendulum_problem(dt=0.05), options=SolverOptions(
+    pendulum = solve(pendulum_problem(dt=0.01), options=SolverOptions(
         method="continuous", gamma=1.0, step_rule="backtracking", regularization="adaptive"))
     assert pendulum.status == (Status.CONVERGED,)
     assert all(g == 1.0 for g in pendulum.stats["gamma_mean"])
     # The paper's fixed gamma = 0.8 reaches the same saddle point, in more iterations.
-    paper = solve(pendulum_problem(dt=0.05), options=SolverOptions.paper(method="continuous", tol_cost=1e-12))
+    paper = continuous_pendulum
     assert float(pendulum.cost[0]) == pytest.approx(float(paper.cost[0]), rel=1e-6)
     assert int(pendulum.iterations[0]) < int(paper.iterations[0])
 

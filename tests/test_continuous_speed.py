@@ -189,7 +189,7 @@ def test_one_odeint_call_never_steps_over_a_grid_time(reverse, rtol):
 
 @pytest.mark.outcome
 def test_default_tolerance_keeps_J():
-    problem = pendulum_problem(dt=0.01)
+    problem = pendulum_problem(dt=0.02)
     default = solve(problem, options=SolverOptions(method="continuous"))
     assert default.status == (Status.CONVERGED,)
     J = float(default.cost[0])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -255,7 +256,8 @@ def test_the_estimate_makes_the_tracking_offset_free_under_a_constant_force():
 @pytest.mark.parametrize("kernel", ["numba", "torch"])
 def test_a_batched_mpc_equals_its_runs_one_at_a_time_and_a_failed_run_leaves_the_others(kernel):
     task = _hover_task()
-    options = MPCOptions(horizon=0.4, kernel=kernel)
+    # Eight iterations of the first solve: what is compared is the batch against its runs.
+    options = MPCOptions(horizon=0.4, kernel=kernel, solver=dataclasses.replace(MPCOptions().solver, max_iter=8))
     starts = task.reference(torch.zeros(1, dtype=F64))[0].expand(3, 16).clone()
     starts[:, :3] += torch.tensor([[0.1, 0.0, 0.0], [0.0, -0.1, 0.05], [-0.05, 0.05, 0.0]], dtype=F64)
     plant = _plant(task.dt)
