@@ -86,6 +86,14 @@ def test_a_non_finite_member_is_flagged_and_leaves_the_others_alone():
         assert np.array_equal(l[b], l2[b]) and np.array_equal(K[b], K2[b])
 
 
+def test_a_singular_system_in_a_kernel_gives_non_finite_values_not_an_exception():
+    # A zero pivot divides by zero: the member is then flagged non-finite, where numba's
+    # default error model would raise ZeroDivisionError for the whole batch.
+    R = np.ones((2, 1))
+    kernels._solve_in_place(np.zeros((2, 2)), R)
+    assert not np.isfinite(R).all()
+
+
 # --------------------------------------------------------------------------- LQ
 def _double_integrator_task(R_v: float | None, Q_f: torch.Tensor, dt: float) -> Task:
     """x = [position, velocity], u (and v) a force on a unit mass, regulated to x = 0."""
