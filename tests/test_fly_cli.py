@@ -73,3 +73,9 @@ def flight_case(argv):
     parser = argparse.ArgumentParser()
     fly_command.register(parser.add_subparsers())
     return fly_command.build_case(parser.parse_args(argv))
+
+
+def test_a_model_that_cannot_be_loaded_is_refused_by_name(tmp_path, capsys):
+    missing = tmp_path / "missing.pt"
+    assert main(["fly", "figure8", "--model", str(missing), "--quiet"]) == 2
+    assert f"path: {missing} is not a file" in capsys.readouterr().err

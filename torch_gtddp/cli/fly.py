@@ -133,7 +133,11 @@ def run(args: argparse.Namespace) -> int:
     if clash and not args.overwrite:
         print(f"error: would overwrite {', '.join(map(str, clash))}; pass --overwrite", file=sys.stderr)
         return 2
-    flight = fly_case(case, progress=not args.quiet)
+    try:
+        flight = fly_case(case, progress=not args.quiet)
+    except (ValueError, FileNotFoundError) as error:  # a model the path's task cannot take, named there
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     report = flight_report(flight, case)
     ci = report["rmse_ci95_m"]
     mean = report["rmse_mean_m"]
