@@ -8,6 +8,7 @@ from torch_gtddp import SolveFailed, SolverOptions, Status, solve
 from torch_gtddp.models.pendulum import pendulum_problem
 
 
+@pytest.mark.outcome
 def test_raise_if_failed_names_every_member_that_did_not_converge():
     problem = pendulum_problem(dt=0.05, batch=3)
     cut_short = solve(problem, options=SolverOptions(max_iter=1))
