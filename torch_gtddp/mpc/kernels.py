@@ -33,9 +33,12 @@ if "NUMBA_THREADING_LAYER" not in os.environ:
 # Below this many members a thread pool costs more than it saves (3.5 ms against 0.18 ms for
 # a pendulum pass at B = 2 on 2 busy cores): the serial compilation runs them.
 PARALLEL_FROM = 16
+# error_model="numpy": a division by zero (a singular Theta) gives inf or NaN, which the finite
+# flag reports for that member alone, where numba's default would raise for the whole batch.
+JIT = {"cache": True, "error_model": "numpy"}
 
 
-@njit(cache=True, error_model="numpy")
+@njit(**JIT)
 def _cholesky_ok(M: np.ndarray, shift: float) -> bool:
     """Whether the symmetric M (k, k) - shift I is positive definite (its Cholesky factor exists)."""
     k = M.shape[0]
@@ -55,7 +58,7 @@ def _cholesky_ok(M: np.ndarray, shift: float) -> bool:
     return True
 
 
-@njit(cache=True, error_model="numpy")
+@njit(**JIT)
 def _clamp_below(M: np.ndarray, floor: float) -> float:
     """Raise the eigenvalues of the symmetric M (k, k) below ``floor`` to it, in place; returns the
     smallest eigenvalue before (Remark 2, as `torch_gtddp.core.regularization.clamp_eigenvalues_below`).
@@ -75,7 +78,7 @@ def _clamp_below(M: np.ndarray, floor: float) -> float:
     return values[0]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(**JIT)
 def _solve_in_place(H: np.ndarray, R: np.ndarray) -> None:
     """R <- H^-1 R for H (m, m), R (m, r), by LU with partial pivoting; H is overwritten.
     A singular H gives non-finite values, which the caller reports, rather than an exception."""
@@ -104,7 +107,7 @@ def _solve_in_place(H: np.ndarray, R: np.ndarray) -> None:
             R[j, c] = s / H[j, j]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(**JIT)
 def _member_backward(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, l, K, flags):
     """The backward pass of one member, from V at t_N to the policy at every knot.
 
@@ -271,12 +274,8 @@ def _linear_forward_members(F, d, l, K, dx0, gamma):
     return dx, dc
 
 
-# error_model="numpy": a division by zero (a singular Theta) gives inf or NaN, which the finite
-# flag reports for that member alone, where numba's default would raise for the whole batch.
-_SERIAL = (njit(cache=True, error_model="numpy")(_backward_members),
-           njit(cache=True, error_model="numpy")(_linear_forward_members))
-_PARALLEL = (njit(cache=True, parallel=True, error_model="numpy")(_backward_members),
-             njit(cache=True, parallel=True, error_model="numpy")(_linear_forward_members))
+_SERIAL = (njit(**JIT)(_backward_members), njit(**JIT)(_linear_forward_members))
+_PARALLEL = (njit(**JIT, parallel=True)(_backward_members), njit(**JIT, parallel=True)(_linear_forward_members))
 
 
 def _compiled(members: int) -> tuple:
