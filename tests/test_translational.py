@@ -13,6 +13,7 @@ from torchdiffeq import odeint
 from ulog_writer import FlightSignals, write_flight_ulog
 
 from torch_gtddp.cli import evaluate as evaluate_cli
+from torch_gtddp.cli import main
 from torch_gtddp.cli import solve as solve_cli
 from torch_gtddp.cli import train as train_cli
 from torch_gtddp.flight.rotorpy_bridge import quaternion_from_euler_zxy
@@ -202,6 +203,10 @@ def test_train_and_evaluate_on_ulogs_then_solve_refuses_the_model_where_it_needs
     args = _parser().parse_args(["solve", "figure8", "--model", str(tmp_path / "model.pt"), "--tf", "0.1"])
     assert args.run(args) == 2
     assert "needs the 16-state quadrotor model" in capsys.readouterr().err
+    # fly refuses it by name when the case is built, before any solve or flight.
+    assert main(["fly", "figure8", "--controller", "policy", "--model", str(tmp_path / "model.pt"),
+                 "--duration", "0.1", "--quiet"]) == 2
+    assert "flying figure8 on a model needs the 16-state quadrotor model" in capsys.readouterr().err
     # Our own 16-state logs need rotor speeds: a ULog without them with --command rotor_speeds is refused.
     args = _parser().parse_args(["train", "--logs", str(tmp_path), "--out", str(tmp_path / "m2.pt"),
                                  "--command", "rotor_speeds", "--vehicle", "rotorpy-hummingbird"])  # fmt: skip

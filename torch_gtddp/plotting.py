@@ -38,7 +38,9 @@ def plot_result(result: SolveResult, out_dir: Path, state_names: Sequence[str], 
     n = x.shape[-1]
     cols = 2 if n <= 4 else 4
     rows = -(-n // cols)
-    fig = Figure(figsize=(4 * cols, 2.6 * rows))
+    # A constrained layout keeps room for the members' legend above the axes ("outside"):
+    # drawn inside the figure's top strip it would cover the subplots' titles.
+    fig = Figure(figsize=(4 * cols, 2.6 * rows + 0.4), layout="constrained")
     axes = fig.subplots(rows, cols, squeeze=False)
     for i, ax in enumerate(axes.flat):
         if i >= n:
@@ -51,8 +53,7 @@ def plot_result(result: SolveResult, out_dir: Path, state_names: Sequence[str], 
         ax.set_title(state_names[i] if i < len(state_names) else f"x[{i}]")
         ax.set_xlabel("t [s]")
     handles, labels = axes.flat[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="upper right", fontsize=7, ncol=min(len(labels), 6))
-    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    fig.legend(handles, labels, loc="outside upper center", fontsize=7, ncol=min(len(labels), 6))
     paths.append(_save(fig, out_dir / f"{prefix}states.png"))
 
     players = [("u (minimiser)", u)] + ([("v (maximiser)", v)] if v.shape[-1] else [])

@@ -10,7 +10,15 @@ from pathlib import Path
 
 import numpy as np
 
-from torch_gtddp.flight.cases import CONTROLLERS, TRUTHS, FlightCase, case_settings, fly_case, reference_positions
+from torch_gtddp.flight.cases import (
+    CONTROLLERS,
+    TRUTHS,
+    FlightCase,
+    case_settings,
+    check_planning_model,
+    fly_case,
+    reference_positions,
+)
 from torch_gtddp.flight.rotorpy_bridge import WIND_KINDS, Wind
 from torch_gtddp.models.figure8 import PATHS
 from torch_gtddp.robustness.statistics import mean_confidence_interval
@@ -125,7 +133,8 @@ def flight_report(flight, case: FlightCase) -> dict:
 def run(args: argparse.Namespace) -> int:
     try:
         case = build_case(args)
-    except ValueError as error:
+        check_planning_model(case)  # a model the path's task cannot take, named before any flight
+    except (ValueError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     planned = ([args.out / name for name in OUTPUTS] if args.out else []) + ([args.json] if args.json else [])
@@ -133,11 +142,7 @@ def run(args: argparse.Namespace) -> int:
     if clash and not args.overwrite:
         print(f"error: would overwrite {', '.join(map(str, clash))}; pass --overwrite", file=sys.stderr)
         return 2
-    try:
-        flight = fly_case(case, progress=not args.quiet)
-    except (ValueError, FileNotFoundError) as error:  # a model the path's task cannot take, named there
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    flight = fly_case(case, progress=not args.quiet)
     report = flight_report(flight, case)
     ci = report["rmse_ci95_m"]
     mean = report["rmse_mean_m"]
