@@ -130,10 +130,10 @@ def test_the_import_walk_sees_lazy_and_relative_imports():
     assert _module_name(ROOT / "torch_gtddp" / "core" / "__init__.py") == "torch_gtddp.core"
 
 
-def test_only_the_command_line_and_closed_loop_flight_import_training():
+def test_only_the_command_line_closed_loop_flight_and_sweeps_import_training():
     # The modules that import torch_gtddp.training (lazily, inside functions: a flight case
-    # planned on a learned model loads it).
-    allowed = ("torch_gtddp.cli", "torch_gtddp.flight", "torch_gtddp.training")
+    # planned on a learned model, or a sweep's problem on one, loads it).
+    allowed = ("torch_gtddp.cli", "torch_gtddp.flight", "torch_gtddp.sweeps", "torch_gtddp.training")
     files = [f for f in _package_files() if not _within(_module_name(f), allowed)]
     assert len(files) > 40
     offenders = {_module_name(f): sorted(n for n in _imports(f) if _within(n, ("torch_gtddp.training",)))

@@ -25,6 +25,9 @@ def register(commands: argparse._SubParsersAction) -> None:
     r.add_argument("--runs", type=int, default=None, help="runs per case (default: the experiment's)")
     r.add_argument("--seed", type=int, default=0, help="seed of the disturbance draws")
     r.add_argument("--paths", nargs="+", default=None, help="quadrotor: figure8 and/or inclined_circle")
+    r.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="quadrotor: where its flight sweeps run (`sweep --backend`)")
+    r.add_argument("--address", default=None, help="quadrotor, ray: the cluster to join; default: a local Ray")
     r.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     r.set_defaults(run=run)
 
@@ -52,7 +55,9 @@ def run(args: argparse.Namespace) -> int:
         report = pendulum.run_pendulum_experiment(settings, progress=True)
         text = pendulum.format_table(report, "final_error") + "\n\n" + pendulum.format_table(report, "cost")
     else:
-        report = quadrotor.run_quadrotor_experiment(settings)
+        # The flight sweeps' chunks stay in DIR/sweeps: an interrupted study resumes there.
+        report = quadrotor.run_quadrotor_experiment(settings, args.out / "sweeps", progress=True,
+                                                    backend=args.backend, address=args.address)
         text = quadrotor.format_table(report)
     report["wall_time_s"] = time.perf_counter() - started
     print(text)

@@ -23,6 +23,7 @@ from torch_gtddp.flight.controllers import MotorCommands, SE3Controller, quadrot
 from torch_gtddp.flight.rotorpy_bridge import Wind, wind_series
 from torch_gtddp.flight.runner import Flight, fly
 from torch_gtddp.flight.truths import BatchedRotorpyTruth, RotorpyTruth, quadrotor_model_truth
+from torch_gtddp.models.adversary import quadrotor_dynamics
 from torch_gtddp.models.figure8 import PATHS, figure8_problem, figure8_task
 from torch_gtddp.models.payload import SlingLoad
 from torch_gtddp.models.quadrotor import QuadrotorDynamics
@@ -58,6 +59,8 @@ class FlightCase:
         sling: fly the vehicle with ``sling_ratio`` of its mass on a ``sling_length`` m cable
             (our own model: rotorpy has none), instead of the truth above.
         runs, seed: runs, and the seed of their start errors and gusts.
+        first_run: the index of the first run among the seed's: runs first_run..first_run+runs-1
+            get the same start errors and gusts whatever the split (a sweep flies a case in chunks).
         start_error: standard deviation of each run's initial position error per axis [m].
         duration: flight time [s]; None: one period of the path.
         dt: the control step [s] (the rate is 1 / dt).
@@ -82,6 +85,7 @@ class FlightCase:
     sling_length: float = 0.57
     runs: int = 1
     seed: int = 0
+    first_run: int = 0
     start_error: float = 0.05
     duration: float | None = None
     dt: float = 0.01
@@ -96,8 +100,10 @@ class FlightCase:
             raise ValueError(f"truth: expected one of {TRUTHS}, got {self.truth!r}")
         if not isinstance(self.runs, int) or isinstance(self.runs, bool) or self.runs < 1:
             raise ValueError(f"runs: expected an integer >= 1, got {self.runs!r}")
-        if not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"seed: expected an integer >= 0, got {self.seed!r}")
+        for name in ("seed", "first_run"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ValueError(f"{name}: expected an integer >= 0, got {value!r}")
         if not isinstance(self.wind, Wind):
             raise ValueError(f"wind: expected a Wind, got {type(self.wind).__name__}")
         for name in ("start_error", "mass_scale", "dt", "horizon", "bandwidth"):
@@ -141,13 +147,15 @@ def start_states(case: FlightCase) -> Tensor:
     task = figure8_task(path=case.path, duration=case.dt * 4, dt=case.dt, adversary=False, vehicle=VEHICLE)
     x0 = task.reference(torch.zeros(1, dtype=torch.float64))[0].expand(case.runs, 16).clone()
     rng = np.random.default_rng(case.seed)
-    x0[:, :3] += torch.from_numpy(case.start_error * rng.standard_normal((case.runs, 3)))
+    errors = rng.standard_normal((case.first_run + case.runs, 3))[case.first_run:]
+    x0[:, :3] += torch.from_numpy(case.start_error * errors)
     return x0
 
 
 def run_seeds(case: FlightCase) -> list[int]:
     """One seed per run for its gusts, from the case's seed."""
-    return [int(s) for s in np.random.default_rng(case.seed + 1).integers(0, 2**31, case.runs)]
+    seeds = np.random.default_rng(case.seed + 1).integers(0, 2**31, case.first_run + case.runs)
+    return [int(s) for s in seeds[case.first_run:]]
 
 
 def _planning_model(path: str | None):
@@ -156,6 +164,14 @@ def _planning_model(path: str | None):
     from torch_gtddp.training.checkpoint import load_model
 
     return load_model(path)
+
+
+def check_planning_model(case: FlightCase) -> None:
+    """Load the case's learned model and check that its controller can plan on it, before any
+    flight: a ValueError (or FileNotFoundError) names the file or the model's kind."""
+    if case.model is None or case.controller == "se3":
+        return
+    quadrotor_dynamics(_planning_model(case.model), VEHICLE, "control", task=f"flying {case.path} on a model")
 
 
 def sample_times(case: FlightCase) -> Tensor:
@@ -184,11 +200,10 @@ def build_controller(case: FlightCase, runs: int):
     if case.controller == "se3":
         return SE3Controller(lambda t: reference_positions(case, t), VEHICLE, times=sample_times(case))
     model = _planning_model(case.model)
-    R_v = PROBLEMS[case.path if case.path in PROBLEMS else "figure8"].defaults["R_v"] if case.R_v is None else case.R_v
+    R_v = game_weight(case)
     integrator = vehicle_params(VEHICLE).stable_integrator(case.dt)
     if case.controller == "policy":
-        result = solved_policy(case.path, case.adversary, R_v, case.model, case.dt, case.flight_time, case.max_iter)
-        return quadrotor_policy_controller(FeedbackPolicy.from_result(result), mixer, name=case.label)
+        return quadrotor_policy_controller(FeedbackPolicy.from_result(policy_solve(case)), mixer, name=case.label)
     task = figure8_task(path=case.path, duration=case.flight_time + case.horizon + 4 * case.dt, dt=case.dt,
                         adversary=case.adversary, R_v=R_v, vehicle=VEHICLE, model=model)
     base = MPCOptions()
@@ -214,11 +229,84 @@ def build_truth(case: FlightCase):
 
 def fly_case(case: FlightCase, *, progress: bool = False) -> Flight:
     """Fly the case's runs; the flight's ``rmse`` is each run's position RMSE against the path."""
-    wind = wind_series(case.wind, sample_times(case).numpy(), run_seeds(case))
-    flight = fly(build_controller(case, case.runs), build_truth(case), start_states(case), duration=case.flight_time,
-                 rate=1.0 / case.dt, exogenous=wind, reference=lambda t: reference_positions(case, t),
-                 progress=progress)
-    return dataclasses.replace(flight, stats={**flight.stats, "case": case_settings(case)})
+    return fly_cases([case], progress=progress)[0]
+
+
+# Fields in which the cases of one batched flight may differ: per-run inputs of the truth (the
+# wind, and the mass where the truth takes one per run) and, for an offline policy, the policy
+# each run flies (one row of a concatenated policy).
+PER_RUN_FIELDS = ("wind", "start_error", "runs", "seed", "first_run")
+PER_RUN_POLICY_FIELDS = ("adversary", "R_v", "model", "max_iter")
+
+
+def batch_key(case: FlightCase) -> dict:
+    """The fields that cases flown in one batched flight (`fly_cases`) must share."""
+    varying = set(PER_RUN_FIELDS)
+    if case.controller == "policy":
+        varying |= set(PER_RUN_POLICY_FIELDS)
+    if case.truth == "rotorpy-batched" and not case.sling:
+        varying.add("mass_scale")
+    return {name: value for name, value in case_settings(case).items() if name not in varying}
+
+
+def fly_cases(cases: list[FlightCase], *, progress: bool = False) -> list[Flight]:
+    """Fly several cases' runs as one batched flight, where they share a `batch_key`: one
+    controller and one truth for all runs (an offline policy's rows per case, rotorpy's
+    vehicle with each run's mass); one `Flight` per case, its runs as `fly_case` gives them
+    up to the truth's shared adaptive step (within its tolerance)."""
+    if not cases:
+        raise ValueError("cases: expected at least one FlightCase")
+    keys = [batch_key(c) for c in cases]
+    if any(k != keys[0] for k in keys[1:]):
+        differing = sorted(name for name in keys[0] if any(k[name] != keys[0][name] for k in keys[1:]))
+        raise ValueError(f"cases: expected cases that can share one flight; they differ in {differing}")
+    first = cases[0]
+    times = sample_times(first).numpy()
+    wind = torch.cat([wind_series(c.wind, times, run_seeds(c)) for c in cases])
+    x0 = torch.cat([start_states(c) for c in cases])
+    total = int(x0.shape[0])
+    if first.controller == "policy":
+        controller = _concatenated_policy_controller(cases)
+    else:
+        controller = build_controller(first, total)
+    if first.truth == "rotorpy-batched" and not first.sling:
+        truth = BatchedRotorpyTruth(VEHICLE, mass_scale=[c.mass_scale for c in cases for _ in range(c.runs)])
+    else:
+        truth = build_truth(first)
+    flight = fly(controller, truth, x0, duration=first.flight_time, rate=1.0 / first.dt, exogenous=wind,
+                 reference=lambda t: reference_positions(first, t), progress=progress)
+    flights, start = [], 0
+    for case in cases:
+        rows = slice(start, start + case.runs)
+        start += case.runs
+        stats = {**flight.stats, "case": case_settings(case)}
+        if "failures" in stats:
+            stats["failures"] = stats["failures"][rows]
+        flights.append(dataclasses.replace(
+            flight, x=flight.x[rows], command=flight.command[rows], exogenous=flight.exogenous[rows],
+            crashed=flight.crashed[rows], rmse=flight.rmse[rows], stats=stats,
+            controller=case.label))
+    return flights
+
+
+def _concatenated_policy_controller(cases: list[FlightCase]):
+    """One policy controller for the runs of several "policy" cases: each case's solve, one row per run."""
+    mixer = QuadrotorDynamics(vehicle_params(VEHICLE))
+    policies = [FeedbackPolicy.from_result(policy_solve(c)) for c in cases]
+    rows = torch.cat([torch.full((c.runs,), i, dtype=torch.long) for i, c in enumerate(cases)])
+    labels = sorted({c.label for c in cases})
+    return quadrotor_policy_controller(FeedbackPolicy.concatenate(policies).take(rows), mixer, name=" + ".join(labels))
+
+
+def game_weight(case: FlightCase) -> float:
+    """The case's R_v in units of R_u: its own, or its path's default."""
+    return PROBLEMS[case.path if case.path in PROBLEMS else "figure8"].defaults["R_v"] if case.R_v is None else case.R_v
+
+
+def policy_solve(case: FlightCase) -> SolveResult:
+    """The offline solve a "policy" case flies (`solved_policy`, kept for the process)."""
+    return solved_policy(case.path, case.adversary, game_weight(case), case.model, case.dt, case.flight_time,
+                         case.max_iter)
 
 
 def case_settings(case: FlightCase) -> dict:

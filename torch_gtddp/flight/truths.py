@@ -17,7 +17,7 @@ protocol; every implementation steps all R runs of a flight together.
 
 from __future__ import annotations
 
-from typing import Callable, Protocol
+from typing import Callable, Protocol, Sequence
 
 import numpy as np
 import torch
@@ -108,12 +108,14 @@ class BatchedRotorpyTruth:
     """rotorpy's ``BatchedMultirotor``: every run in one torch state, one integration a step.
 
     Args:
-        vehicle, aero, mass_scale: as for `RotorpyTruth`.
+        vehicle, aero: as for `RotorpyTruth`.
+        mass_scale: the flown vehicle's mass over the vehicle's, one for every run or one per
+            run (R,): runs of several payloads share one batched flight.
         integrator: "dopri5" (adaptive, shared by the batch) or "rk4" (one fixed step).
     """
 
-    def __init__(self, vehicle: str = "rotorpy-hummingbird", *, aero: bool = True, mass_scale: float = 1.0,
-                 integrator: str = "dopri5"):
+    def __init__(self, vehicle: str = "rotorpy-hummingbird", *, aero: bool = True,
+                 mass_scale: float | Sequence[float] = 1.0, integrator: str = "dopri5"):
         require_choice("integrator", integrator, ("dopri5", "rk4"))
         try:
             import roma  # noqa: F401
@@ -121,8 +123,11 @@ class BatchedRotorpyTruth:
         except ImportError as error:
             raise ImportError(f"the batched rotorpy truth needs pip install 'rotorpy[batched]' ({error})") from error
         self.vehicle, self.aero, self.integrator = vehicle, bool(aero), integrator
-        self.quad_params = rotorpy_quad_params(vehicle, mass_scale)
-        payload = "" if mass_scale == 1.0 else f", mass x{mass_scale:g}"
+        scales = [float(mass_scale)] if isinstance(mass_scale, (int, float)) else [float(m) for m in mass_scale]
+        self.mass_scales = scales
+        self.quad_params = rotorpy_quad_params(vehicle, scales[0])
+        kinds = sorted(set(scales))
+        payload = "" if kinds == [1.0] else ", mass x" + "/".join(f"{m:g}" for m in kinds)
         self.name = f"rotorpy-batched({vehicle}, aero={'on' if aero else 'off'}{payload}, {integrator})"
         self._model = None
 
@@ -134,7 +139,11 @@ class BatchedRotorpyTruth:
         previous = torch.get_default_dtype()
         torch.set_default_dtype(torch.float64)
         try:
-            params = BatchedMultirotorParams([self.quad_params] * R, R, device)
+            if len(self.mass_scales) not in (1, R):
+                raise ValueError(f"mass_scale: expected one value or one per run ({R}), got {len(self.mass_scales)}")
+            scales = self.mass_scales * R if len(self.mass_scales) == 1 else self.mass_scales
+            by_scale = {m: rotorpy_quad_params(self.vehicle, m) for m in set(scales)}
+            params = BatchedMultirotorParams([by_scale[m] for m in scales], R, device)
             state = {key: value.clone() for key, value in rotorpy_state(x0.detach().to(torch.float64)).items()}
             self._model = BatchedMultirotor(params, R, state, device, control_abstraction="cmd_motor_speeds",
                                             aero=self.aero, integrator=self.integrator)

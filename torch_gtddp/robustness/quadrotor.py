@@ -18,7 +18,7 @@ A run starts off the path by an initial position error drawn N(0, sigma^2) per a
 scored by its position RMSE against the path over one period. Run 0's path is kept, every
 fifth sample, for the figures.
 
-The R_v sweep (`run_rv_sweep`) solves GT-DDP at each ``rv_sweep`` value (at the default
+The R_v sweep solves GT-DDP at each ``rv_sweep`` value (at the default
 value it takes the main table's policy and runs) for one path and case (fixed here: the
 figure-eight in the 4.4 m/s wind, the paper's fan) and flies it with the same runs, DDP
 being the R_v -> infinity limit. A solve that does not converge is flown all the same (its
@@ -26,28 +26,33 @@ last accepted iterate is a feasible trajectory with gains) and its
 status is reported beside it. Every case is a `torch_gtddp.flight.cases.FlightCase` of the
 offline policy: rotorpy's batched simulator (aero on, 100 Hz, dopri5), the sling load our
 own model (RK4, 5 substeps a step); each policy is solved once and flown in every case.
+
+Both tables are flight sweeps (`torch_gtddp.sweeps`, `cases_spec` and `rv_sweep_spec`): the
+rotorpy cases of both policies fly as one batched flight of 600 runs a path (the policy and
+the vehicle's mass per run), and their chunks are stored as they finish.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import tempfile
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 from torch import Tensor
-from tqdm import tqdm
 
-from torch_gtddp.core.result import SolveResult
-from torch_gtddp.flight.cases import FlightCase, fly_case, solved_policy
-from torch_gtddp.flight.rotorpy_bridge import Wind
 from torch_gtddp.models.figure8 import PATHS
 from torch_gtddp.models.registry import PROBLEMS
 from torch_gtddp.robustness.statistics import mean_confidence_interval
+from torch_gtddp.sweeps import Axis, SweepSpec, run_sweep
 
 VEHICLE = "rotorpy-hummingbird"
 POLICIES = ("DDP", "GT-DDP")
 CASES = ("wind 4.4 m/s", "dryden", "payload +21 %", "sling load")
+METRICS = ("rmse", "crashed", "positions", "policy_status", "policy_iterations")
+CHUNK = 600  # runs per batched flight: the three rotorpy cases of both policies at 100 runs each
 
 
 @dataclass(frozen=True)
@@ -87,125 +92,120 @@ class QuadrotorRobustnessSettings:
             raise ValueError(f"runs: expected an integer >= 2, got {self.runs!r}")
 
 
-def case_of(path: str, case: str, adversary: bool, settings: QuadrotorRobustnessSettings,
-            R_v: float | None = None) -> FlightCase:
-    """The flight case of one path, case and policy (``R_v``: the game's weight over R_u; None:
-    the path's default): the offline policy, the same runs (start errors and gusts) for every
-    policy, in rotorpy (batched) or, for the sling load, our own model."""
-    common = dict(path=path, controller="policy", adversary=adversary, R_v=R_v, runs=settings.runs,
-                  seed=settings.seed, start_error=settings.initial_error_std, duration=settings.horizon,
-                  max_iter=settings.max_iter)
+def case_settings(case: str, settings: QuadrotorRobustnessSettings) -> dict:
+    """The flight case fields of one disturbance case (rotorpy's batched truth, or for the sling
+    load our own model)."""
     if case == "wind 4.4 m/s":
-        return FlightCase(**common, wind=Wind.constant((0.0, settings.wind_speed, 0.0)))
+        return {"wind": {"kind": "constant", "vector": [0.0, settings.wind_speed, 0.0]}}
     if case == "dryden":
-        return FlightCase(**common, wind=Wind.dryden(settings.dryden_mean, settings.dryden_intensity))
+        return {"wind": {"kind": "dryden", "vector": list(settings.dryden_mean),
+                         "intensity": list(settings.dryden_intensity)}}
     if case == "payload +21 %":
-        return FlightCase(**common, mass_scale=1.0 + settings.payload_ratio)
-    return FlightCase(**common, sling=True, sling_ratio=settings.payload_ratio, sling_length=settings.sling_length)
+        return {"mass_scale": 1.0 + settings.payload_ratio}
+    return {"sling": True, "sling_ratio": settings.payload_ratio, "sling_length": settings.sling_length}
 
 
-def solve_path(path: str, adversary: bool, settings: QuadrotorRobustnessSettings,
-               R_v: float | None = None) -> SolveResult:
-    """The path's DDP or GT-DDP solution from on the path, with the registry's defaults (the one
-    its flight cases fly: `torch_gtddp.flight.cases.solved_policy`)."""
-    case = case_of(path, settings.cases[0], adversary, settings, R_v)
-    weight = PROBLEMS[path].defaults["R_v"] if R_v is None else R_v
-    return solved_policy(path, adversary, weight, None, case.dt, case.flight_time, settings.max_iter)
+def _common(settings: QuadrotorRobustnessSettings) -> dict:
+    fixed = {"controller": "policy", "start_error": settings.initial_error_std}
+    if settings.horizon is not None:
+        fixed["duration"] = settings.horizon
+    if settings.max_iter is not None:
+        fixed["max_iter"] = settings.max_iter
+    return fixed
 
 
-def fly_policy_case(path: str, case: str, adversary: bool, settings: QuadrotorRobustnessSettings,
-                    R_v: float | None = None) -> tuple[Tensor, Tensor]:
-    """Position RMSE [m] (R,) of a policy's runs in ``case`` (NaN for a run that crashed), and run
-    0's flown positions (T, 3)."""
-    flight = fly_case(case_of(path, case, adversary, settings, R_v))
-    return torch.where(flight.crashed, torch.nan, flight.rmse), flight.x[0, :, :3]
+def cases_spec(settings: QuadrotorRobustnessSettings) -> SweepSpec:
+    """The main table as a flight sweep: every path, case and policy, ``runs`` draws each."""
+    return SweepSpec(
+        name="robustness quadrotor", task="flight", fixed=_common(settings), draws=settings.runs, seed=settings.seed,
+        axes=(Axis("path", values=settings.paths),
+              Axis("case", bundles={case: case_settings(case, settings) for case in settings.cases}),
+              Axis("adversary", values=(False, True))),
+        metrics=METRICS, chunk=CHUNK)
 
 
-def _solve_summary(result: SolveResult) -> dict:
-    return {"status": result.status[0].value, "iterations": int(result.iterations[0]), "cost": float(result.cost[0]),
-            "wall_time_s": result.wall_time_s}
+def rv_sweep_spec(settings: QuadrotorRobustnessSettings, weights: tuple[float, ...], with_ddp: bool) -> SweepSpec:
+    """The R_v sweep as a flight sweep on one path and case: GT-DDP at each weight (labels
+    "R_v=W"), and DDP (label "DDP") with ``with_ddp``."""
+    fixed = {**_common(settings), "path": settings.rv_sweep_path, "adversary": True,
+             **case_settings(settings.rv_sweep_case, settings)}
+    bundles = {f"R_v={float(w):g}": {"R_v": float(w)} for w in weights}
+    if with_ddp:
+        bundles["DDP"] = {"adversary": False}
+    return SweepSpec(name="robustness quadrotor R_v sweep", task="flight", fixed=fixed, draws=settings.runs,
+                     seed=settings.seed, axes=(Axis("policy", bundles=bundles),), metrics=METRICS, chunk=CHUNK)
 
 
-def _positions(run: Tensor) -> list:
-    """Every fifth sample of a flown path (T, 3), JSON-ready."""
-    return run[::5].tolist()
+def _rows(table, **match) -> dict:
+    """The columns (by draw) of the rows of ``table`` whose axes equal ``match``."""
+    data = table.to_pydict()
+    keep = [i for i in range(table.num_rows) if all(data[k][i] == v for k, v in match.items())]
+    keep.sort(key=lambda i: data["draw"][i])
+    return {name: [data[name][i] for i in keep] for name in data}
 
 
-def run_quadrotor_experiment(settings: QuadrotorRobustnessSettings = QuadrotorRobustnessSettings()) -> dict:
-    """Solve both policies per path, fly every case, summarise (a JSON-ready dict).
+def _rmse(rows: dict) -> Tensor:
+    """Position RMSE [m] (R,) of a policy's runs, NaN for a run that crashed."""
+    rmse = torch.tensor(rows["rmse"], dtype=torch.float64)
+    return torch.where(torch.tensor(rows["crashed"]), torch.nan, rmse)
 
-    ``table[path][case][policy]``: the position RMSE's mean and 95 % CI over the runs that did
-    not crash, their count, and ``vs_ddp``: the paired difference GT-DDP - DDP.
-    ``flown[path][case][policy]``: run 0's positions, every fifth sample. ``rv_sweep``: see
-    `run_rv_sweep` (absent when ``settings.rv_sweep`` is empty). ``timing``: seconds spent
-    solving and flying.
+
+def _solve_summary(rows: dict) -> dict:
+    return {"status": rows["policy_status"][0], "iterations": rows["policy_iterations"][0]}
+
+
+def _positions(rows: dict) -> list:
+    """Run 0's flown positions, every fifth sample, JSON-ready (T', 3)."""
+    flat = rows["positions"][0]
+    return [flat[i:i + 3] for i in range(0, len(flat), 3)]
+
+
+def run_quadrotor_experiment(settings: QuadrotorRobustnessSettings = QuadrotorRobustnessSettings(),
+                             folder: str | Path | None = None, *, progress: bool = False, backend: str = "local",
+                             address: str | None = None) -> dict:
+    """Fly both policies in every case of every path, and the R_v sweep, as flight sweeps
+    (`torch_gtddp.sweeps`), and summarise (a JSON-ready dict).
+
+    ``folder`` keeps the sweeps' chunks (``cases/`` and ``rv_sweep/``), so that an interrupted
+    study resumes where it stopped; None: a temporary folder. ``backend`` and ``address`` as
+    for `run_sweep`.
     """
-    report: dict = {"settings": dataclasses.asdict(settings), "solves": {}, "table": {}, "flown": {},
-                    "timing": {"solve_s": 0.0, "fly_s": 0.0}}
-    steps = len(settings.paths) * len(settings.cases) * len(POLICIES) + len(settings.rv_sweep)
-    bar = tqdm(total=steps, desc="robustness quadrotor", unit="flight set")
-    ddp_rmse, known = {}, {}
+    started = time.perf_counter()
+    default = float(PROBLEMS[settings.rv_sweep_path].defaults["R_v"])
+    in_main = settings.rv_sweep_path in settings.paths and settings.rv_sweep_case in settings.cases
+    weights = tuple(w for w in settings.rv_sweep if not (in_main and float(w) == default))
+    with tempfile.TemporaryDirectory() as scratch:
+        root = Path(scratch if folder is None else folder)
+        options = dict(backend=backend, address=address, progress=progress, overwrite=True)
+        main = run_sweep(cases_spec(settings), root / "cases", **options).raise_if_failed()
+        extra = None
+        if weights or (settings.rv_sweep and not in_main):
+            extra = run_sweep(rv_sweep_spec(settings, weights, with_ddp=not in_main), root / "rv_sweep",
+                              **options).raise_if_failed()
+    report = {"settings": dataclasses.asdict(settings), "solves": {}, "table": {}, "flown": {},
+              "timing": {"sweeps_s": 0.0}}
     for path in settings.paths:
-        started = time.perf_counter()
-        solved = {name: solve_path(path, name == "GT-DDP", settings) for name in POLICIES}
-        report["timing"]["solve_s"] += time.perf_counter() - started
-        report["solves"][path] = {name: _solve_summary(r) for name, r in solved.items()}
-        report["table"][path], report["flown"][path] = {}, {}
+        report["table"][path], report["flown"][path], report["solves"][path] = {}, {}, {}
         for case in settings.cases:
-            rmse, flown = {}, {}
-            for name in solved:
-                started = time.perf_counter()
-                rmse[name], run = fly_policy_case(path, case, name == "GT-DDP", settings)
-                report["timing"]["fly_s"] += time.perf_counter() - started
-                flown[name] = _positions(run)
-                bar.update()
-            report["table"][path][case] = _summarise(rmse)
-            report["flown"][path][case] = flown
-            ddp_rmse[path, case] = rmse["DDP"]
-            if (path, case) == (settings.rv_sweep_path, settings.rv_sweep_case):
-                known[float(PROBLEMS[path].defaults["R_v"])] = (solved["GT-DDP"], rmse["GT-DDP"])
+            rows = {name: _rows(main.table, path=path, case=case, adversary=name == "GT-DDP") for name in POLICIES}
+            report["table"][path][case] = _summarise({name: _rmse(r) for name, r in rows.items()})
+            report["flown"][path][case] = {name: _positions(r) for name, r in rows.items()}
+        report["solves"][path] = {name: _solve_summary(r) for name, r in rows.items()}
     if settings.rv_sweep:
-        report["rv_sweep"] = run_rv_sweep(settings, ddp_rmse, bar, report["timing"], known)
-    bar.close()
+        path, case = settings.rv_sweep_path, settings.rv_sweep_case
+        ddp_rows = _rows(main.table, path=path, case=case, adversary=False) if in_main else _rows(extra.table,
+                                                                                                 policy="DDP")
+        sweep = {"path": path, "case": case, "DDP": _rmse_cell(_rmse(ddp_rows)), "points": []}
+        for weight in settings.rv_sweep:
+            if in_main and float(weight) == default:
+                rows = _rows(main.table, path=path, case=case, adversary=True)
+            else:
+                rows = _rows(extra.table, policy=f"R_v={float(weight):g}")
+            row = _summarise({"DDP": _rmse(ddp_rows), "GT-DDP": _rmse(rows)})["GT-DDP"]
+            sweep["points"].append({"R_v": float(weight), "solve": _solve_summary(rows), **row})
+        report["rv_sweep"] = sweep
+    report["timing"]["sweeps_s"] = time.perf_counter() - started
     return report
-
-
-def run_rv_sweep(settings: QuadrotorRobustnessSettings, ddp_rmse: dict | None = None, bar=None,
-                 timing: dict | None = None, known: dict | None = None) -> dict:
-    """GT-DDP at each ``settings.rv_sweep`` weight on one path and case, against DDP.
-
-    Returns ``{"path", "case", "DDP": cell, "points": [{"R_v", "solve", "rmse", "vs_ddp", "crashed"}]}``
-    with cells as in the main table (``vs_ddp``: paired GT-DDP - DDP over the same runs).
-    ``ddp_rmse[(path, case)]`` reuses DDP's runs from the main table when given, and
-    ``known[R_v]`` = (solve, RMSE (R,)) a GT-DDP policy already flown in this case (the main
-    table's, at the problem's default R_v).
-    """
-    path, case = settings.rv_sweep_path, settings.rv_sweep_case
-    timing = {"solve_s": 0.0, "fly_s": 0.0} if timing is None else timing
-    ddp = (ddp_rmse or {}).get((path, case))
-    if ddp is None:
-        started = time.perf_counter()
-        result = solve_path(path, False, settings)
-        timing["solve_s"] += time.perf_counter() - started
-        started = time.perf_counter()
-        ddp, _ = fly_policy_case(path, case, False, settings)
-        timing["fly_s"] += time.perf_counter() - started
-    sweep = {"path": path, "case": case, "DDP": _rmse_cell(ddp), "points": []}
-    for weight in settings.rv_sweep:
-        if float(weight) in (known or {}):
-            result, rmse = known[float(weight)]
-        else:
-            started = time.perf_counter()
-            result = solve_path(path, True, settings, R_v=float(weight))
-            timing["solve_s"] += time.perf_counter() - started
-            started = time.perf_counter()
-            rmse, _ = fly_policy_case(path, case, True, settings, float(weight))
-            timing["fly_s"] += time.perf_counter() - started
-        row = _summarise({"DDP": ddp, "GT-DDP": rmse})["GT-DDP"]
-        sweep["points"].append({"R_v": float(weight), "solve": _solve_summary(result), **row})
-        if bar is not None:
-            bar.update()
-    return sweep
 
 
 def _rmse_cell(values: Tensor) -> dict:

@@ -1,0 +1,114 @@
+"""The "flight" sweep task: closed-loop runs of a `FlightCase`, one run per point.
+
+A point's settings are the case's fields (path, controller, truth, wind, ...); a group is one
+case, and its draws are the case's runs, flown in chunks of runs by the batched truth. Run
+``i`` of a case has the same start error and gusts whatever the chunking (``first_run``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from torch_gtddp.flight.cases import FlightCase, batch_key, fly_cases, policy_solve, reference_positions
+from torch_gtddp.flight.rotorpy_bridge import Wind
+
+# Each metric's column type in the results table ("positions": run's positions every
+# POSITIONS_EVERY samples, (T', 3) flattened; the policy's: null for other controllers).
+METRICS = {"rmse": "float64", "crashed": "bool", "final_error": "float64", "max_error": "float64",
+           "mpc_failures": "int64", "policy_status": "string", "policy_iterations": "int64",
+           "positions": "list<float64>"}
+CASE_FIELDS = tuple(f.name for f in dataclasses.fields(FlightCase) if f.name not in ("runs", "seed", "first_run"))
+POSITIONS_EVERY = 5  # samples between the kept positions of the "positions" metric
+
+
+def case_of(settings: dict, runs: int = 1, seed: int = 0, first_run: int = 0) -> FlightCase:
+    """The flight case of a group's settings (a wind given as a table of `Wind` fields)."""
+    settings = dict(settings)
+    wind = settings.get("wind")
+    if isinstance(wind, dict):
+        unknown = sorted(set(wind) - {f.name for f in dataclasses.fields(Wind)})
+        if unknown:
+            raise ValueError(f"wind.{unknown[0]}: not a Wind field; expected kind, vector, intensity, frequency, "
+                             f"altitude, pre_run_s")
+        settings["wind"] = Wind(**{k: tuple(v) if isinstance(v, list) else v for k, v in wind.items()})
+    return FlightCase(**settings, runs=runs, seed=seed, first_run=first_run)
+
+
+class FlightTask:
+    name = "flight"
+    metrics = METRICS
+
+    def member_axes(self, spec) -> tuple[str, ...]:
+        return ()
+
+    def default_chunk(self, spec) -> int:
+        return 100
+
+    def validate(self, spec) -> None:
+        if spec.problem is not None:
+            raise ValueError("problem: the flight task flies a case (its path under [fixed]); remove problem")
+        if spec.solver:
+            raise ValueError("solver: the flight task's solver settings are the case's (max_iter, iterations, "
+                             "horizon under [fixed]); remove [solver]")
+        for name in spec.fixed:
+            if name not in CASE_FIELDS:
+                raise ValueError(f"fixed.{name}: not a flight case field; expected one of {CASE_FIELDS}")
+        for axis in spec.axes:
+            if axis.is_random:
+                raise ValueError(f"axes.{axis.name}: a flight's Monte Carlo draws are its runs (draws, seed); "
+                                 f"a random axis is for the problem task")
+            for label in axis.labels:
+                for name in axis.settings_at(label):
+                    if name not in CASE_FIELDS:
+                        where = f"axes.{axis.name}" + (f".bundles.{label}.{name}" if axis.bundles else "")
+                        raise ValueError(f"{where}: not a flight case field; expected one of {CASE_FIELDS}")
+        for metric in spec.metrics:
+            if metric not in METRICS:
+                raise ValueError(f"metrics: the flight task records {tuple(METRICS)}, got {metric!r}")
+        from torch_gtddp.sweeps.plan import group_settings
+
+        for where, settings in group_settings(spec):
+            try:
+                case_of(settings)
+            except (ValueError, TypeError) as error:
+                raise ValueError(f"{where}: {error}") from error
+
+    def batch_key(self, settings: dict) -> dict:
+        """What groups flown in one batched flight share (`torch_gtddp.flight.cases.batch_key`)."""
+        return batch_key(case_of(settings))
+
+    def run(self, spec, parts: list[tuple[dict, dict, np.ndarray]]) -> list[dict]:
+        """Fly one chunk as one batched flight: per part (settings, members, draws) the case's
+        runs draws[0]..draws[-1] (consecutive); metric columns (P,) per part."""
+        cases = [case_of(settings, runs=len(draws), seed=spec.seed, first_run=int(draws[0]))
+                 for settings, _, draws in parts]
+        return [self._columns(spec, case, flight) for case, flight in zip(cases, fly_cases(cases))]
+
+    def _columns(self, spec, case: FlightCase, flight) -> dict:
+        error = (flight.x[:, :, :3] - reference_positions(case, flight.t)).norm(dim=-1)  # (R, T), NaN after a crash
+        R = flight.runs
+        columns = {
+            "rmse": flight.rmse.numpy(),
+            "crashed": flight.crashed.numpy(),
+            "final_error": error[:, -1].numpy(),
+            "max_error": torch.where(flight.crashed, torch.nan, error.nan_to_num(0.0).amax(dim=1)).numpy(),
+            "mpc_failures": np.asarray(flight.stats.get("failures", [0] * R), dtype=np.int64),
+            "positions": [run[::POSITIONS_EVERY].reshape(-1).tolist() for run in flight.x[:, :, :3]],
+        }
+        if "policy_status" in spec.metrics or "policy_iterations" in spec.metrics:
+            status, iterations = self._policy_summary(case)
+            columns["policy_status"] = [status] * R
+            columns["policy_iterations"] = [iterations] * R
+        return {k: v for k, v in columns.items() if k in spec.metrics}
+
+    @staticmethod
+    def _policy_summary(case: FlightCase) -> tuple[str | None, int | None]:
+        """The offline policy's solve status and iterations (a "policy" case; None otherwise):
+        the process's cached solve, the one the flight flew."""
+        if case.controller != "policy":
+            return None, None
+        result = policy_solve(case)
+        return result.status[0].value, int(result.iterations[0])
