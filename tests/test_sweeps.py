@@ -6,6 +6,7 @@ import math
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -82,6 +83,19 @@ def test_a_toml_spec_names_the_file_and_its_bad_field(tmp_path):
     path.write_text("name = \n")
     with pytest.raises(ValueError, match="not valid TOML"):
         load_spec(path)
+
+
+def test_the_example_specs_load_and_cut_into_batched_chunks():
+    examples = Path(__file__).resolve().parents[1] / "examples" / "sweeps"
+    rv = load_spec(examples / "rv_pendulum.toml")
+    # 7 R_v x 3 formulations x 200 draws: one batched solve per grid point.
+    assert rv.points == 4200 and [c.points for c in plan_chunks(rv)] == [200] * 21
+    robustness = load_spec(examples / "robustness_quadrotor.toml")
+    chunks = plan_chunks(robustness)
+    assert robustness.points == 3200 and sum(c.points for c in chunks) == 3200
+    # Per path: the offline policies' three rotorpy cases for both players fly as one flight
+    # of 600 runs, the sling loads (another truth) as one of 200; the MPC's per player.
+    assert sorted(c.points for c in chunks) == sorted([600, 200, 300, 100, 300, 100] * 2)
 
 
 def test_chunks_cover_every_point_once_and_keep_their_keys_when_the_grid_grows():

@@ -45,7 +45,9 @@ class FlightTask:
         return ()
 
     def default_chunk(self, spec) -> int:
-        return 100
+        # rotorpy's batched vehicle: 0.24 ms per run and step at 100 runs, 0.11 at 400 (hover,
+        # measured), and the policy flights of the robustness study fastest at 600.
+        return 600
 
     def validate(self, spec) -> None:
         if spec.problem is not None:

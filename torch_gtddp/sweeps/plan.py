@@ -69,7 +69,9 @@ def groups(spec: SweepSpec) -> list[Group]:
 
 def group_settings(spec: SweepSpec) -> list[tuple[str, dict]]:
     """(where, settings) of every group: where names its axis values, for error messages."""
-    where = lambda g: "axes " + ", ".join(f"{k} = {v!r}" for k, v in g.labels.items()) if g.labels else "fixed"  # noqa: E731
+    def where(group: Group) -> str:
+        return "axes " + ", ".join(f"{k} = {v!r}" for k, v in group.labels.items()) if group.labels else "fixed"
+
     return [(where(g), g.settings) for g in groups(spec)]
 
 
