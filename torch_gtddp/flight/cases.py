@@ -194,18 +194,23 @@ def solved_policy(path: str, adversary: bool, R_v: float, model: str | None, dt:
     return solve(problem, options=spec.solver_options("discrete", {"dt": dt, "vehicle": VEHICLE}, **overrides))
 
 
-def build_controller(case: FlightCase, runs: int):
-    """The case's controller for ``runs`` runs, in rotor-speed commands."""
+def build_controller(cases: list[FlightCase]):
+    """One controller, in rotor-speed commands, for the runs of cases that share a `batch_key`:
+    an offline policy flies each case's solve (one row of a concatenated policy per run); SE3
+    and MPC are the same controller for every case."""
+    case, runs = cases[0], sum(c.runs for c in cases)
     mixer = QuadrotorDynamics(vehicle_params(VEHICLE))
     if case.controller == "se3":
         return SE3Controller(lambda t: reference_positions(case, t), VEHICLE, times=sample_times(case))
-    model = _planning_model(case.model)
-    R_v = game_weight(case)
-    integrator = vehicle_params(VEHICLE).stable_integrator(case.dt)
     if case.controller == "policy":
-        return quadrotor_policy_controller(FeedbackPolicy.from_result(policy_solve(case)), mixer, name=case.label)
+        policies = [FeedbackPolicy.from_result(policy_solve(c)) for c in cases]
+        rows = torch.cat([torch.full((c.runs,), i, dtype=torch.long) for i, c in enumerate(cases)])
+        name = " + ".join(sorted({c.label for c in cases}))
+        return quadrotor_policy_controller(FeedbackPolicy.concatenate(policies).take(rows), mixer, name=name)
+    integrator = vehicle_params(VEHICLE).stable_integrator(case.dt)
     task = figure8_task(path=case.path, duration=case.flight_time + case.horizon + 4 * case.dt, dt=case.dt,
-                        adversary=case.adversary, R_v=R_v, vehicle=VEHICLE, model=model)
+                        adversary=case.adversary, R_v=game_weight(case), vehicle=VEHICLE,
+                        model=_planning_model(case.model))
     base = MPCOptions()
     options = MPCOptions(horizon=case.horizon, resolve_every=case.resolve_every, iterations=case.iterations,
                          estimator=EstimatorOptions(bandwidth=case.bandwidth) if case.estimator else None,
@@ -215,8 +220,10 @@ def build_controller(case: FlightCase, runs: int):
     return MotorCommands(controller, mixer)
 
 
-def build_truth(case: FlightCase):
-    """The case's truth simulator."""
+def build_truth(cases: list[FlightCase]):
+    """One truth simulator for the runs of cases that share a `batch_key` (rotorpy's batched
+    vehicle with each run's mass)."""
+    case = cases[0]
     if case.sling:
         return quadrotor_model_truth(SlingLoad(QuadrotorDynamics(vehicle_params(VEHICLE)), case.sling_ratio,
                                                case.sling_length), substeps=5)
@@ -224,7 +231,7 @@ def build_truth(case: FlightCase):
         return quadrotor_model_truth(QuadrotorDynamics(vehicle_params(VEHICLE)), substeps=4)
     if case.truth == "rotorpy":
         return RotorpyTruth(VEHICLE, mass_scale=case.mass_scale)
-    return BatchedRotorpyTruth(VEHICLE, mass_scale=case.mass_scale)
+    return BatchedRotorpyTruth(VEHICLE, mass_scale=[c.mass_scale for c in cases for _ in range(c.runs)])
 
 
 def fly_case(case: FlightCase, *, progress: bool = False) -> Flight:
@@ -264,17 +271,8 @@ def fly_cases(cases: list[FlightCase], *, progress: bool = False) -> list[Flight
     times = sample_times(first).numpy()
     wind = torch.cat([wind_series(c.wind, times, run_seeds(c)) for c in cases])
     x0 = torch.cat([start_states(c) for c in cases])
-    total = int(x0.shape[0])
-    if first.controller == "policy":
-        controller = _concatenated_policy_controller(cases)
-    else:
-        controller = build_controller(first, total)
-    if first.truth == "rotorpy-batched" and not first.sling:
-        truth = BatchedRotorpyTruth(VEHICLE, mass_scale=[c.mass_scale for c in cases for _ in range(c.runs)])
-    else:
-        truth = build_truth(first)
-    flight = fly(controller, truth, x0, duration=first.flight_time, rate=1.0 / first.dt, exogenous=wind,
-                 reference=lambda t: reference_positions(first, t), progress=progress)
+    flight = fly(build_controller(cases), build_truth(cases), x0, duration=first.flight_time, rate=1.0 / first.dt,
+                 exogenous=wind, reference=lambda t: reference_positions(first, t), progress=progress)
     flights, start = [], 0
     for case in cases:
         rows = slice(start, start + case.runs)
@@ -287,15 +285,6 @@ def fly_cases(cases: list[FlightCase], *, progress: bool = False) -> list[Flight
             crashed=flight.crashed[rows], rmse=flight.rmse[rows], stats=stats,
             controller=case.label))
     return flights
-
-
-def _concatenated_policy_controller(cases: list[FlightCase]):
-    """One policy controller for the runs of several "policy" cases: each case's solve, one row per run."""
-    mixer = QuadrotorDynamics(vehicle_params(VEHICLE))
-    policies = [FeedbackPolicy.from_result(policy_solve(c)) for c in cases]
-    rows = torch.cat([torch.full((c.runs,), i, dtype=torch.long) for i, c in enumerate(cases)])
-    labels = sorted({c.label for c in cases})
-    return quadrotor_policy_controller(FeedbackPolicy.concatenate(policies).take(rows), mixer, name=" + ".join(labels))
 
 
 def game_weight(case: FlightCase) -> float:

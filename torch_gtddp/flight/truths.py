@@ -125,7 +125,6 @@ class BatchedRotorpyTruth:
         self.vehicle, self.aero, self.integrator = vehicle, bool(aero), integrator
         scales = [float(mass_scale)] if isinstance(mass_scale, (int, float)) else [float(m) for m in mass_scale]
         self.mass_scales = scales
-        self.quad_params = rotorpy_quad_params(vehicle, scales[0])
         kinds = sorted(set(scales))
         payload = "" if kinds == [1.0] else ", mass x" + "/".join(f"{m:g}" for m in kinds)
         self.name = f"rotorpy-batched({vehicle}, aero={'on' if aero else 'off'}{payload}, {integrator})"

@@ -48,7 +48,6 @@ from torch_gtddp.models.registry import PROBLEMS
 from torch_gtddp.robustness.statistics import mean_confidence_interval
 from torch_gtddp.sweeps import Axis, SweepSpec, run_sweep
 
-VEHICLE = "rotorpy-hummingbird"
 POLICIES = ("DDP", "GT-DDP")
 CASES = ("wind 4.4 m/s", "dryden", "payload +21 %", "sling load")
 METRICS = ("rmse", "crashed", "positions", "policy_status", "policy_iterations")
@@ -92,7 +91,7 @@ class QuadrotorRobustnessSettings:
             raise ValueError(f"runs: expected an integer >= 2, got {self.runs!r}")
 
 
-def case_settings(case: str, settings: QuadrotorRobustnessSettings) -> dict:
+def disturbance_settings(case: str, settings: QuadrotorRobustnessSettings) -> dict:
     """The flight case fields of one disturbance case (rotorpy's batched truth, or for the sling
     load our own model)."""
     if case == "wind 4.4 m/s":
@@ -119,7 +118,7 @@ def cases_spec(settings: QuadrotorRobustnessSettings) -> SweepSpec:
     return SweepSpec(
         name="robustness quadrotor", task="flight", fixed=_common(settings), draws=settings.runs, seed=settings.seed,
         axes=(Axis("path", values=settings.paths),
-              Axis("case", bundles={case: case_settings(case, settings) for case in settings.cases}),
+              Axis("case", bundles={case: disturbance_settings(case, settings) for case in settings.cases}),
               Axis("adversary", values=(False, True))),
         metrics=METRICS, chunk=CHUNK)
 
@@ -128,7 +127,7 @@ def rv_sweep_spec(settings: QuadrotorRobustnessSettings, weights: tuple[float, .
     """The R_v sweep as a flight sweep on one path and case: GT-DDP at each weight (labels
     "R_v=W"), and DDP (label "DDP") with ``with_ddp``."""
     fixed = {**_common(settings), "path": settings.rv_sweep_path, "adversary": True,
-             **case_settings(settings.rv_sweep_case, settings)}
+             **disturbance_settings(settings.rv_sweep_case, settings)}
     bundles = {f"R_v={float(w):g}": {"R_v": float(w)} for w in weights}
     if with_ddp:
         bundles["DDP"] = {"adversary": False}
@@ -136,12 +135,11 @@ def rv_sweep_spec(settings: QuadrotorRobustnessSettings, weights: tuple[float, .
                      seed=settings.seed, axes=(Axis("policy", bundles=bundles),), metrics=METRICS, chunk=CHUNK)
 
 
-def _rows(table, **match) -> dict:
-    """The columns (by draw) of the rows of ``table`` whose axes equal ``match``."""
-    data = table.to_pydict()
-    keep = [i for i in range(table.num_rows) if all(data[k][i] == v for k, v in match.items())]
-    keep.sort(key=lambda i: data["draw"][i])
-    return {name: [data[name][i] for i in keep] for name in data}
+def _rows(columns: dict, **match) -> dict:
+    """The rows (by draw) of a results table's ``columns`` (name -> values) whose axes equal ``match``."""
+    keep = [i for i in range(len(columns["draw"])) if all(columns[k][i] == v for k, v in match.items())]
+    keep.sort(key=lambda i: columns["draw"][i])
+    return {name: [values[i] for i in keep] for name, values in columns.items()}
 
 
 def _rmse(rows: dict) -> Tensor:
@@ -166,6 +164,13 @@ def run_quadrotor_experiment(settings: QuadrotorRobustnessSettings = QuadrotorRo
     """Fly both policies in every case of every path, and the R_v sweep, as flight sweeps
     (`torch_gtddp.sweeps`), and summarise (a JSON-ready dict).
 
+    ``table[path][case][policy]``: the position RMSE's mean and 95 % CI over the runs that did
+    not crash, their count, and ``vs_ddp``: the paired difference GT-DDP - DDP.
+    ``flown[path][case][policy]``: run 0's positions, every fifth sample. ``solves[path][policy]``:
+    the offline solve's status and iterations. ``rv_sweep``: ``{"path", "case", "DDP": cell,
+    "points": [{"R_v", "solve", "rmse", "vs_ddp", "crashed"}]}`` with cells as in ``table``
+    (absent when ``settings.rv_sweep`` is empty). ``timing``: the sweeps' seconds.
+
     ``folder`` keeps the sweeps' chunks (``cases/`` and ``rv_sweep/``), so that an interrupted
     study resumes where it stopped; None: a temporary folder. ``backend`` and ``address`` as
     for `run_sweep`.
@@ -177,34 +182,32 @@ def run_quadrotor_experiment(settings: QuadrotorRobustnessSettings = QuadrotorRo
     with tempfile.TemporaryDirectory() as scratch:
         root = Path(scratch if folder is None else folder)
         options = dict(backend=backend, address=address, progress=progress, overwrite=True)
-        main = run_sweep(cases_spec(settings), root / "cases", **options).raise_if_failed()
+        main = run_sweep(cases_spec(settings), root / "cases", **options).raise_if_failed().table.to_pydict()
         extra = None
         if weights or (settings.rv_sweep and not in_main):
             extra = run_sweep(rv_sweep_spec(settings, weights, with_ddp=not in_main), root / "rv_sweep",
-                              **options).raise_if_failed()
-    report = {"settings": dataclasses.asdict(settings), "solves": {}, "table": {}, "flown": {},
-              "timing": {"sweeps_s": 0.0}}
+                              **options).raise_if_failed().table.to_pydict()
+    report = {"settings": dataclasses.asdict(settings), "solves": {}, "table": {}, "flown": {}}
     for path in settings.paths:
-        report["table"][path], report["flown"][path], report["solves"][path] = {}, {}, {}
+        report["table"][path], report["flown"][path] = {}, {}
         for case in settings.cases:
-            rows = {name: _rows(main.table, path=path, case=case, adversary=name == "GT-DDP") for name in POLICIES}
+            rows = {name: _rows(main, path=path, case=case, adversary=name == "GT-DDP") for name in POLICIES}
             report["table"][path][case] = _summarise({name: _rmse(r) for name, r in rows.items()})
             report["flown"][path][case] = {name: _positions(r) for name, r in rows.items()}
         report["solves"][path] = {name: _solve_summary(r) for name, r in rows.items()}
     if settings.rv_sweep:
         path, case = settings.rv_sweep_path, settings.rv_sweep_case
-        ddp_rows = _rows(main.table, path=path, case=case, adversary=False) if in_main else _rows(extra.table,
-                                                                                                 policy="DDP")
+        ddp_rows = _rows(main, path=path, case=case, adversary=False) if in_main else _rows(extra, policy="DDP")
         sweep = {"path": path, "case": case, "DDP": _rmse_cell(_rmse(ddp_rows)), "points": []}
         for weight in settings.rv_sweep:
             if in_main and float(weight) == default:
-                rows = _rows(main.table, path=path, case=case, adversary=True)
+                rows = _rows(main, path=path, case=case, adversary=True)
             else:
-                rows = _rows(extra.table, policy=f"R_v={float(weight):g}")
+                rows = _rows(extra, policy=f"R_v={float(weight):g}")
             row = _summarise({"DDP": _rmse(ddp_rows), "GT-DDP": _rmse(rows)})["GT-DDP"]
             sweep["points"].append({"R_v": float(weight), "solve": _solve_summary(rows), **row})
         report["rv_sweep"] = sweep
-    report["timing"]["sweeps_s"] = time.perf_counter() - started
+    report["timing"] = {"sweeps_s": time.perf_counter() - started}
     return report
 
 

@@ -14,6 +14,7 @@ import torch
 
 from torch_gtddp.flight.cases import FlightCase, batch_key, fly_cases, policy_solve, reference_positions
 from torch_gtddp.flight.rotorpy_bridge import Wind
+from torch_gtddp.sweeps.plan import group_settings
 
 # Each metric's column type in the results table ("positions": run's positions every
 # POSITIONS_EVERY samples, (T', 3) flattened; the policy's: null for other controllers).
@@ -70,8 +71,6 @@ class FlightTask:
         for metric in spec.metrics:
             if metric not in METRICS:
                 raise ValueError(f"metrics: the flight task records {tuple(METRICS)}, got {metric!r}")
-        from torch_gtddp.sweeps.plan import group_settings
-
         for where, settings in group_settings(spec):
             try:
                 case_of(settings)

@@ -21,6 +21,7 @@ from torch_gtddp.core.result import Status
 from torch_gtddp.models.registry import PROBLEMS, SOLVER_FIELDS, problem_spec
 from torch_gtddp.solver.methods import METHODS
 from torch_gtddp.solver.solve import solve
+from torch_gtddp.sweeps.plan import group_settings
 
 # Each metric's column type in the results table.
 METRICS = {"cost": "float64", "iterations": "int64", "status": "string", "converged": "bool",
@@ -106,7 +107,7 @@ class ProblemTask:
         for metric in spec.metrics:
             if metric not in METRICS:
                 raise ValueError(f"metrics: the problem task records {tuple(METRICS)}, got {metric!r}")
-        for settings in _solver_settings_of_groups(spec):
+        for _, settings in group_settings(spec):
             try:
                 self.options(spec, settings)
             except ValueError as error:
@@ -179,15 +180,3 @@ def with_starts(problem: Problem, x0: torch.Tensor) -> Problem:
              for name in ("u_bounds", "v_bounds")}
     return dataclasses.replace(problem, x0=x0, u_init=repeat(problem.u_init), v_init=repeat(problem.v_init),
                                params=repeat(problem.params), **boxes)
-
-
-def _solver_settings_of_groups(spec) -> list[dict]:
-    """One settings dict per combination of the axes that set solver fields (to check them)."""
-    groups = [{}]
-    for axis in spec.grid_axes:
-        if START_AXIS.match(axis.name):
-            continue
-        sets = [{k: v for k, v in axis.settings_at(label).items() if k in SOLVER_FIELDS} for label in axis.labels]
-        if any(sets):
-            groups = [{**g, **s} for g in groups for s in sets]
-    return [{**spec.fixed, **g} for g in groups]

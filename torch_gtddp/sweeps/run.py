@@ -136,7 +136,8 @@ def run_sweep(
             ray.shutdown()
     table = store.merge([c.key for c in chunks], table_schema(spec))
     wall = time.perf_counter() - started
-    computed_points = sum(c.points for c in todo) - sum(c.points for c in todo if c.key in {f.key for f in failed})
+    failed_keys = {f.key for f in failed}
+    computed_points = sum(c.points for c in todo if c.key not in failed_keys)
     timings = {"wall_s": wall, "backend_start_s": backend_start_s, "compute_s": done["compute_s"],
                "points_per_s": computed_points / max(wall - backend_start_s, 1e-9)}
     return SweepResult(spec=spec, folder=Path(out), table=table, chunks=len(chunks), computed=len(todo) - len(failed),
