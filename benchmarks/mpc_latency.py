@@ -2,6 +2,7 @@
 
     python benchmarks/mpc_latency.py [--out out/benchmark] [--sizes 1,100] [--horizons 0.5,1,2]
         [--iterations 1,2] [--modes plain,compiled] [--steps 200] [--threads 1] [--overwrite]
+        [--models analytic,model.pt] [--estimators generic,wind]
 
 A step is what `MPCController.control` does at a solve: the estimate's update, the shift of
 the last solution, the iterations and the first control (its ``latency_ms``). The plant is
@@ -9,6 +10,8 @@ our own analytic model (RK4), outside the timing; the controller is GT-DDP-MPC o
 hummingbird at dt = 0.01 with the estimate and its steady target. Each case first flies
 ``--warmup`` steps (numba's first call loads its cached machine code; ``compiled`` runs the
 derivatives through torch.compile, whose first call compiles), then times ``--steps``.
+``--models`` plans on the analytic model and/or learned checkpoints (the same plant), with the
+generic estimate and/or, for a wind-input model, the wind estimate (``--estimators``).
 "plain" is the default path: PyTorch derivatives and the numba kernels. Writes
 ``mpc_latency.json`` and prints median and p99 per step, and per run and step.
 """
@@ -31,16 +34,22 @@ from torch_gtddp.discrete.discretization import rk4_step  # noqa: E402
 from torch_gtddp.models.figure8 import figure8_task  # noqa: E402
 from torch_gtddp.models.quadrotor import QuadrotorDynamics  # noqa: E402
 from torch_gtddp.models.vehicles import vehicle_params  # noqa: E402
-from torch_gtddp.mpc import MPCController, MPCOptions  # noqa: E402
+from torch_gtddp.mpc import EstimatorOptions, MPCController, MPCOptions, WindEstimatorOptions  # noqa: E402
+from torch_gtddp.training.checkpoint import load_model  # noqa: E402
 
 VEHICLE = "rotorpy-hummingbird"
 DT = 0.01
+HEADER = ["model", "estimate", "mode", "B", "horizon", "iterations", "median ms", "p99 ms", "per run ms",
+          "feedback ms", "first solve"]
 
 
-def time_case(B: int, horizon: float, iterations: int, mode: str, steps: int, warmup: int) -> dict:
-    task = figure8_task(duration=(warmup + steps) * DT + horizon + 0.1, dt=DT, vehicle=VEHICLE)
+def time_case(B: int, horizon: float, iterations: int, mode: str, steps: int, warmup: int,
+              model: str = "analytic", estimator: str = "generic") -> dict:
+    learned = None if model == "analytic" else load_model(model)
+    task = figure8_task(duration=(warmup + steps) * DT + horizon + 0.1, dt=DT, vehicle=VEHICLE, model=learned)
     base = MPCOptions()
     options = MPCOptions(horizon=horizon, iterations=iterations,
+                         estimator=WindEstimatorOptions() if estimator == "wind" else EstimatorOptions(),
                          solver=dataclasses.replace(base.solver, compile=mode == "compiled"))
     controller = MPCController(task, options, runs=B)
     plant = rk4_step(QuadrotorDynamics(vehicle_params(VEHICLE)), DT)
@@ -55,7 +64,8 @@ def time_case(B: int, horizon: float, iterations: int, mode: str, steps: int, wa
         x = plant(x, u, torch.zeros_like(u), zero)
     latency = np.asarray(controller.latency_ms[warmup:])
     feedback = np.asarray(controller.feedback_ms[warmup:])
-    return {"B": B, "horizon_s": horizon, "knots": int(round(horizon / DT)), "iterations": iterations, "mode": mode,
+    return {"model": model, "estimator": estimator, "B": B, "horizon_s": horizon, "knots": int(round(horizon / DT)),
+            "iterations": iterations, "mode": mode,
             "median_ms": float(np.median(latency)), "p99_ms": float(np.percentile(latency, 99)),
             "max_ms": float(latency.max()), "per_run_median_ms": float(np.median(latency)) / B,
             "feedback_median_ms": float(np.median(feedback)), "first_solve_s": first, "steps": int(latency.size),
@@ -74,6 +84,8 @@ def main(argv=None) -> int:
                                                               "20, at larger B)")
     parser.add_argument("--warmup", type=int, default=10, help="untimed steps first")
     parser.add_argument("--threads", type=int, default=1, help="torch.set_num_threads")
+    parser.add_argument("--models", default="analytic", help="analytic and/or learned checkpoints to plan on")
+    parser.add_argument("--estimators", default="generic", help="generic and/or wind (wind-input models only)")
     args = parser.parse_args(argv)
     path = output_path(args.out, "mpc_latency.json", args.overwrite)
     if path is None:
@@ -82,25 +94,26 @@ def main(argv=None) -> int:
     record = {"machine": machine_info(torch.device("cpu")), "load_average_start": load_average(), "cases": [],
               "settings": vars(args)}
     rows = []
-    for mode in args.modes.split(","):
+    plans = [(m, e) for m in args.models.split(",") for e in args.estimators.split(",")
+             if not (m == "analytic" and e == "wind")]
+    for (model, estimator), mode in ((plan, mode) for plan in plans for mode in args.modes.split(",")):
         for B in (int(b) for b in args.sizes.split(",")):
             for horizon in (float(h) for h in args.horizons.split(",")):
                 for iterations in (int(i) for i in args.iterations.split(",")):
                     steps = args.steps if B == 1 else max(20, args.steps // 10)
-                    case = time_case(B, horizon, iterations, mode, steps, args.warmup)
+                    case = time_case(B, horizon, iterations, mode, steps, args.warmup, model, estimator)
                     record["cases"].append(case)
-                    rows.append([mode, str(B), f"{horizon:g} s ({case['knots']})", str(iterations),
+                    rows.append([Path(model).name, estimator, mode, str(B), f"{horizon:g} s ({case['knots']})",
+                                 str(iterations),
                                  f"{case['median_ms']:.2f}", f"{case['p99_ms']:.2f}",
                                  f"{case['per_run_median_ms']:.3f}", f"{case['feedback_median_ms']:.3f}",
                                  f"{case['first_solve_s']:.1f} s"])
-                    print(table(["mode", "B", "horizon", "iterations", "median ms", "p99 ms", "per run ms",
-                                 "feedback ms", "first solve"], rows[-1:]), flush=True)
+                    print(table(HEADER, rows[-1:]), flush=True)
                     write_json(path, record)
     record["load_average_end"] = load_average()
     write_json(path, record)
     print()
-    print(table(["mode", "B", "horizon", "iterations", "median ms", "p99 ms", "per run ms", "feedback ms",
-                 "first solve"], rows))
+    print(table(HEADER, rows))
     print(f"\nwrote {path}")
     return 0
 

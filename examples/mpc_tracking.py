@@ -42,6 +42,7 @@ import torch
 
 from torch_gtddp.flight.cases import FlightCase, fly_case
 from torch_gtddp.flight.rotorpy_bridge import Wind
+from torch_gtddp.robustness.plots import plot_rmse_by_case
 from torch_gtddp.robustness.statistics import mean_confidence_interval
 
 PATHS = ("figure8", "inclined_circle")
@@ -156,34 +157,7 @@ def format_tables(table: dict, sweep: dict | None) -> str:
 
 
 def plot(table: dict, out: Path) -> Path:
-    from matplotlib.figure import Figure
-
-    paths = list(table)
-    fig = Figure(figsize=(14, 4.5 * len(paths)))
-    axes = fig.subplots(len(paths), 1, squeeze=False)
-    for ax, path in zip(axes[:, 0], paths):
-        cases = list(table[path])
-        width = 0.8 / len(ROWS)
-        for i, row in enumerate(ROWS):
-            means, errors, xs = [], [[], []], []
-            for j, case in enumerate(cases):
-                entry = table[path][case]["rows"].get(row)
-                if entry is None or entry["rmse"] is None:
-                    continue
-                r = entry["rmse"]
-                xs.append(j + (i - len(ROWS) / 2) * width)
-                means.append(r["mean"])
-                errors[0].append(r["mean"] - r["ci_low"])
-                errors[1].append(r["ci_high"] - r["mean"])
-            ax.bar(xs, means, width, yerr=errors, capsize=2, label=row)
-        ax.set_xticks(range(len(cases)), cases)
-        ax.set_yscale("log")
-        ax.set_ylabel("position RMSE [m]")
-        ax.set_title(f"{path}: mean and 95 % CI over the runs")
-        ax.legend(fontsize=7, ncol=4)
-    path = out / "rmse.png"
-    fig.savefig(path, dpi=120)
-    return path
+    return plot_rmse_by_case(table, list(ROWS), out / "rmse.png")
 
 
 def main(argv=None) -> int:

@@ -39,6 +39,36 @@ class WithoutAdversary(nn.Module):
         return self.model(x, u, self._zeros(u), t)
 
 
+class WindInputDynamics(nn.Module):
+    """``G(x, u, v, t, w)``: a wind-input model's dynamics with the wind w (..., 3) [m/s, world]
+    added to what it sees, its maximiser as in ``F(x, u, v, t)`` (``G(x, u, v, t, 0) = F``): in
+    the control channel v adds to u and the wind is the model's fixed one plus w; in the wind
+    channel v is the wind's deviation from w; without a maximiser (``adversary`` False, v empty)
+    the wind is the model's fixed one plus w."""
+
+    def __init__(self, model: nn.Module, adversary: bool) -> None:
+        super().__init__()
+        self.model, self.adversary = model, adversary
+        self.kind = model.config.adversary
+        self.time_invariant = bool(getattr(model, "time_invariant", False))
+
+    def forward(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor, w: Tensor) -> Tensor:
+        if self.adversary and self.kind == "wind":
+            return self.model.state_derivative(x, u, v + w)
+        base = self.model.wind if self.kind == "control" else torch.zeros_like(self.model.wind)
+        return self.model.state_derivative(x, u + v if self.adversary else u, base + w)
+
+
+def wind_input_dynamics(model: nn.Module, adversary: bool) -> WindInputDynamics | None:
+    """``model`` (as `quadrotor_dynamics` returns it) with the wind as an explicit input, for a
+    wind estimate; None for a model that does not take the wind (the analytic one, or a
+    learned one trained without wind input)."""
+    config = getattr(model, "config", None)
+    if not getattr(config, "wind_input", False) or not hasattr(model, "state_derivative"):
+        return None
+    return WindInputDynamics(model, adversary)
+
+
 def with_adversary_kind(model: nn.Module, kind: str) -> nn.Module:
     """``model`` with its maximiser in the channel ``kind`` ("control": v (4,) adds to u; "wind":
     v (3,) is the wind velocity [m/s, world]).

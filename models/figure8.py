@@ -38,7 +38,7 @@ from torch.func import jacfwd, vmap
 
 from torch_gtddp.core.checks import require_choice, require_positive
 from torch_gtddp.core.problem import Problem
-from torch_gtddp.models.adversary import WithoutAdversary, model_m_v, quadrotor_dynamics
+from torch_gtddp.models.adversary import WithoutAdversary, model_m_v, quadrotor_dynamics, wind_input_dynamics
 from torch_gtddp.models.quadrotor import (
     BODY_RATES,
     CONTROL_DIM,
@@ -51,7 +51,7 @@ from torch_gtddp.models.quadrotor import (
 )
 from torch_gtddp.models.starts import evenly_spread
 from torch_gtddp.models.vehicles import vehicle_params
-from torch_gtddp.mpc.task import Task
+from torch_gtddp.mpc.task import Task, WindInput
 
 OMEGA = 1.256  # rad/s, the paper's
 AMPLITUDE_X = 0.8  # m, alpha
@@ -418,6 +418,7 @@ def figure8_task(
     device: str | torch.device = "cpu",
     vehicle: str = "rotorpy-hummingbird",
     model: nn.Module | None = None,
+    v_bounds: tuple | None = None,
 ) -> Task:
     """The tracking game of `figure8_problem` as a receding-horizon task (`torch_gtddp.mpc.Task`).
 
@@ -425,12 +426,17 @@ def figure8_task(
     t is 1/2 (x - x_ref(t))' Q_f (x - x_ref(t)), Q_f = 10 Q. The target is tabulated over
     [0, duration]: a flight of length T under a horizon H needs duration >= T + H (beyond
     it the target holds its last value). Euler-angle errors are wrapped to [-pi, pi); the
-    disturbance estimate acts on the translational and angular accelerations (rows 6-11), and
-    its target holds the position (rows 0-2) on the path.
+    generic disturbance estimate acts on the translational and angular accelerations (rows
+    6-11), and its target holds the position (rows 0-2) on the path. A model with a wind input
+    also gives the task its ``wind`` (the model with the wind as an input, fitted to the
+    velocity rows 6-8), for an estimate of the wind itself; with ``adversary_kind="wind"`` the
+    maximiser is then the wind's deviation from that estimate, and ``v_bounds`` (lower, upper)
+    its box (a budget of b m/s per axis: ``((-b,) * 3, (b,) * 3)``).
     """
     require_positive("duration", duration)
     game = _tracking_game(path, omega, duration, dt, R_u, R_v, adversary, adversary_kind, vehicle, model, dtype,
                           device)
+    wind = None if game.wind is None else WindInput(game.wind, rows=tuple(range(VELOCITY.start, VELOCITY.stop)))
     return Task(
         dynamics=game.dynamics,
         running_cost=game.running_cost,
@@ -444,6 +450,8 @@ def figure8_task(
         state_difference=wrapped_difference,
         disturbance_rows=tuple(range(VELOCITY.start, BODY_RATES.stop)),
         tracked_rows=tuple(range(POSITION.start, POSITION.stop)),
+        v_bounds=v_bounds,
+        wind=wind,
     )
 
 
@@ -454,6 +462,7 @@ class _TrackingGame(NamedTuple):
     Q_f: Tensor
     m_v: int
     batched: bool
+    wind: nn.Module | None
 
 
 def _tracking_game(path, omega, span, dt, R_u, R_v, adversary, adversary_kind, vehicle, model, dtype,
@@ -491,7 +500,8 @@ def _tracking_game(path, omega, span, dt, R_u, R_v, adversary, adversary_kind, v
         R_v_matrix = R_v * torch.eye(WIND_DIM, **factory)
     running = TrackingRunningCost(reference, torch.diag(q), R_u_matrix, R_v_matrix[:m_v, :m_v])
     dynamics = model if adversary else WithoutAdversary(model, m_v_model)
-    return _TrackingGame(dynamics, running, reference, 10.0 * torch.diag(q), m_v, _broadcasts(model))
+    return _TrackingGame(dynamics, running, reference, 10.0 * torch.diag(q), m_v, _broadcasts(model),
+                         wind_input_dynamics(model, adversary))
 
 
 def _broadcasts(model) -> bool:

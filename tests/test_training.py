@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+from helpers import rotor_drag_model
 
 from torch_gtddp.flight.rotorpy_bridge import quaternion_from_euler_zxy
 from torch_gtddp.models.quadrotor import QuadrotorDynamics, rotation_matrix
@@ -206,25 +207,12 @@ def test_short_training_on_simulator_logs_beats_the_analytic_model(rotorpy_logs)
 def test_linear_head_on_aero_products_represents_rotor_drag_exactly():
     # rotorpy's rotor drag on the body, H = -sum_i w_i diag(k_d, k_d, k_z) v_a (hub motion aside), is
     # linear in the products w_i v_a: a linear head with weights -k / m on them is that force over m.
-    from torch_gtddp.training.features import AERO_PRODUCT_NAMES, BASIC_FEATURE_GROUPS
+    from torch_gtddp.training.features import AERO_PRODUCT_NAMES
 
-    config = LearnedModelConfig(vehicle=VEHICLE, wind_input=True, hidden_sizes=(4,),
-                                features=BASIC_FEATURE_GROUPS + ("aero_products",), linear_head=True)  # fmt: skip
-    model = LearnedQuadrotorDynamics(config)
-    dim = model.feature_mean.shape[0]
-    assert dim == 17 + len(AERO_PRODUCT_NAMES)
-    model.set_normalization(torch.zeros(dim, dtype=torch.float64), torch.ones(dim, dtype=torch.float64),
-                            torch.zeros(6, dtype=torch.float64), torch.ones(6, dtype=torch.float64))  # fmt: skip
+    model = rotor_drag_model(VEHICLE)
+    assert model.feature_mean.shape[0] == 17 + len(AERO_PRODUCT_NAMES)
     p = vehicle_params(VEHICLE)
     k = (p.rotor_drag_coefficient, p.rotor_drag_coefficient, p.induced_inflow_coefficient)
-    with torch.no_grad():
-        model.linear_head.weight.zero_()
-        for i in range(4):
-            for axis in range(3):
-                model.linear_head.weight[axis, AERO_PRODUCT_NAMES.index(f"rotor_{i + 1}_x_airspeed_{'xyz'[axis]}")] = (
-                    -k[axis] / p.mass
-                )
-    freeze(model)
     generator = torch.Generator().manual_seed(5)
     x = model.analytic.hover_state().repeat(6, 1)
     x[:, 3:12] += torch.randn(6, 9, generator=generator, dtype=torch.float64)

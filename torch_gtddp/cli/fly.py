@@ -12,6 +12,7 @@ import numpy as np
 
 from torch_gtddp.flight.cases import (
     CONTROLLERS,
+    ESTIMATORS,
     TRUTHS,
     FlightCase,
     case_settings,
@@ -20,10 +21,19 @@ from torch_gtddp.flight.cases import (
     reference_positions,
 )
 from torch_gtddp.flight.rotorpy_bridge import WIND_KINDS, Wind
+from torch_gtddp.flight.wind_figures import (
+    plot_wind_estimate,
+    plot_worst_case_wind,
+    wind_estimate_error,
+    wind_estimate_lag,
+    worst_case_summary,
+)
 from torch_gtddp.models.figure8 import PATHS
 from torch_gtddp.robustness.statistics import mean_confidence_interval
 
 OUTPUTS = ("paths.png", "tracking_error.png", "rotor_speeds.png", "latency.png")
+WIND_OUTPUTS = ("wind_estimate.png",)  # with a wind estimate
+GAME_OUTPUTS = ("worst_wind.png",)  # with the budgeted wind game
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -33,13 +43,27 @@ def register(commands: argparse._SubParsersAction) -> None:
     f.add_argument("path", help=f"the path to track: {', '.join(PATHS)}")
     f.add_argument("--controller", default="mpc", help=f"one of {', '.join(CONTROLLERS)} (default mpc)")
     f.add_argument("--no-adversary", action="store_true", help="DDP instead of GT-DDP")
-    f.add_argument("--Rv", type=float, default=None, help="the game's R_v in units of R_u (default: the path's, 20)")
+    f.add_argument("--Rv", type=float, default=None,
+                   help="the game's R_v: in units of R_u (default: the path's, 20); with --wind-budget on the wind "
+                        "[(m/s)^-2] (default 1)")
     f.add_argument("--horizon", type=float, default=1.0, help="MPC horizon [s] (a multiple of --dt)")
     f.add_argument("--resolve-every", type=int, default=1, help="control steps between MPC solves")
     f.add_argument("--iterations", type=int, default=1, help="MPC iterations per solve (0: to convergence)")
-    f.add_argument("--estimator", choices=("on", "off"), default="on", help="the MPC's disturbance estimate")
-    f.add_argument("--bandwidth", type=float, default=FlightCase.bandwidth, help="the estimate's corner [rad/s]")
+    f.add_argument("--estimator", choices=("on",) + ESTIMATORS, default="generic",
+                   help="the MPC's disturbance estimate: generic (on: on the accelerations), wind (the wind through "
+                        "the --model's wind input), known-wind (the truth's wind, a reference) or off")
+    f.add_argument("--bandwidth", type=float, default=FlightCase.bandwidth,
+                   help="the generic estimate's corner [rad/s]")
+    f.add_argument("--wind-process-noise", type=float, default=FlightCase.wind_process_noise,
+                   help="the wind estimate's random walk [m/s per sqrt(s)]")
+    f.add_argument("--wind-measurement-noise", type=float, default=FlightCase.wind_measurement_noise,
+                   help="the wind estimate's acceleration noise density [m/s^2 per sqrt(Hz)]")
+    f.add_argument("--wind-budget", type=float, default=None, metavar="B",
+                   help="GT-DDP against the wind: the maximiser is the wind's deviation from the estimate, in a "
+                        "box of B m/s per axis (needs --estimator wind and a wind-input --model)")
     f.add_argument("--model", default=None, help="plan on a learned model (a train checkpoint)")
+    f.add_argument("--compile", action="store_true",
+                   help="the MPC's derivatives through torch.compile (a one-off compile, then faster steps)")
     f.add_argument("--truth", default="rotorpy-batched", help=f"one of {', '.join(TRUTHS)} (default rotorpy-batched)")
     f.add_argument("--wind", default="none", help=f"one of {', '.join(WIND_KINDS)}")
     f.add_argument("--wind-vector", type=float, nargs="+", default=None, metavar="V",
@@ -92,7 +116,10 @@ def build_case(args: argparse.Namespace) -> FlightCase:
         return FlightCase(path=args.path, controller=args.controller, adversary=not args.no_adversary, R_v=args.Rv,
                           horizon=args.horizon, resolve_every=args.resolve_every,
                           iterations=None if args.iterations == 0 else args.iterations,
-                          estimator=args.estimator == "on", bandwidth=args.bandwidth, model=args.model,
+                          estimator="generic" if args.estimator == "on" else args.estimator,
+                          bandwidth=args.bandwidth, wind_process_noise=args.wind_process_noise,
+                          wind_measurement_noise=args.wind_measurement_noise, wind_budget=args.wind_budget,
+                          compile=args.compile, model=args.model,
                           truth=args.truth, wind=wind, mass_scale=args.mass_scale, sling=args.sling, runs=args.runs,
                           seed=args.seed, start_error=args.start_error, duration=args.duration, dt=args.dt)
     except ValueError as error:  # FlightCase names its field; say which flag that is
@@ -127,7 +154,19 @@ def flight_report(flight, case: FlightCase) -> dict:
                                 "per_run_p50": float(np.percentile(values, 50)) / flight.runs}
     if "failures" in flight.stats:
         report["solve_failures"] = flight.stats["failures"]
+    if case.controller == "mpc" and case.estimator in ("wind", "known-wind") and "estimates" in flight.stats:
+        report["wind_estimate"] = {**wind_estimate_error(flight), "lag_s": wind_estimate_lag(flight)}
+        if case.wind_budget is not None:
+            report["worst_case_wind"] = worst_case_summary(flight, case.wind_budget)
     return report
+
+
+def planned_outputs(case: FlightCase) -> tuple[str, ...]:
+    """The PNGs ``fly --out`` writes for the case."""
+    names = OUTPUTS
+    if case.controller == "mpc" and case.estimator in ("wind", "known-wind"):
+        names += WIND_OUTPUTS + (GAME_OUTPUTS if case.wind_budget is not None else ())
+    return names
 
 
 def run(args: argparse.Namespace) -> int:
@@ -137,7 +176,8 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    planned = ([args.out / name for name in OUTPUTS] if args.out else []) + ([args.json] if args.json else [])
+    planned = [args.out / name for name in planned_outputs(case)] if args.out else []
+    planned += [args.json] if args.json else []
     clash = [p for p in planned if p.exists()]
     if clash and not args.overwrite:
         print(f"error: would overwrite {', '.join(map(str, clash))}; pass --overwrite", file=sys.stderr)
@@ -153,6 +193,15 @@ def run(args: argparse.Namespace) -> int:
     if "latency_ms" in report:
         lat = report["latency_ms"]
         print(f"solve step: median {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms for {flight.runs} runs")
+    if "wind_estimate" in report:
+        est = report["wind_estimate"]
+        lags = ", ".join(f"{axis} {lag:.2f} s" for axis, lag in est["lag_s"].items() if lag is not None)
+        print(f"wind estimate: RMS error after {est['after_s']:g} s {est['rms_mean_m_s']:.3f} m/s"
+              + (f", lag {lags}" if lags else ""))
+    if "worst_case_wind" in report:
+        worst = report["worst_case_wind"]
+        print(f"worst-case wind: up to {worst['max_m_s']:.2f} m/s from the estimate (mean {worst['mean_m_s']:.2f}), "
+              f"on the {worst['budget_m_s']:g} m/s box at {100 * worst['on_box_fraction']:.0f} % of the steps")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2))
@@ -161,6 +210,12 @@ def run(args: argparse.Namespace) -> int:
         from torch_gtddp.flight.plots import plot_flight
 
         target = reference_positions(case, flight.t).numpy()
-        for path in plot_flight(flight, target, args.out, f"{case.label} on {case.path}"):
+        title = f"{case.label} on {case.path}"
+        written = plot_flight(flight, target, args.out, title)
+        if "wind_estimate" in report:
+            written.append(plot_wind_estimate(flight, args.out, f"wind estimate: {title}"))
+        if "worst_case_wind" in report:
+            written.append(plot_worst_case_wind(flight, case.wind_budget, args.out, f"worst-case wind: {title}"))
+        for path in written:
             print(f"wrote {path}")
     return 0

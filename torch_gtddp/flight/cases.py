@@ -29,10 +29,13 @@ from torch_gtddp.models.payload import SlingLoad
 from torch_gtddp.models.quadrotor import QuadrotorDynamics
 from torch_gtddp.models.registry import PROBLEMS
 from torch_gtddp.models.vehicles import vehicle_params
-from torch_gtddp.mpc import EstimatorOptions, MPCController, MPCOptions
+from torch_gtddp.mpc import EstimatorOptions, KnownWind, MPCController, MPCOptions, WindEstimatorOptions
 from torch_gtddp.solver.solve import solve
 
 CONTROLLERS = ("mpc", "policy", "se3")
+# The MPC's disturbance estimate: a generic one on the accelerations, the wind through a
+# wind-input model, the truth's own wind (a reference), or none.
+ESTIMATORS = ("generic", "wind", "known-wind", "off")
 TRUTHS = ("rotorpy", "rotorpy-batched", "model")
 VEHICLE = "rotorpy-hummingbird"
 
@@ -47,10 +50,20 @@ class FlightCase:
             "policy" (the offline solve over the flight, flown with its gains) or "se3"
             (rotorpy's SE3Control).
         adversary: GT-DDP (True, the control-channel game at ``R_v``) or DDP.
-        R_v: the game's weight in units of R_u; None: the path's default (20).
-        horizon, resolve_every, iterations, estimator: the MPC's (`MPCOptions`); the
-            estimate (with its steady target) is on unless ``estimator`` is False, its corner
-            ``bandwidth`` [rad/s].
+        R_v: the game's weight: in units of R_u in the control channel (None: the path's
+            default, 20); on the wind [(m/s)^-2] in the budgeted wind game (None: 1).
+        horizon, resolve_every, iterations: the MPC's (`MPCOptions`).
+        estimator: the MPC's disturbance estimate (with its steady target): "generic" (on the
+            accelerations, corner ``bandwidth`` [rad/s]; True means it), "wind" (the wind
+            through the learned model's wind input, `WindEstimatorOptions` with
+            ``wind_process_noise`` and ``wind_measurement_noise``), "known-wind" (the truth's
+            wind fed as the estimate: what a perfect wind estimate gives) or "off" (False).
+        wind_budget: the wind game (GT-DDP only, a wind-input model and a wind estimate): the
+            maximiser is the wind's deviation from the estimate, inside a box of this many m/s
+            per axis; None: the control-channel game.
+        compile: the MPC's derivatives, recursion and rollouts through torch.compile
+            (`SolverOptions.compile`): a one-off compile of tens of seconds, then a learned
+            model's step several times faster.
         model: a learned model to plan on (a ``train`` checkpoint); None: the analytic model.
         truth: "rotorpy-batched" (rotorpy's BatchedMultirotor, dopri5), "rotorpy" (its
             Multirotor run by run, RK45) or "model" (our analytic model, RK4).
@@ -74,8 +87,12 @@ class FlightCase:
     horizon: float = 1.0
     resolve_every: int = 1
     iterations: int | None = 1
-    estimator: bool = True
+    estimator: str | bool = "generic"
     bandwidth: float = EstimatorOptions().bandwidth
+    wind_process_noise: float = WindEstimatorOptions().process_noise
+    wind_measurement_noise: float = WindEstimatorOptions().measurement_noise
+    wind_budget: float | None = None
+    compile: bool = False
     model: str | None = None
     truth: str = "rotorpy-batched"
     wind: Wind = Wind()
@@ -106,7 +123,25 @@ class FlightCase:
                 raise ValueError(f"{name}: expected an integer >= 0, got {value!r}")
         if not isinstance(self.wind, Wind):
             raise ValueError(f"wind: expected a Wind, got {type(self.wind).__name__}")
-        for name in ("start_error", "mass_scale", "dt", "horizon", "bandwidth"):
+        if isinstance(self.estimator, bool):
+            object.__setattr__(self, "estimator", "generic" if self.estimator else "off")
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(f"estimator: expected one of {ESTIMATORS} (or a bool), got {self.estimator!r}")
+        if self.estimator in ("wind", "known-wind") and self.controller == "mpc" and self.model is None:
+            raise ValueError(f"estimator: {self.estimator!r} needs a learned model with a wind input (model=...), "
+                             f"got model=None")
+        if self.wind_budget is not None:
+            if not (isinstance(self.wind_budget, (int, float)) and math.isfinite(self.wind_budget)
+                    and self.wind_budget >= 0):
+                raise ValueError(f"wind_budget: expected a finite number >= 0 [m/s], got {self.wind_budget!r}")
+            if self.controller != "mpc" or not self.adversary or self.estimator not in ("wind", "known-wind"):
+                raise ValueError("wind_budget: the budgeted wind game needs controller='mpc', adversary=True and "
+                                 "estimator='wind' or 'known-wind'")
+            if self.compile:
+                raise ValueError("compile: the budgeted wind game's box is solved by active-set iterations, which "
+                                 "torch.compile cannot fuse; pass compile=False with wind_budget")
+        for name in ("start_error", "mass_scale", "dt", "horizon", "bandwidth", "wind_process_noise",
+                     "wind_measurement_noise"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
@@ -132,7 +167,10 @@ class FlightCase:
         player = "GT-DDP" if self.adversary else "DDP"
         if self.controller == "policy":
             return f"{player} policy"
-        return f"{player}-MPC ({'estimate' if self.estimator else 'no estimate'})"
+        estimate = {"generic": "estimate", "wind": "wind estimate", "known-wind": "known wind",
+                    "off": "no estimate"}[self.estimator]
+        budget = "" if self.wind_budget is None else f", wind budget {self.wind_budget:g} m/s"
+        return f"{player}-MPC ({estimate}{budget})"
 
 
 def reference_positions(case: FlightCase, times: Tensor) -> Tensor:
@@ -168,10 +206,16 @@ def _planning_model(path: str | None):
 
 def check_planning_model(case: FlightCase) -> None:
     """Load the case's learned model and check that its controller can plan on it, before any
-    flight: a ValueError (or FileNotFoundError) names the file or the model's kind."""
+    flight: a ValueError (or FileNotFoundError) names the file or the model's kind (and a wind
+    estimate or a wind game on a model without a wind input)."""
     if case.model is None or case.controller == "se3":
         return
-    quadrotor_dynamics(_planning_model(case.model), VEHICLE, "control", task=f"flying {case.path} on a model")
+    model = _planning_model(case.model)
+    quadrotor_dynamics(model, VEHICLE, "control", task=f"flying {case.path} on a model")
+    if case.controller == "mpc" and case.estimator in ("wind", "known-wind") and \
+            not getattr(getattr(model, "config", None), "wind_input", False):
+        raise ValueError(f"model: {case.model} was trained without wind input; estimator={case.estimator!r} "
+                         f"needs a model that takes the wind (train --wind-input)")
 
 
 def sample_times(case: FlightCase) -> Tensor:
@@ -194,10 +238,11 @@ def solved_policy(path: str, adversary: bool, R_v: float, model: str | None, dt:
     return solve(problem, options=spec.solver_options("discrete", {"dt": dt, "vehicle": VEHICLE}, **overrides))
 
 
-def build_controller(cases: list[FlightCase]):
+def build_controller(cases: list[FlightCase], winds: Tensor | None = None):
     """One controller, in rotor-speed commands, for the runs of cases that share a `batch_key`:
     an offline policy flies each case's solve (one row of a concatenated policy per run); SE3
-    and MPC are the same controller for every case."""
+    and MPC are the same controller for every case. ``winds`` (R, T, 3): the runs' true wind at
+    the samples, which a "known-wind" estimate reads."""
     case, runs = cases[0], sum(c.runs for c in cases)
     mixer = QuadrotorDynamics(vehicle_params(VEHICLE))
     if case.controller == "se3":
@@ -208,14 +253,25 @@ def build_controller(cases: list[FlightCase]):
         name = " + ".join(sorted({c.label for c in cases}))
         return quadrotor_policy_controller(FeedbackPolicy.concatenate(policies).take(rows), mixer, name=name)
     integrator = vehicle_params(VEHICLE).stable_integrator(case.dt)
+    budget = case.wind_budget
     task = figure8_task(path=case.path, duration=case.flight_time + case.horizon + 4 * case.dt, dt=case.dt,
                         adversary=case.adversary, R_v=game_weight(case), vehicle=VEHICLE,
-                        model=_planning_model(case.model))
+                        model=_planning_model(case.model), adversary_kind="control" if budget is None else "wind",
+                        v_bounds=None if budget is None else ((-budget,) * 3, (budget,) * 3))
+    estimators = {"generic": EstimatorOptions(bandwidth=case.bandwidth),
+                  "wind": WindEstimatorOptions(process_noise=case.wind_process_noise,
+                                               measurement_noise=case.wind_measurement_noise),
+                  "known-wind": WindEstimatorOptions(), "off": None}
     base = MPCOptions()
     options = MPCOptions(horizon=case.horizon, resolve_every=case.resolve_every, iterations=case.iterations,
-                         estimator=EstimatorOptions(bandwidth=case.bandwidth) if case.estimator else None,
-                         solver=dataclasses.replace(base.solver, integrator=integrator))
-    controller = MPCController(task, options, runs=runs)
+                         estimator=estimators[case.estimator],
+                         solver=dataclasses.replace(base.solver, integrator=integrator, compile=case.compile))
+    known = None
+    if case.estimator == "known-wind":
+        if winds is None:
+            raise ValueError("winds: a known-wind estimate needs the runs' true wind, got None")
+        known = KnownWind(winds, case.dt)
+    controller = MPCController(task, options, runs=runs, estimator=known)
     controller.name = case.label
     return MotorCommands(controller, mixer)
 
@@ -271,15 +327,16 @@ def fly_cases(cases: list[FlightCase], *, progress: bool = False) -> list[Flight
     times = sample_times(first).numpy()
     wind = torch.cat([wind_series(c.wind, times, run_seeds(c)) for c in cases])
     x0 = torch.cat([start_states(c) for c in cases])
-    flight = fly(build_controller(cases), build_truth(cases), x0, duration=first.flight_time, rate=1.0 / first.dt,
+    flight = fly(build_controller(cases, wind), build_truth(cases), x0, duration=first.flight_time, rate=1.0 / first.dt,
                  exogenous=wind, reference=lambda t: reference_positions(first, t), progress=progress)
     flights, start = [], 0
     for case in cases:
         rows = slice(start, start + case.runs)
         start += case.runs
         stats = {**flight.stats, "case": case_settings(case)}
-        if "failures" in stats:
-            stats["failures"] = stats["failures"][rows]
+        for name in ("failures", "estimates", "planned_v"):
+            if name in stats:
+                stats[name] = stats[name][rows]
         flights.append(dataclasses.replace(
             flight, x=flight.x[rows], command=flight.command[rows], exogenous=flight.exogenous[rows],
             crashed=flight.crashed[rows], rmse=flight.rmse[rows], stats=stats,
@@ -287,9 +344,17 @@ def fly_cases(cases: list[FlightCase], *, progress: bool = False) -> list[Flight
     return flights
 
 
+WIND_GAME_R_V = 1.0  # (m/s)^-2, the budgeted wind game's default weight
+
+
 def game_weight(case: FlightCase) -> float:
-    """The case's R_v in units of R_u: its own, or its path's default."""
-    return PROBLEMS[case.path if case.path in PROBLEMS else "figure8"].defaults["R_v"] if case.R_v is None else case.R_v
+    """The case's R_v: its own, or the default of its game (the path's in units of R_u for the
+    control channel, `WIND_GAME_R_V` for the budgeted wind game)."""
+    if case.R_v is not None:
+        return case.R_v
+    if case.wind_budget is not None:
+        return WIND_GAME_R_V
+    return PROBLEMS[case.path if case.path in PROBLEMS else "figure8"].defaults["R_v"]
 
 
 def policy_solve(case: FlightCase) -> SolveResult:

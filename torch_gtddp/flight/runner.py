@@ -42,7 +42,8 @@ class Flight:
         truth, controller: their names.
         wall_time_s: time of the call.
         stats: the controller's figures where it keeps them (``latency_ms``: each solve
-            step's wall time; ``feedback_ms``; ``failures`` per run) and the settings.
+            step's wall time; ``feedback_ms``; ``failures`` per run; ``estimates`` and
+            ``planned_v``, (R, T-1, k) per run and control step) and the settings.
     """
 
     t: Tensor
@@ -73,6 +74,13 @@ def concatenate(flights: Sequence[Flight]) -> Flight:
     stats = dict(first.stats)
     if all("latency_ms" in f.stats for f in flights):
         stats["latency_ms"] = [v for f in flights for v in f.stats["latency_ms"]]
+    for name in ("failures", "estimates", "planned_v"):
+        if name in stats:
+            parts = [f.stats.get(name) for f in flights]
+            if any(part is None for part in parts):
+                del stats[name]
+            else:
+                stats[name] = torch.cat(parts) if isinstance(parts[0], Tensor) else [v for part in parts for v in part]
     return Flight(t=first.t, truth=first.truth, controller=first.controller,
                   wall_time_s=sum(f.wall_time_s for f in flights), stats=stats, **cat)
 
@@ -152,6 +160,10 @@ def fly(
             stats[name] = list(getattr(controller, name))
     if hasattr(controller, "failures"):
         stats["failures"] = controller.failures.tolist()
+    for name in ("estimates", "planned_v"):  # per run and control step: (R, T-1, k)
+        history = getattr(controller, name, None)
+        if history:
+            stats[name] = torch.stack(history, dim=1).to(torch.float64)
     return Flight(t=times, x=x, command=command, exogenous=exogenous, crashed=crashed, rmse=rmse, truth=truth.name,
                   controller=getattr(controller, "name", type(controller).__name__),
                   wall_time_s=time.perf_counter() - started, stats=stats)

@@ -7,7 +7,9 @@ budget of iterations runs from there: by default one real-time iteration
 (`torch_gtddp.mpc.rti`) of the discrete method, or `solve` with the shifted solution as its
 warm start for the continuous method. Between solves the controller plays the current
 solution's u* + K_u (x - x*). With an estimator (on by default) the horizon problem carries
-the disturbance estimate as a known input, which makes the tracking offset-free.
+the disturbance estimate as a known input, which makes the tracking offset-free: a generic
+one on the task's acceleration rows (`torch_gtddp.mpc.estimator`), or, for a model with a
+wind input, the wind itself (`torch_gtddp.mpc.wind_estimator`).
 
 Failure is per run: a run whose solve is not finite, or leaves ``max_state``, keeps flying
 its last policy, shifted, and is counted in ``failures``; the other runs are unaffected.
@@ -24,11 +26,12 @@ from torch import Tensor
 
 from torch_gtddp.core.result import SolveResult, Status
 from torch_gtddp.core.trajectory import Trajectory
-from torch_gtddp.mpc.estimator import DisturbanceEstimator
+from torch_gtddp.mpc.estimator import DisturbanceEstimator, EstimatorOptions
 from torch_gtddp.mpc.options import MPCOptions
 from torch_gtddp.mpc.rti import MultipleShooting, advance, uses_numba
 from torch_gtddp.mpc.target import SteadyTarget
 from torch_gtddp.mpc.task import Task, horizon_problem
+from torch_gtddp.mpc.wind_estimator import WindEstimator
 from torch_gtddp.solver.damping import backward_with_saddle, relax_after_step
 from torch_gtddp.solver.solve import solve
 
@@ -39,22 +42,32 @@ class MPCController:
     Call `reset` with the runs' first measured states, then `control` once per control
     step, at the task's rate (t advancing by ``task.dt``).
 
+    ``estimator``: a ready estimate (an object with ``enters`` ("rates" or "wind"),
+    ``estimate`` (R, n_d), ``reset(t0)`` and ``update(x_before, u, x_after, t_before)``, such
+    as `torch_gtddp.mpc.wind_estimator.KnownWind`) in place of the one ``options.estimator``
+    describes.
+
     Attributes:
         task, options: as given.
         horizon: the `Horizon` solved at every step (its Problem built once).
         nominal: the current solution (x (R, N+1, n), u, v), from the last solve's start.
         gains: (R, S, m_u + m_v, n) its feedback gains K, rows [u, v].
-        estimate: (R, n_d) the disturbance estimate, or None without an estimator.
+        estimate: (R, n_d) the disturbance estimate (the wind [m/s] for a wind estimate), or
+            None without an estimator.
         failures: (R,) solves that kept the last policy (a non-finite pass or a state
             beyond max_state).
         latency_ms: the wall time of each solve step (shift, iterations, first control).
         feedback_ms: the time from a measurement to its control at the solve steps when the
             solution is already there (the feedback law alone): the floor of the latency
             when solves run ahead of the measurement (preparation and feedback phases).
+        estimates: the estimate (R, n_d) each control step planned with (empty without one).
+        planned_v: the maximiser's first control (R, m_v) of each solve: the worst case the
+            game plans for at the measured state (for a wind game, the wind's deviation from
+            the estimate).
     """
 
     def __init__(self, task: Task, options: MPCOptions = MPCOptions(), *, runs: int = 1,
-                 dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu"):
+                 dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu", estimator=None):
         if not isinstance(task, Task):
             raise ValueError(f"task: expected a torch_gtddp.mpc.Task, got {type(task).__name__}")
         if not isinstance(options, MPCOptions):
@@ -69,15 +82,26 @@ class MPCController:
         factory = dict(dtype=dtype, device=device)
         x_start = (torch.zeros(runs, task.n, **factory) if task.reference is None
                    else task.reference(torch.zeros(1, **factory))[0].to(**factory).expand(runs, task.n))
-        self.horizon = horizon_problem(task, self.steps, x_start, estimate_disturbance=options.estimator is not None)
+        self._estimator = self._target = None
+        if estimator is not None:
+            if not all(hasattr(estimator, a) for a in ("enters", "estimate", "reset", "update")):
+                raise ValueError(f"estimator: expected an object with enters, estimate, reset and update, "
+                                 f"got {type(estimator).__name__}")
+            if tuple(estimator.estimate.shape) != (runs, task.disturbance_size(estimator.enters)):
+                raise ValueError(f"estimator: expected an estimate of shape (R={runs}, "
+                                 f"{task.disturbance_size(estimator.enters)}), got {tuple(estimator.estimate.shape)}")
+            self._estimator = estimator
+        elif isinstance(options.estimator, EstimatorOptions):
+            self._estimator = DisturbanceEstimator(task, options.estimator, runs, task.dt, **factory)
+        elif options.estimator is not None:
+            self._estimator = WindEstimator(task, options.estimator, runs, task.dt, **factory)
+        enters = None if self._estimator is None else self._estimator.enters
+        self.horizon = horizon_problem(task, self.steps, x_start, disturbance=enters)
         self.continuous = options.solver.method == "continuous"
         self._numba = not self.continuous and uses_numba(options.kernel, self.horizon.problem, options.solver)
         self._method = MultipleShooting(self._numba)
-        self._estimator = self._target = None
-        if options.estimator is not None:
-            self._estimator = DisturbanceEstimator(task, options.estimator, runs, task.dt, **factory)
-            if task.tracked_rows:
-                self._target = SteadyTarget(task, runs, **factory)
+        if self._estimator is not None and task.tracked_rows:
+            self._target = SteadyTarget(task, runs, enters=enters, **factory)
         self.runs = runs
         self.nominal: Trajectory | None = None
         self.gains: Tensor | None = None
@@ -85,6 +109,8 @@ class MPCController:
         self.failures = torch.zeros(runs, dtype=torch.long)
         self.latency_ms: list[float] = []
         self.feedback_ms: list[float] = []
+        self.estimates: list[Tensor] = []
+        self.planned_v: list[Tensor] = []
         self._mu = (torch.zeros(runs, **factory), torch.zeros(runs, **factory))
 
     @property
@@ -99,10 +125,12 @@ class MPCController:
         self.failures.zero_()
         self.latency_ms.clear()
         self.feedback_ms.clear()
+        self.estimates.clear()
+        self.planned_v.clear()
         for mu in self._mu:
             mu.fill_(self.options.solver.mu_init if self.options.solver.regularization == "adaptive" else 0.0)
         if self._estimator is not None:
-            self._estimator.estimate.zero_()
+            self._estimator.reset(t0)
         if self._target is not None:
             self._target.reset()
         self.nominal = self._guess(t0, x)
@@ -137,6 +165,9 @@ class MPCController:
         if solved:
             self.latency_ms.append(1e3 * (done - started))
             self.feedback_ms.append(1e3 * (done - tic))
+        if self._estimator is not None:
+            self.estimates.append(self.estimate.clone())
+        self.planned_v.append(self.nominal.v[:, index].clone())
         self._last = (t, x, u)
         return u
 

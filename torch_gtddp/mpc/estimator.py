@@ -59,6 +59,8 @@ class DisturbanceEstimator:
     """The estimate d (R, n_d) of R runs on ``task.disturbance_rows``, updated after each
     control interval of ``interval`` seconds."""
 
+    enters = "rates"
+
     def __init__(self, task: Task, options: EstimatorOptions, runs: int, interval: float, *,
                  dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu"):
         if not task.disturbance_rows:
@@ -70,6 +72,9 @@ class DisturbanceEstimator:
         self.estimate = torch.zeros(runs, len(task.disturbance_rows), dtype=dtype, device=device)
         self._selection = torch.zeros(len(task.disturbance_rows), task.n, dtype=dtype, device=device)
         self._selection[torch.arange(len(task.disturbance_rows)), self.rows] = 1.0
+
+    def reset(self, t0: float = 0.0) -> None:
+        self.estimate.zero_()
 
     def _disturbed(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor, d: Tensor) -> Tensor:
         return self.task.dynamics(x, u, v, t) + d @ self._selection

@@ -8,6 +8,7 @@ from torch_gtddp.core.checks import require_choice, require_int, require_positiv
 from torch_gtddp.core.options import SolverOptions
 from torch_gtddp.mpc.estimator import EstimatorOptions
 from torch_gtddp.mpc.rti import KERNELS
+from torch_gtddp.mpc.wind_estimator import WindEstimatorOptions
 
 TAILS = ("reference", "hold")
 
@@ -32,7 +33,9 @@ class MPCOptions:
         kernel: the discrete iteration's recursions: "auto" (numba kernels on the CPU
             without control bounds, PyTorch otherwise), "numba" or "torch".
         estimator: the disturbance estimate fed to the horizon problem as a known input
-            (offset-free tracking), or None for none.
+            (offset-free tracking): `EstimatorOptions` (a generic one on the task's
+            acceleration rows), `WindEstimatorOptions` (the wind, through a model that takes
+            it, `Task.wind`), or None for none.
         solver: the solver's options. The discrete method (the default) iterates by
             `torch_gtddp.mpc.rti` (the step is ``gamma`` of the feed-forward, no line
             search); the continuous method always by ``solve`` with the shifted solution as
@@ -45,7 +48,7 @@ class MPCOptions:
     first_iterations: int | None = None
     tail: str = "reference"
     kernel: str = "auto"
-    estimator: EstimatorOptions | None = EstimatorOptions()
+    estimator: EstimatorOptions | WindEstimatorOptions | None = EstimatorOptions()
     solver: SolverOptions = SolverOptions(gamma=1.0, step_rule="backtracking", tol_expected=1e-10, integrator="rk4",
                                           regularization="adaptive", max_iter=30)
 
@@ -57,7 +60,8 @@ class MPCOptions:
                 require_int(name, getattr(self, name), 1)
         require_choice("tail", self.tail, TAILS)
         require_choice("kernel", self.kernel, KERNELS)
-        if self.estimator is not None and not isinstance(self.estimator, EstimatorOptions):
-            raise ValueError(f"estimator: expected EstimatorOptions or None, got {type(self.estimator).__name__}")
+        if self.estimator is not None and not isinstance(self.estimator, (EstimatorOptions, WindEstimatorOptions)):
+            raise ValueError(f"estimator: expected EstimatorOptions, WindEstimatorOptions or None, "
+                             f"got {type(self.estimator).__name__}")
         if not isinstance(self.solver, SolverOptions):
             raise ValueError(f"solver: expected SolverOptions, got {type(self.solver).__name__}")

@@ -14,7 +14,8 @@ least-cost deviation that keeps the tracked rows on it and balances the disturba
     min 1/2 z' W z   s.t.   F(x_r + dx, u_r + du) + E d = F(x_r, u_r),   C dx = 0,
 
 with W the running cost's curvature in (x, u), C the task's tracked rows and E d the
-estimate on its rows. For a reference that moves (the figure-eight) this is quasi-static:
+estimate on its rows; for a wind estimate w the balance is G(x_r + dx, u_r + du, w) =
+G(x_r, u_r, 0), G the model with its wind input. For a reference that moves (the figure-eight) this is quasi-static:
 the deviation is asked to stay put while the reference moves on. Each update takes Newton
 steps on it from the last target (one a control step: the estimate moves slowly, and the
 iterate follows it as the real-time iteration follows its optimum); the tilt a 0.8 m/s^2
@@ -40,17 +41,18 @@ class SteadyTarget:
     so a step every fifth costs a fifth and lags by a fraction of that.
     """
 
-    def __init__(self, task: Task, runs: int, *, every: int = 5, dtype: torch.dtype = torch.float64, device="cpu"):
-        if not task.tracked_rows or not task.disturbance_rows:
-            raise ValueError("task: a steady target needs tracked_rows and disturbance_rows")
+    def __init__(self, task: Task, runs: int, *, enters: str = "rates", every: int = 5,
+                 dtype: torch.dtype = torch.float64, device="cpu"):
+        if not task.tracked_rows:
+            raise ValueError("task: a steady target needs tracked_rows")
+        task.disturbance_size(enters)  # raises ValueError when the task has no such disturbance
         self.task, self.every, self._calls = task, every, 0
+        self._disturbed = task.disturbed_dynamics(enters)
         factory = dict(dtype=dtype, device=device)
         self.deviation = torch.zeros(runs, task.n + task.m_u, **factory)
-        n, rows, tracked = task.n, task.disturbance_rows, task.tracked_rows
+        n, tracked = task.n, task.tracked_rows
         self._C = torch.zeros(len(tracked), n + task.m_u, **factory)
         self._C[torch.arange(len(tracked)), torch.tensor(tracked)] = 1.0
-        self._E = torch.zeros(len(rows), n, **factory)  # d E: the estimate on its rows
-        self._E[torch.arange(len(rows)), torch.tensor(rows)] = 1.0
         self._C_t = self._C.mT.contiguous()
 
     def reset(self) -> None:
@@ -70,13 +72,12 @@ class SteadyTarget:
         v = torch.zeros(R, task.m_v, dtype=estimate.dtype, device=estimate.device)
         W = cost_expansion(task.running_cost, x_r[:1, None], u_r[:1, None], v[:1, None], time)[2][0, 0, : n + m_u,
                                                                                                   : n + m_u]
-        rates = self._rates(x_r, u_r, v, time)
-        disturbance = estimate @ self._E
+        rates = self._rates(x_r, u_r, v, time, torch.zeros_like(estimate))
         for _ in range(steps):
             z = self.deviation
             x, u = x_r + z[:, :n], u_r + z[:, n:]
-            F_x, F_u, _ = dynamics_jacobians(task.dynamics, x[:, None], u[:, None], v[:, None], time)
-            residual = self._rates(x, u, v, time) + disturbance - rates
+            F_x, F_u, _ = dynamics_jacobians(self._disturbed, x[:, None], u[:, None], v[:, None], time, estimate)
+            residual = self._rates(x, u, v, time, estimate) - rates
             G = torch.cat([torch.cat([F_x[:, 0], F_u[:, 0]], dim=-1), self._C.expand(R, -1, -1)], dim=-2)
             k = G.shape[-2]
             kkt = torch.cat([torch.cat([W.expand(R, -1, -1), G.mT], dim=-1),
@@ -88,8 +89,9 @@ class SteadyTarget:
             self.deviation = torch.where(torch.isfinite(step).all(-1, keepdim=True), z + step, z)
         return self.deviation[:, :n], self.deviation[:, n:]
 
-    def _rates(self, x: Tensor, u: Tensor, v: Tensor, time: Tensor) -> Tensor:
-        """F at one shared time for the members (R, n): one direct call for batched dynamics."""
+    def _rates(self, x: Tensor, u: Tensor, v: Tensor, time: Tensor, d: Tensor) -> Tensor:
+        """The disturbed dynamics at one shared time for the members (R, n) under their d (R, n_d):
+        one direct call for batched dynamics."""
         if self.task.batched:
-            return self.task.dynamics(x, u, v, time[0])
-        return evaluate_at_knots(self.task.dynamics, x[:, None], u[:, None], v[:, None], time)[:, 0]
+            return self._disturbed(x, u, v, time[0], d)
+        return evaluate_at_knots(self._disturbed, x[:, None], u[:, None], v[:, None], time, d)[:, 0]

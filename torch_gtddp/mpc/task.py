@@ -8,12 +8,33 @@ from typing import Callable
 import torch
 from torch import Tensor, nn
 
-from torch_gtddp.core.checks import require_int, require_positive
+from torch_gtddp.core.checks import require_choice, require_int, require_positive
 from torch_gtddp.core.derivatives import supplied
 from torch_gtddp.core.problem import Problem
 
 # A reference of the task: times t (T,) -> (x_ref (T, n), u_ref (T, m_u)).
 Reference = Callable[[Tensor], tuple[Tensor, Tensor]]
+
+# Where an estimated disturbance enters the horizon's model: as rates on the task's
+# disturbance_rows, or as the model's own wind input.
+ENTRIES = ("rates", "wind")
+
+
+@dataclass(frozen=True, eq=False)
+class WindInput:
+    """The task's model with the wind as one of its inputs (a learned model trained with it).
+
+    Attributes:
+        dynamics: ``G(x, u, v, t, w) -> (n,)`` with w (3,) the wind [m/s, world frame] in
+            addition to what the model's own input already carries: ``G(x, u, v, t, 0)`` is
+            the task's dynamics. Broadcasts like them.
+        rows: the state rows whose measured change a wind estimate is fitted to (the
+            translational velocity: the wind acts through the drag on it).
+    """
+
+    dynamics: Callable[..., Tensor]
+    rows: tuple[int, ...]
+    size: int = 3
 
 
 @dataclass(frozen=True, eq=False)
@@ -39,6 +60,8 @@ class Task:
             (the position of a vehicle): the controller moves the cost's target to the
             steady state that does so (`torch_gtddp.mpc.target`); () for none. Needs a
             reference.
+        wind: the model with the wind as an input, for an estimate of the wind itself
+            (`torch_gtddp.mpc.wind_estimator`); None for a model without one.
     """
 
     dynamics: Callable[..., Tensor]
@@ -55,6 +78,7 @@ class Task:
     state_difference: Callable[[Tensor, Tensor], Tensor] | None = None
     disturbance_rows: tuple[int, ...] = ()
     tracked_rows: tuple[int, ...] = ()
+    wind: WindInput | None = None
 
     def __post_init__(self) -> None:
         for name in ("n", "m_u", "m_v"):
@@ -67,6 +91,36 @@ class Task:
             object.__setattr__(self, name, rows)
         if self.tracked_rows and self.reference is None:
             raise ValueError("tracked_rows: a task without a reference has no target to hold them on")
+        if self.wind is not None:
+            if not isinstance(self.wind, WindInput):
+                raise ValueError(f"wind: expected a WindInput or None, got {type(self.wind).__name__}")
+            if not self.wind.rows or not all(isinstance(r, int) and 0 <= r < self.n for r in self.wind.rows):
+                raise ValueError(f"wind.rows: expected state indices in [0, {self.n}), got {self.wind.rows!r}")
+
+    def disturbance_size(self, enters: str) -> int:
+        """The size n_d of a disturbance that ``enters`` ("rates" or "wind") the model."""
+        require_choice("enters", enters, ENTRIES)
+        if enters == "wind":
+            if self.wind is None:
+                raise ValueError("enters: 'wind' needs a task whose model takes the wind (Task.wind), got None")
+            return self.wind.size
+        if not self.disturbance_rows:
+            raise ValueError("enters: 'rates' needs the task's disturbance_rows, got none")
+        return len(self.disturbance_rows)
+
+    def disturbed_dynamics(self, enters: str) -> Callable[..., Tensor]:
+        """``(x, u, v, t, d) -> (n,)``: the dynamics under a disturbance d (n_d,) that ``enters``
+        as rates on the disturbance_rows (F + E d) or as the model's wind input (G)."""
+        self.disturbance_size(enters)
+        if enters == "wind":
+            return self.wind.dynamics
+        rows = list(self.disturbance_rows)
+
+        def disturbed(x: Tensor, u: Tensor, v: Tensor, t: Tensor, d: Tensor) -> Tensor:
+            selection = torch.eye(self.n, dtype=d.dtype, device=d.device)[rows]
+            return self.dynamics(x, u, v, t) + d @ selection
+
+        return disturbed
 
     def difference(self, x: Tensor, x_bar: Tensor) -> Tensor:
         """x - x_bar (..., n), through ``state_difference`` when the task has one."""
@@ -98,10 +152,10 @@ class _Layout:
     target_u: slice
 
     @staticmethod
-    def of(task: Task, estimate: bool) -> _Layout | None:
-        if not estimate:
+    def of(task: Task, enters: str | None) -> _Layout | None:
+        if enters is None:
             return None
-        n_d = len(task.disturbance_rows)
+        n_d = task.disturbance_size(enters)
         n_target = task.n if task.tracked_rows else 0
         m_target = task.m_u if task.tracked_rows else 0
         return _Layout(slice(0, n_d), slice(n_d, n_d + n_target), slice(n_d + n_target, n_d + n_target + m_target))
@@ -113,18 +167,23 @@ class _Layout:
 
 class _Dynamics(nn.Module):
     """``F(x, u, v, t + clock) + d E``: the task's dynamics on a horizon that starts at ``clock``,
-    with the member's disturbance estimate d on the rows ``selection`` (n_d, n) picks. The
-    Jacobians are F's (d is a known input); the model's own are passed on, shifted alike."""
+    with the member's disturbance estimate d on the rows ``selection`` (n_d, n) picks; or, for
+    a wind estimate, ``G(x, u, v, t + clock, d)`` (``wind``: the model with its wind input).
+    With rates the Jacobians are F's (d is a known input) and the model's own are passed on,
+    shifted alike; through the wind they depend on d and come from autodiff."""
 
-    def __init__(self, fn: Callable, clock: Tensor, layout: _Layout | None, selection: Tensor | None):
+    def __init__(self, fn: Callable, clock: Tensor, layout: _Layout | None, selection: Tensor | None,
+                 wind: Callable | None = None):
         super().__init__()
-        self.fn, self.clock, self.layout, self.selection = fn, clock, layout, selection
+        self.fn, self.clock, self.layout, self.selection, self.wind = fn, clock, layout, selection, wind
         own = supplied(fn, "jacobians")
-        if own is not None:
+        if own is not None and wind is None:
             self.jacobians = lambda x, u, v, t, *p: own(x, u, v, t + self.clock)
         self.time_invariant = bool(getattr(fn, "time_invariant", False))
 
     def forward(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor, *p: Tensor) -> Tensor:
+        if self.wind is not None:
+            return self.wind(x, u, v, t + self.clock, p[0][..., self.layout.disturbance])
         out = self.fn(x, u, v, t + self.clock)
         if self.layout is not None:
             out = out + p[0][..., self.layout.disturbance] @ self.selection.to(out.dtype)
@@ -209,11 +268,12 @@ class Horizon:
         return self.problem.times + self.clock
 
 
-def horizon_problem(task: Task, steps: int, x0: Tensor, *, estimate_disturbance: bool = False) -> Horizon:
+def horizon_problem(task: Task, steps: int, x0: Tensor, *, disturbance: str | None = None) -> Horizon:
     """The horizon of ``steps`` knots of ``task`` for the B starts ``x0`` (B, n), at clock 0.
 
-    With ``estimate_disturbance`` the dynamics gain the known input ``E d`` on
-    ``task.disturbance_rows`` (d per member, the Problem's params (B, n_d), zero at first).
+    With ``disturbance`` the dynamics carry a known disturbance d per member (the Problem's
+    params (B, n_d), zero at first): "rates", the input ``E d`` on ``task.disturbance_rows``;
+    "wind", the wind input of ``task.wind`` (d the wind [m/s]). None: no disturbance.
     The first guess of the controls is the reference's u_ref (zeros without a reference).
     """
     require_int("steps", steps, 1)
@@ -222,13 +282,14 @@ def horizon_problem(task: Task, steps: int, x0: Tensor, *, estimate_disturbance:
         x0 = x0.unsqueeze(0)
     factory = dict(dtype=x0.dtype, device=x0.device)
     clock = torch.zeros((), **factory)
-    if estimate_disturbance and not task.disturbance_rows:
-        raise ValueError("estimate_disturbance: the task names no disturbance_rows to estimate on")
-    layout = _Layout.of(task, estimate_disturbance)
+    if disturbance is not None:
+        require_choice("disturbance", disturbance, ENTRIES)
+    layout = _Layout.of(task, disturbance)
     params, selection = None, None
     if layout is not None:
-        rows = task.disturbance_rows
         params = torch.zeros(x0.shape[0], layout.size, **factory)
+    if disturbance == "rates":
+        rows = task.disturbance_rows
         selection = torch.zeros(len(rows), task.n, **factory)
         selection[torch.arange(len(rows)), torch.tensor(rows)] = 1.0
     u_init = None
@@ -236,7 +297,8 @@ def horizon_problem(task: Task, steps: int, x0: Tensor, *, estimate_disturbance:
         _, u_ref = task.reference(task.dt * torch.arange(steps, **factory))
         u_init = u_ref.to(**factory).expand(x0.shape[0], steps, task.m_u).clone()
     problem = Problem(
-        dynamics=_Dynamics(task.dynamics, clock, layout, selection),
+        dynamics=_Dynamics(task.dynamics, clock, layout, selection,
+                           task.wind.dynamics if disturbance == "wind" else None),
         running_cost=_RunningCost(task.running_cost, clock, layout),
         terminal_cost=_TerminalCost(task.terminal_cost, clock, steps * task.dt, layout),
         n=task.n, m_u=task.m_u, m_v=task.m_v, t_f=steps * task.dt, dt=task.dt, x0=x0.clone(),

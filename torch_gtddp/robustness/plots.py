@@ -126,6 +126,36 @@ def _plot_rv_sweep(sweep: dict, path_png: Path) -> Path:
     return _save(fig, path_png)
 
 
+def plot_rmse_by_case(table: dict, rows: list[str], path_png: Path) -> Path:
+    """Grouped bars, one panel a path: each row's position RMSE per case, mean and 95 % CI, log
+    scale. ``table[path][case]["rows"][row]["rmse"]`` is ``{"mean", "ci_low", "ci_high"}`` (or
+    None, or the row absent: not drawn)."""
+    paths = list(table)
+    fig = Figure(figsize=(15, 4.8 * len(paths)), layout="constrained")
+    axes = fig.subplots(len(paths), 1, squeeze=False)
+    width = 0.8 / max(len(rows), 1)
+    for ax, path in zip(axes[:, 0], paths):
+        cases = list(table[path])
+        for i, row in enumerate(rows):
+            xs, means, errors = [], [], [[], []]
+            for j, case in enumerate(cases):
+                entry = table[path][case]["rows"].get(row)
+                if entry is None or entry["rmse"] is None:
+                    continue
+                r = entry["rmse"]
+                xs.append(j + (i - len(rows) / 2 + 0.5) * width)
+                means.append(r["mean"])
+                errors[0].append(r["mean"] - r["ci_low"])
+                errors[1].append(r["ci_high"] - r["mean"])
+            ax.bar(xs, means, width, yerr=errors, capsize=2, label=row)
+        ax.set_xticks(range(len(cases)), cases, fontsize=8)
+        ax.set_yscale("log")
+        ax.set_ylabel("position RMSE [m]")
+        ax.set_title(f"{path}: mean and 95 % CI over the runs")
+        ax.legend(fontsize=7, ncol=4)
+    return _save(fig, path_png)
+
+
 def _save(fig: Figure, path: Path) -> Path:
     fig.savefig(path, dpi=120)
     return path

@@ -14,13 +14,19 @@ import torch
 
 from torch_gtddp.flight.cases import FlightCase, batch_key, fly_cases, policy_solve, reference_positions
 from torch_gtddp.flight.rotorpy_bridge import Wind
+from torch_gtddp.flight.wind_figures import wind_estimate_error, worst_case_per_run
 from torch_gtddp.sweeps.plan import group_settings
 
 # Each metric's column type in the results table ("positions": run's positions every
-# POSITIONS_EVERY samples, (T', 3) flattened; the policy's: null for other controllers).
+# POSITIONS_EVERY samples, (T', 3) flattened; the policy's: null for other controllers; the
+# wind estimate's, the wind game's and the learned model's: NaN where the case has none;
+# "latency_p50_ms": the median solve step of the flight the run was in, all its runs together).
 METRICS = {"rmse": "float64", "crashed": "bool", "final_error": "float64", "max_error": "float64",
            "mpc_failures": "int64", "policy_status": "string", "policy_iterations": "int64",
-           "positions": "list<float64>"}
+           "positions": "list<float64>", "wind_estimate_rms": "float64", "worst_wind_max": "float64",
+           "worst_wind_on_box": "float64", "model_accel_rmse": "float64", "model_position_error_1s": "float64",
+           "latency_p50_ms": "float64"}
+WIND_ESTIMATE_AFTER = 1.0  # s: the wind estimate's error is measured after this much flight
 CASE_FIELDS = tuple(f.name for f in dataclasses.fields(FlightCase) if f.name not in ("runs", "seed", "first_run"))
 POSITIONS_EVERY = 5  # samples between the kept positions of the "positions" metric
 
@@ -103,6 +109,27 @@ class FlightTask:
             status, iterations = self._policy_summary(case)
             columns["policy_status"] = [status] * R
             columns["policy_iterations"] = [iterations] * R
+        nothing = np.full(R, np.nan)
+        wind_estimate = case.controller == "mpc" and case.estimator in ("wind", "known-wind")
+        if "wind_estimate_rms" in spec.metrics:
+            columns["wind_estimate_rms"] = np.asarray(
+                wind_estimate_error(flight, after=WIND_ESTIMATE_AFTER)["rms_m_s"], dtype=np.float64
+            ) if wind_estimate else nothing
+        if {"worst_wind_max", "worst_wind_on_box"} & set(spec.metrics):
+            columns["worst_wind_max"], columns["worst_wind_on_box"] = nothing, nothing
+            if case.wind_budget is not None:
+                columns["worst_wind_max"], columns["worst_wind_on_box"] = worst_case_per_run(flight, case.wind_budget)
+        if {"model_accel_rmse", "model_position_error_1s"} & set(spec.metrics):
+            if case.model is None or case.controller == "se3":
+                columns["model_accel_rmse"], columns["model_position_error_1s"] = nothing, nothing
+            else:
+                from torch_gtddp.flight.model_quality import model_errors
+                from torch_gtddp.training.checkpoint import load_model
+
+                columns.update(model_errors(flight, load_model(case.model)))
+        if "latency_p50_ms" in spec.metrics:
+            latency = flight.stats.get("latency_ms")
+            columns["latency_p50_ms"] = np.full(R, float(np.median(latency)) if latency else np.nan)
         return {k: v for k, v in columns.items() if k in spec.metrics}
 
     @staticmethod
