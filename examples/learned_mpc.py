@@ -280,6 +280,8 @@ def main(argv=None) -> int:
     parser.add_argument("--wind-runs", type=int, default=10, help="runs of the wind estimate and wind game plots "
                                                                   "(0: none)")
     parser.add_argument("--report-only", action="store_true", help="assemble the tables from the rows flown")
+    parser.add_argument("--overwrite", action="store_true", help="fly a row again under other settings (its "
+                                                                 "finished chunks of the same points are kept)")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)  # small matrices: one thread per process; split the rows across processes
@@ -299,7 +301,7 @@ def main(argv=None) -> int:
         if args.report_only and not (folder / "results.parquet").exists():
             continue
         tic = time.perf_counter()
-        result = run_sweep(row_spec(row, args), folder, progress=not args.quiet)
+        result = run_sweep(row_spec(row, args), folder, progress=not args.quiet, overwrite=args.overwrite)
         result.raise_if_failed()
         tables[row] = result.table.to_pydict()
         timing[row] = {"wall_s": time.perf_counter() - tic, "computed_chunks": result.computed}

@@ -52,11 +52,24 @@ class WindInputDynamics(nn.Module):
         self.kind = model.config.adversary
         self.time_invariant = bool(getattr(model, "time_invariant", False))
 
-    def forward(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor, w: Tensor) -> Tensor:
+    def _inputs(self, u: Tensor, v: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
+        """What reaches the model: the input u_in and the wind."""
         if self.adversary and self.kind == "wind":
-            return self.model.state_derivative(x, u, v + w)
+            return u, v + w
         base = self.model.wind if self.kind == "control" else torch.zeros_like(self.model.wind)
-        return self.model.state_derivative(x, u + v if self.adversary else u, base + w)
+        return (u + v if self.adversary else u), base.to(w.dtype) + w
+
+    def forward(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor, w: Tensor) -> Tensor:
+        return self.model.state_derivative(x, *self._inputs(u, v, w))
+
+    def jacobians(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor, w: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """F_x, F_u, F_v of G at the wind w, in closed form (`training.model_jacobians`)."""
+        from torch_gtddp.training.model_jacobians import input_jacobians
+
+        F_x, F_u, F_w = input_jacobians(self.model, x, *self._inputs(u, v, w))
+        if not self.adversary:
+            return F_x, F_u, F_u[..., :0]
+        return F_x, F_u, (F_w if self.kind == "wind" else F_u.clone())
 
 
 def wind_input_dynamics(model: nn.Module, adversary: bool) -> WindInputDynamics | None:

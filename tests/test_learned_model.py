@@ -172,3 +172,52 @@ def test_problem_accepts_the_model_and_gtddp_runs_one_iteration(options, adversa
     assert torch.isfinite(result.x).all() and torch.isfinite(result.cost).all()
     # The iteration moved both players off their zero initial guess toward / against the goal.
     assert result.u.abs().amax() > 0 and result.v.abs().amax() > 0
+
+
+def _random_model(generator: torch.Generator, **config) -> LearnedQuadrotorDynamics:
+    """A learned model with random weights and normalisation (nothing zero), frozen."""
+    model = LearnedQuadrotorDynamics(LearnedModelConfig(**config))
+    with torch.no_grad():
+        for parameter in model.parameters():
+            parameter.copy_(0.3 * torch.randn(parameter.shape, generator=generator, dtype=parameter.dtype))
+        F = model.feature_mean.shape[0]
+        model.set_normalization(torch.randn(F, generator=generator, dtype=torch.float64),
+                                1 + torch.rand(F, generator=generator, dtype=torch.float64),
+                                torch.randn(6, generator=generator, dtype=torch.float64),
+                                1 + torch.rand(6, generator=generator, dtype=torch.float64))
+    return freeze(model)
+
+
+@pytest.mark.parametrize("form", ["residual", "full"])
+@pytest.mark.parametrize("adversary", ["control", "wind"])
+@pytest.mark.parametrize("activation", ["silu", "tanh", "softplus"])
+def test_the_closed_form_jacobians_are_reverse_modes(form, adversary, activation):
+    from torch_gtddp.models.adversary import WindInputDynamics
+    from torch_gtddp.training.features import ALL_FEATURE_GROUPS
+
+    generator = torch.Generator().manual_seed(3)
+    model = _random_model(generator, form=form, wind_input=True, adversary=adversary, activation=activation,
+                          hidden_sizes=(8, 5), features=ALL_FEATURE_GROUPS, linear_head=True)
+    if adversary == "control":
+        model = model.with_wind((1.0, -2.0, 0.5))
+    M = 5
+    x = model.analytic.hover_state().repeat(M, 1)
+    x[:, 3:12] += 0.5 * torch.randn(M, 9, generator=generator, dtype=torch.float64)
+    x[:, 12:] += 30 * torch.randn(M, 4, generator=generator, dtype=torch.float64)
+    u = 0.1 * torch.randn(M, 4, generator=generator, dtype=torch.float64)
+    v = torch.randn(M, model.m_v, generator=generator, dtype=torch.float64)
+    t = torch.zeros(M, dtype=torch.float64)
+    expected = vmap(jacrev(model, argnums=(0, 1, 2)))(x, u, v, t)
+    # softplus turns linear past its threshold, where torch's own derivative is exactly 1.
+    tolerance = dict(rtol=1e-9, atol=1e-9) if activation == "softplus" else dict(rtol=1e-11, atol=1e-12)
+    for got, want in zip(model.jacobians(x, u, v, t), expected):
+        torch.testing.assert_close(got, want, **tolerance)
+    # The model with the wind as an explicit input (a wind estimate's horizon), with and without
+    # its maximiser.
+    w = torch.randn(M, 3, generator=generator, dtype=torch.float64)
+    for playing in (True, False):
+        G = WindInputDynamics(model, playing)
+        v_G = v if playing else v[:, :0]
+        want = vmap(jacrev(G, argnums=(0, 1, 2)))(x, u, v_G, t, w)
+        for got, ref in zip(G.jacobians(x, u, v_G, t, w), want):
+            torch.testing.assert_close(got, ref, **tolerance)

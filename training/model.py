@@ -299,6 +299,14 @@ class LearnedQuadrotorDynamics(nn.Module):
             return self.state_derivative(x, u + v, self.wind)
         return self.state_derivative(x, u, v)
 
+    def jacobians(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor | float | None = None
+                  ) -> tuple[Tensor, Tensor, Tensor]:
+        """F_x (..., 16, 16), F_u (..., 16, 4), F_v (..., 16, m_v) in closed form
+        (`training.model_jacobians`), which the solver uses instead of torch.func."""
+        from torch_gtddp.training.model_jacobians import learned_jacobians
+
+        return learned_jacobians(self, x, u, v)
+
     def extra_repr(self) -> str:
         return f"config={self.config}"
 

@@ -169,16 +169,19 @@ class _Dynamics(nn.Module):
     """``F(x, u, v, t + clock) + d E``: the task's dynamics on a horizon that starts at ``clock``,
     with the member's disturbance estimate d on the rows ``selection`` (n_d, n) picks; or, for
     a wind estimate, ``G(x, u, v, t + clock, d)`` (``wind``: the model with its wind input).
-    With rates the Jacobians are F's (d is a known input) and the model's own are passed on,
-    shifted alike; through the wind they depend on d and come from autodiff."""
+    With rates the Jacobians are F's (d is a known input); through the wind, G's at d. The
+    model's own are passed on where it has them, shifted alike."""
 
     def __init__(self, fn: Callable, clock: Tensor, layout: _Layout | None, selection: Tensor | None,
                  wind: Callable | None = None):
         super().__init__()
         self.fn, self.clock, self.layout, self.selection, self.wind = fn, clock, layout, selection, wind
         own = supplied(fn, "jacobians")
+        own_wind = None if wind is None else supplied(wind, "jacobians")
         if own is not None and wind is None:
             self.jacobians = lambda x, u, v, t, *p: own(x, u, v, t + self.clock)
+        elif own_wind is not None:
+            self.jacobians = lambda x, u, v, t, *p: own_wind(x, u, v, t + self.clock, p[0][..., layout.disturbance])
         self.time_invariant = bool(getattr(fn, "time_invariant", False))
 
     def forward(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor, *p: Tensor) -> Tensor:
