@@ -51,6 +51,8 @@ class WindInputDynamics(nn.Module):
         self.model, self.adversary = model, adversary
         self.kind = model.config.adversary
         self.time_invariant = bool(getattr(model, "time_invariant", False))
+        if not callable(getattr(model, "input_jacobians", None)):  # then torch.func differentiates G
+            self.jacobians = None
 
     def _inputs(self, u: Tensor, v: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
         """What reaches the model: the input u_in and the wind."""
@@ -63,10 +65,9 @@ class WindInputDynamics(nn.Module):
         return self.model.state_derivative(x, *self._inputs(u, v, w))
 
     def jacobians(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor, w: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """F_x, F_u, F_v of G at the wind w, in closed form (`training.model_jacobians`)."""
-        from torch_gtddp.training.model_jacobians import input_jacobians
-
-        F_x, F_u, F_w = input_jacobians(self.model, x, *self._inputs(u, v, w))
+        """F_x, F_u, F_v of G at the wind w, from the model's own ``input_jacobians`` (by x, by the
+        input that reaches it, by the wind)."""
+        F_x, F_u, F_w = self.model.input_jacobians(x, *self._inputs(u, v, w))
         if not self.adversary:
             return F_x, F_u, F_u[..., :0]
         return F_x, F_u, (F_w if self.kind == "wind" else F_u.clone())

@@ -307,6 +307,13 @@ class LearnedQuadrotorDynamics(nn.Module):
 
         return learned_jacobians(self, x, u, v)
 
+    def input_jacobians(self, x: Tensor, u_in: Tensor, wind: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The Jacobians of `state_derivative` by x (..., 16, 16), by u_in (..., 16, 4) and by the
+        wind (..., 16, 3), in closed form."""
+        from torch_gtddp.training.model_jacobians import input_jacobians
+
+        return input_jacobians(self, x, u_in, wind)
+
     def extra_repr(self) -> str:
         return f"config={self.config}"
 

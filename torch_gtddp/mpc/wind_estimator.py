@@ -2,7 +2,7 @@
 
 A model that takes the wind as an input (a learned model trained with it, `Task.wind`) can
 tell the wind from the motion: after each control interval of length h, its prediction of
-the measured velocity from the previous measurement, under the applied input and the current
+the measured velocity from the last sample's state, under the applied input and the current
 estimate w, misses the measurement by r; the Jacobian H = d(prediction)/dw (through the
 model's drag, about h dF/dw; by central differences of the prediction, all runs and the
 seven winds in one batched call: forward-mode autodiff through the model measured 10x slower)
