@@ -61,9 +61,9 @@ class MPCController:
             solution is already there (the feedback law alone): the floor of the latency
             when solves run ahead of the measurement (preparation and feedback phases).
         estimates: the estimate (R, n_d) each control step planned with (empty without one).
-        planned_v: the maximiser's first control (R, m_v) of each solve: the worst case the
-            game plans for at the measured state (for a wind game, the wind's deviation from
-            the estimate).
+        planned_v: the maximiser's planned control (R, m_v) at each control step: the worst
+            case the game plans for at the measured state (for a wind game, the wind's
+            deviation from the estimate).
     """
 
     def __init__(self, task: Task, options: MPCOptions = MPCOptions(), *, runs: int = 1,
