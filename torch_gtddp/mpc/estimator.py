@@ -70,14 +70,10 @@ class DisturbanceEstimator:
         self.rows = torch.tensor(task.disturbance_rows, device=device)
         self.alpha = 1.0 - math.exp(-self.interval * options.bandwidth)
         self.estimate = torch.zeros(runs, len(task.disturbance_rows), dtype=dtype, device=device)
-        self._selection = torch.zeros(len(task.disturbance_rows), task.n, dtype=dtype, device=device)
-        self._selection[torch.arange(len(task.disturbance_rows)), self.rows] = 1.0
+        self._disturbed = task.disturbed_dynamics("rates")
 
     def reset(self, t0: float = 0.0) -> None:
         self.estimate.zero_()
-
-    def _disturbed(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor, d: Tensor) -> Tensor:
-        return self.task.dynamics(x, u, v, t) + d @ self._selection
 
     def predict(self, x: Tensor, u: Tensor, t: float) -> Tensor:
         """The model's state (R, n) one interval after x (R, n) under u (R, m_u), v = 0 and the estimate."""

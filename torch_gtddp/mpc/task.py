@@ -110,21 +110,35 @@ class Task:
 
     def disturbed_dynamics(self, enters: str) -> Callable[..., Tensor]:
         """``(x, u, v, t, d) -> (n,)``: the dynamics under a disturbance d (n_d,) that ``enters``
-        as rates on the disturbance_rows (F + E d) or as the model's wind input (G)."""
+        as rates on the disturbance_rows (F + E d, `RateDisturbance`) or as the model's wind
+        input (G); each passes on its model's own Jacobians where it has them."""
         self.disturbance_size(enters)
         if enters == "wind":
             return self.wind.dynamics
-        rows = list(self.disturbance_rows)
-
-        def disturbed(x: Tensor, u: Tensor, v: Tensor, t: Tensor, d: Tensor) -> Tensor:
-            selection = torch.eye(self.n, dtype=d.dtype, device=d.device)[rows]
-            return self.dynamics(x, u, v, t) + d @ selection
-
-        return disturbed
+        return RateDisturbance(self.dynamics, self.disturbance_rows, self.n)
 
     def difference(self, x: Tensor, x_bar: Tensor) -> Tensor:
         """x - x_bar (..., n), through ``state_difference`` when the task has one."""
         return x - x_bar if self.state_difference is None else self.state_difference(x, x_bar)
+
+
+class RateDisturbance(nn.Module):
+    """``F(x, u, v, t) + d E``: the dynamics F with a disturbance d (..., n_d) added to the state
+    rows ``rows`` as rates. Its Jacobians are F's (d is a known input): F's own are passed on
+    when it has them."""
+
+    def __init__(self, fn: Callable, rows: tuple[int, ...], n: int):
+        super().__init__()
+        self.fn = fn
+        self.register_buffer("selection", torch.eye(n, dtype=torch.float64)[list(rows)], persistent=False)
+        own = supplied(fn, "jacobians")
+        if own is not None:
+            self.jacobians = lambda x, u, v, t, d: own(x, u, v, t)
+        self.time_invariant = bool(getattr(fn, "time_invariant", False))
+
+    def forward(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor, d: Tensor) -> Tensor:
+        out = self.fn(x, u, v, t)
+        return out + d @ self.selection.to(dtype=out.dtype, device=out.device)
 
 
 class AnyTime(nn.Module):
@@ -166,31 +180,31 @@ class _Layout:
 
 
 class _Dynamics(nn.Module):
-    """``F(x, u, v, t + clock) + d E``: the task's dynamics on a horizon that starts at ``clock``,
-    with the member's disturbance estimate d on the rows ``selection`` (n_d, n) picks; or, for
-    a wind estimate, ``G(x, u, v, t + clock, d)`` (``wind``: the model with its wind input).
-    With rates the Jacobians are F's (d is a known input); through the wind, G's at d. The
-    model's own are passed on where it has them, shifted alike."""
+    """The task's dynamics on a horizon that starts at ``clock``: ``F(x, u, v, t + clock)``, or with
+    the member's disturbance d (its params at ``layout.disturbance``) ``D(x, u, v, t + clock, d)``,
+    D the task's `Task.disturbed_dynamics` (F + E d, or the model with its wind input). The
+    Jacobians of F or D are passed on where they have their own, shifted alike."""
 
-    def __init__(self, fn: Callable, clock: Tensor, layout: _Layout | None, selection: Tensor | None,
-                 wind: Callable | None = None):
+    def __init__(self, fn: Callable, clock: Tensor, layout: _Layout | None, disturbed: Callable | None):
         super().__init__()
-        self.fn, self.clock, self.layout, self.selection, self.wind = fn, clock, layout, selection, wind
-        own = supplied(fn, "jacobians")
-        own_wind = None if wind is None else supplied(wind, "jacobians")
-        if own is not None and wind is None:
-            self.jacobians = lambda x, u, v, t, *p: own(x, u, v, t + self.clock)
-        elif own_wind is not None:
-            self.jacobians = lambda x, u, v, t, *p: own_wind(x, u, v, t + self.clock, p[0][..., layout.disturbance])
+        self.fn, self.clock, self.layout, self.disturbed = fn, clock, layout, disturbed
+        if disturbed is None:
+            own = supplied(fn, "jacobians")
+            if own is not None:
+                self.jacobians = lambda x, u, v, t, *p: own(x, u, v, t + self.clock)
+        else:
+            own = supplied(disturbed, "jacobians")
+            if own is not None:
+                self.jacobians = lambda x, u, v, t, *p: own(x, u, v, t + self.clock, self._disturbance(p))
         self.time_invariant = bool(getattr(fn, "time_invariant", False))
 
+    def _disturbance(self, p: tuple) -> Tensor:
+        return p[0][..., self.layout.disturbance]
+
     def forward(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor, *p: Tensor) -> Tensor:
-        if self.wind is not None:
-            return self.wind(x, u, v, t + self.clock, p[0][..., self.layout.disturbance])
-        out = self.fn(x, u, v, t + self.clock)
-        if self.layout is not None:
-            out = out + p[0][..., self.layout.disturbance] @ self.selection.to(out.dtype)
-        return out
+        if self.disturbed is None:
+            return self.fn(x, u, v, t + self.clock)
+        return self.disturbed(x, u, v, t + self.clock, self._disturbance(p))
 
 
 class _RunningCost(nn.Module):
@@ -288,20 +302,14 @@ def horizon_problem(task: Task, steps: int, x0: Tensor, *, disturbance: str | No
     if disturbance is not None:
         require_choice("disturbance", disturbance, ENTRIES)
     layout = _Layout.of(task, disturbance)
-    params, selection = None, None
-    if layout is not None:
-        params = torch.zeros(x0.shape[0], layout.size, **factory)
-    if disturbance == "rates":
-        rows = task.disturbance_rows
-        selection = torch.zeros(len(rows), task.n, **factory)
-        selection[torch.arange(len(rows)), torch.tensor(rows)] = 1.0
+    params = None if layout is None else torch.zeros(x0.shape[0], layout.size, **factory)
     u_init = None
     if task.reference is not None:
         _, u_ref = task.reference(task.dt * torch.arange(steps, **factory))
         u_init = u_ref.to(**factory).expand(x0.shape[0], steps, task.m_u).clone()
     problem = Problem(
-        dynamics=_Dynamics(task.dynamics, clock, layout, selection,
-                           task.wind.dynamics if disturbance == "wind" else None),
+        dynamics=_Dynamics(task.dynamics, clock, layout,
+                           None if disturbance is None else task.disturbed_dynamics(disturbance)),
         running_cost=_RunningCost(task.running_cost, clock, layout),
         terminal_cost=_TerminalCost(task.terminal_cost, clock, steps * task.dt, layout),
         n=task.n, m_u=task.m_u, m_v=task.m_v, t_f=steps * task.dt, dt=task.dt, x0=x0.clone(),
