@@ -6,7 +6,7 @@ import torch
 from torch import Tensor
 
 from torch_gtddp.core import smallmat
-from torch_gtddp.core.box import box_saddle_point
+from torch_gtddp.core.box import unclamped_box_saddle_point
 from torch_gtddp.core.regularization import regularize_hessian
 from torch_gtddp.core.saddle import saddle_point_policy, value_expansion
 from torch_gtddp.core.trajectory import Policy, Trajectory
@@ -38,6 +38,20 @@ def knot_step(
     mu_u B_u'B_u, Theta_vv falls by mu_v B_v'B_v (a large enough mu_v makes it negative
     definite), Theta_ux and Theta_vx change alike; Theta_uv and Theta_xx are left alone.
 
+    The saddle test. Without a box, a member whose Theta_vv (27f) is not negative definite
+    has no saddle point: (28b) has no maximiser; Remark 2 clamps Theta_vv to eigenvalues
+    <= -xi_v and the knot is flagged (Theta_vv clamped, no saddle point). With a box,
+    concavity is needed only of the maximiser's free components: on a face where v_i sits at
+    a bound, the maximiser's problem over the free components is concave iff their block of
+    Theta_vv is negative definite, and a direction of positive curvature held at its bound
+    cannot be exploited (the maximum of a function convex in v_i over an interval lies at an
+    end; that it is the end held is checked over the whole box, see `held_ends_no_better`).
+    Such a member's game is solved again with Theta_vv unclamped (Theta_uu still as Remark 2
+    leaves it), from the clamped game's active sets; where the sets reproduce themselves and
+    the checks hold, the point is a saddle point of the box game: neither flag is raised
+    and l, K, dV, V_x, V_xx are the unclamped game's. Elsewhere (and for every member whose
+    Theta_vv is negative definite, to the bit) the results are those of the clamped game.
+
     Args:
         F_k: (B, n, n+m) step-map Jacobian [A, B_u, B_v] at the knot.
         cost_grad_k: (B, n+m), cost_hess_k: (B, n+m, n+m) of the stage cost L*dt in z.
@@ -47,14 +61,16 @@ def knot_step(
         fused: small-matrix forms that torch.compile fuses (`smallmat`).
         box: None, or the box (lower, upper), each (B, m), of the step c = [du, dv] (the
             control bounds minus the nominal controls): the local game is then solved on
-            it (`box_saddle_point`). Not with ``fused``.
+            it (`unclamped_box_saddle_point`), with the saddle test of the box (above).
+            Not with ``fused``.
         defect: None, or (B, n) the gap f(x_k, c_k) - x_{k+1} of a multiple-shooting nominal
             (`torch_gtddp.mpc.rti`): the next state's deviation is then A dx + B dc + defect,
             so V at t_{k+1} is read at it, V_x + V_xx defect, in the gradients (27a-c).
 
     Returns:
         l (B, m), K (B, m, n), dV (B,), V_x (B, n), V_xx (B, n, n) at t_k and the flags
-        (3, B): Theta_uu clamped, Theta_vv clamped, no saddle point; with ``box`` (6, B),
+        (3, B): Theta_uu clamped, Theta_vv clamped, no saddle point (with ``box``: of the
+        box game, see above); with ``box`` (6, B),
         adding: a bound of u active, a bound of v active, the box game unsolved.
     """
     n = V_x.shape[-1]
@@ -76,17 +92,25 @@ def knot_step(
         shift = rows.unsqueeze(-1) * matmul(B_c.mT, F_k)  # (B, m, n+m): +-mu B_c' F
         H_cx = H_cx + shift[:, :, :n]
         H_cc = H_cc + shift[:, :, n:] * own
-    H_cc, *flags = regularize_hessian(H_cc, m_u, xi_u, xi_v)  # Remark 2
+    Theta_vv = H_cc[:, m_u:, m_u:]  # (27f), damped, before Remark 2
+    H_cc, clamped_u, clamped_v, no_saddle = regularize_hessian(H_cc, m_u, xi_u, xi_v)  # Remark 2
     if box is None:
         l, K = saddle_point_policy(H_cc, g_c, H_cx, fused)  # (29)-(33)
         dV, V_x, V_xx = value_expansion(g_x, H_xx, g_c, H_cx, l, K, fused)  # (34)-(36)
-        return l, K, dV, V_x, V_xx, torch.stack(flags)
-    l, K, dV, active, solved = box_saddle_point(H_cc, g_c, H_cx, *box, m_u)
+        return l, K, dV, V_x, V_xx, torch.stack([clamped_u, clamped_v, no_saddle])
+    # (28b) needs a maximiser only over the components the box leaves free: retry the members
+    # whose Theta_vv is not negative definite with it unclamped.
+    l, K, dV, active, solved, on_box = unclamped_box_saddle_point(
+        H_cc, Theta_vv, g_c, H_cx, *box, m_u, no_saddle > 0
+    )
+    clamped_v = torch.where(on_box, torch.zeros_like(clamped_v), clamped_v)
+    no_saddle = torch.where(on_box, torch.zeros_like(no_saddle), no_saddle)
     # (35)-(36) keep their collapsed forms: K is zero on the clamped rows and the free rows
-    # satisfy H_FF l_F + H_Fc l_c = -g_F, so K'(g_c + H_cc l) = 0 and K'H_cc K = -K'H_cx still.
+    # satisfy H_FF l_F + H_Fc l_c = -g_F (of the game solved, unclamped where on_box), so
+    # K'(g_c + H_cc l) = 0 and K'H_cc K = -K'H_cx still.
     _, V_x, V_xx = value_expansion(g_x, H_xx, g_c, H_cx, l, K, fused)
     extra = torch.stack([active[:, :m_u].any(-1), active[:, m_u:].any(-1), ~solved]).to(H_cc.dtype)
-    return l, K, dV, V_x, V_xx, torch.cat([torch.stack(flags), extra])
+    return l, K, dV, V_x, V_xx, torch.stack([clamped_u, clamped_v, no_saddle, *extra])
 
 
 def knot_chunk(
