@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Sequence
 
-from torch_gtddp.cli import evaluate, fly, robustness, simulate, solve, sweep, train
+from torch_gtddp.cli import attack, evaluate, fly, robustness, simulate, solve, sweep, train
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -13,7 +13,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m torch_gtddp", description="Batched min-max (game-theoretic) DDP in PyTorch."
     )
     commands = parser.add_subparsers(dest="command", required=True)
-    for command in (solve, fly, simulate, train, evaluate, robustness, sweep):
+    for command in (solve, fly, attack, simulate, train, evaluate, robustness, sweep):
         command.register(commands)
     return parser
 

@@ -198,19 +198,24 @@ class TorchTruth:
         return state if self._observe is None else self._observe(state)
 
     def step(self, state: Tensor, command: Tensor, exogenous: Tensor, t: float, dt: float) -> Tensor:
+        with torch.no_grad():
+            return self.advance(state, command, exogenous, t, dt)
+
+    def advance(self, state: Tensor, command: Tensor, exogenous: Tensor, t: float, dt: float) -> Tensor:
+        """`step` with autograd on: the state after dt, differentiable in every input (the
+        gradient attack ascends through it)."""
         h = dt / self.substeps
         s = state
-        with torch.no_grad():
-            for j in range(self.substeps):
-                tj = t + j * h
-                if self.integrator == "euler":
-                    s = s + h * self.rates(s, command, exogenous, tj)
-                    continue
-                k1 = self.rates(s, command, exogenous, tj)
-                k2 = self.rates(s + h / 2 * k1, command, exogenous, tj + h / 2)
-                k3 = self.rates(s + h / 2 * k2, command, exogenous, tj + h / 2)
-                k4 = self.rates(s + h * k3, command, exogenous, tj + h)
-                s = s + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        for j in range(self.substeps):
+            tj = t + j * h
+            if self.integrator == "euler":
+                s = s + h * self.rates(s, command, exogenous, tj)
+                continue
+            k1 = self.rates(s, command, exogenous, tj)
+            k2 = self.rates(s + h / 2 * k1, command, exogenous, tj + h / 2)
+            k3 = self.rates(s + h / 2 * k2, command, exogenous, tj + h / 2)
+            k4 = self.rates(s + h * k3, command, exogenous, tj + h)
+            s = s + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         return s
 
     def sane(self, x: Tensor) -> Tensor:
