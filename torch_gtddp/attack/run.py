@@ -76,6 +76,7 @@ def run_attack(target, options: AttackOptions = AttackOptions(), *, start: torch
         report["random"] = {"worst_cost": _finite(draws.cost), "mean_cost": _finite(draws.extra["mean_cost"]),
                             "std_cost": _finite(draws.extra["std_cost"]),
                             "crashed": draws.extra["crashed"], "draws": draws.evaluations,
+                            "costs": draws.extra["costs"],
                             "wall_time_s": time.perf_counter() - tic}
         found.append(draws)
         seeds.append(draws.z)

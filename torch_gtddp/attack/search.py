@@ -184,4 +184,5 @@ def random_search(evaluate: Evaluate, shape: tuple[int, int], draws: int, *, bat
     return SearchResult(best_z, best_cost, best_history, mean_history, done, "vertices" if vertices else "random",
                         {"crashed": int((~torch.isfinite(every)).sum()),
                          "mean_cost": float(finite.mean()) if finite.numel() else math.nan,
-                         "std_cost": float(finite.std()) if finite.numel() > 1 else math.nan})
+                         "std_cost": float(finite.std()) if finite.numel() > 1 else math.nan,
+                         "costs": [float(c) if math.isfinite(float(c)) else None for c in every]})
