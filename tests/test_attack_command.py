@@ -22,8 +22,9 @@ def test_attack_pendulum_writes_its_report_and_refuses_to_overwrite(tmp_path, ca
     assert report["controller"] == "GT-DDP R_v=0.05"
     assert report["worst_cost"] >= report["random"]["worst_cost"] > report["nominal_cost"]
     assert max(abs(v) for piece in report["worst_z"] for v in piece) <= 1.0
-    # the best response on the model seeds the search: it alone beats the random draws
-    assert report["cross_entropy"]["best"][0] > report["random"]["worst_cost"]
+    # the best response on the model, flown as a candidate, beats the random draws
+    assert report["given"]["cost"] > report["random"]["worst_cost"]
+    assert report["worst_cost"] == max(report[k]["cost"] for k in ("gradient", "cross_entropy", "given"))
     assert main(args) == 2
     assert "--overwrite" in capsys.readouterr().err
 

@@ -1,12 +1,15 @@
 """The pendulum's worst case inside a torque budget: DDP against GT-DDP over R_v.
 
-Settings are fixed here before any outcome was looked at: the paper's swing-up (R_u = 0.01,
+The settings: the paper's swing-up (R_u = 0.01,
 t_f = 1) at dt = 0.05 from starts spread over pi +- 0.25, every policy flown in the explicit
 Euler rollout of its own model (the step the solver plans with), a disturbance torque d added
 to the control torque, one piece per knot, |d| <= ``budget`` N m. The cost is the controller's
 realised cost sum_k (x_k'Q x_k + u_k'R_u u_k) dt; the swing-up's own cost dwarfs a
 disturbance's effect, so the figure of merit is the degradation: the worst case's cost minus
-the same policy's undisturbed cost, paired over the same starts.
+the same policy's undisturbed cost, paired over the same starts. GT-DDP plays with its
+maximiser free (the paper's game) and boxed to the attack's budget (``boxed_R_v_values``: the
+game planning for exactly the disturbances it is tested against); docs/results.md says which
+R_v were added to the grid after a first run.
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ class PendulumAttackSettings:
     t_f: float = 1.0
     budget: float = 5.0
     R_v_values: tuple[float, ...] = (1.0, 0.1, 0.05, 0.03)
-    boxed_R_v_values: tuple[float, ...] = (0.1, 0.05, 0.03, 0.02, 0.01)
+    boxed_R_v_values: tuple[float, ...] = (0.1, 0.05, 0.03, 0.025, 0.02, 0.015, 0.01)
     starts: int = 8
     spread: float = 0.5
     max_iter: int = 200
@@ -117,8 +120,7 @@ def run_pendulum_worst_case(settings: PendulumAttackSettings = PendulumAttackSet
         responses = model_best_response(result, settings) / settings.budget
         for b in range(settings.starts):
             target = pendulum_target(result, b, settings.budget)
-            # The best response re-flown in the truth, and a start of the cross-entropy search.
-            response = float(target.evaluate(responses[b:b + 1])[0])
+            # The best response on the model, flown in the truth as one more candidate.
             attack = run_attack(target, settings.attack, start=responses[b:b + 1], progress=progress)
             worst = attack["worst_cost"]
             rows.append({"start": float(result.x[b, 0, 0]), "status": result.status[b].value,
@@ -126,7 +128,7 @@ def run_pendulum_worst_case(settings: PendulumAttackSettings = PendulumAttackSet
                          "random_worst_cost": attack["random"]["worst_cost"],
                          "gradient_cost": attack["gradient"]["cost"],
                          "cross_entropy_cost": attack["cross_entropy"]["cost"],
-                         "best_response_cost": response, "worst_cost": worst,
+                         "best_response_cost": attack["given"]["cost"], "worst_cost": worst,
                          "degradation": worst - attack["nominal_cost"], "worst_z": attack["worst_z"]})
         degradation[name] = torch.tensor([r["degradation"] for r in rows], dtype=torch.float64)
         nominal = torch.tensor([r["nominal_cost"] for r in rows], dtype=torch.float64)

@@ -3,9 +3,10 @@ differentiable) the gradient search, against one target, as a JSON-ready report.
 
 The order is fixed: the random draws first (the baseline, and the mean cost under random
 disturbances of the budget's size), then the gradient search where available, then the
-cross-entropy search started from the best candidates found so far. The worst case is the
-largest cost any of them found; every cost is re-flown once from its pieces, so the reported
-worst case is a flight, not a search's bookkeeping.
+cross-entropy search, started from the draws' best only (it stays a derivative-free search,
+to be compared with the gradient one), and the caller's own candidates (a best response on the
+model), flown once. The worst case is the largest cost any of them found, re-flown once from
+its pieces, so the reported worst case is a flight, not a search's bookkeeping.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from dataclasses import asdict, dataclass
 import torch
 
 from torch_gtddp.attack.gradient import gradient_search
-from torch_gtddp.attack.search import SearchOptions, cross_entropy_search, random_search
+from torch_gtddp.attack.search import SearchOptions, SearchResult, cross_entropy_search, random_search
 from torch_gtddp.core.checks import require_int
 
 
@@ -55,8 +56,7 @@ def run_attack(target, options: AttackOptions = AttackOptions(), *, start: torch
                progress: bool = False) -> dict:
     """Attack ``target`` (an object with ``box``, ``evaluate(z)`` and optionally
     ``differentiable_cost(z)``); see the module docstring. ``start``: (M, P, k) candidates of
-    the caller's (a best response on the model) put into the cross-entropy search's first
-    generation.
+    the caller's (a best response on the model), flown and counted as the search "given".
 
     Returns a JSON-ready dict: ``nominal_cost`` (z = 0: the box's centre held), ``random``
     (the draws' mean, worst and crashes), ``gradient`` and ``cross_entropy`` (each search's
@@ -68,7 +68,6 @@ def run_attack(target, options: AttackOptions = AttackOptions(), *, start: torch
     nominal = float(target.evaluate(torch.zeros(1, *shape, dtype=torch.float64))[0])
     report: dict = {"box": asdict(box), "nominal_cost": _finite(nominal), "options": asdict(options)}
     found = []
-    seeds = [] if start is None else list(start.to(torch.float64))
     if options.draws:
         tic = time.perf_counter()
         draws = random_search(target.evaluate, shape, options.draws, batch=options.draw_batch,
@@ -76,22 +75,27 @@ def run_attack(target, options: AttackOptions = AttackOptions(), *, start: torch
         report["random"] = {"worst_cost": _finite(draws.cost), "mean_cost": _finite(draws.extra["mean_cost"]),
                             "std_cost": _finite(draws.extra["std_cost"]),
                             "crashed": draws.extra["crashed"], "draws": draws.evaluations,
-                            "costs": draws.extra["costs"],
-                            "wall_time_s": time.perf_counter() - tic}
+                            "costs": draws.extra["costs"], "wall_time_s": time.perf_counter() - tic}
         found.append(draws)
-        seeds.append(draws.z)
     if options.restarts and hasattr(target, "differentiable_cost"):
         tic = time.perf_counter()
         ascent = gradient_search(target.differentiable_cost, shape, restarts=options.restarts, steps=options.steps,
                                  step_size=options.step_size, seed=options.search.seed + 2, progress=progress)
         report["gradient"] = {**ascent.as_dict(), "wall_time_s": time.perf_counter() - tic}
         found.append(ascent)
-        seeds.append(ascent.z)
     tic = time.perf_counter()
-    start = torch.stack(seeds) if seeds else None
-    ce = cross_entropy_search(target.evaluate, shape, options.search, start=start, progress=progress)
+    seed = found[0].z[None] if options.draws else None
+    ce = cross_entropy_search(target.evaluate, shape, options.search, start=seed, progress=progress)
     report["cross_entropy"] = {**ce.as_dict(), "wall_time_s": time.perf_counter() - tic}
     found.append(ce)
+    if start is not None:
+        costs = target.evaluate(start.to(torch.float64))
+        scored = torch.where(torch.isfinite(costs), costs, torch.full_like(costs, math.inf))
+        k = int(torch.argmax(scored))
+        given = SearchResult(start[k].to(torch.float64), float(scored[k]), [float(scored[k])], [], start.shape[0],
+                             "given")
+        report["given"] = {"cost": _finite(given.cost), "candidates": start.shape[0]}
+        found.append(given)
     worst = max(found, key=lambda r: r.cost)
     # Re-fly the worst pieces once: the figure reported is that flight's.
     confirmed = float(target.evaluate(worst.z[None].to(torch.float64))[0])
