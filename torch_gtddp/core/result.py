@@ -52,8 +52,9 @@ class SolveResult:
         iterations: (B,) iterations each member took.
         status: B `Status` values; messages: B human-readable explanations.
         clamped_u, clamped_v: (B,) knot-iterations where Remark 2 clamped Theta_uu / Theta_vv.
-        no_saddle_knots: (B,) knots of the returned trajectory where Theta_vv is not negative
-            definite (the local game there has no saddle point).
+        no_saddle_knots: (B,) knots of the returned trajectory where the local game has no
+            saddle point: Theta_vv is not negative definite (with a maximiser's box: its block on
+            the components the box leaves free).
         wall_time_s: seconds for the whole batch.
         method: "discrete" or "continuous".
         stats: per-iteration figures: ``iteration_time_s`` and method-specific ones such

@@ -93,7 +93,8 @@ class Policy:
             the integral of (17a)'s terms beyond L), the change of the value the local model
             predicts for a full step; a step gamma is predicted to change J by gamma*(2 - gamma)*E.
         clamped_u, clamped_v: (B,) knots where Remark 2 clamped Theta_uu / Theta_vv.
-        no_saddle: (B,) knots where Theta_vv was not negative definite.
+        no_saddle: (B,) knots without a saddle point: Theta_vv not negative definite (with a box,
+            its block on the free components, `core.box.unclamped_box_saddle_point`).
         finite: (B,) False where the pass produced NaN or inf.
         stats: extra per-pass figures of a method (e.g. ODE function evaluations).
         linearization: what the pass linearised about, for a forward pass that reuses it: (A, B_c)
