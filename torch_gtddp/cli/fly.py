@@ -154,6 +154,8 @@ def flight_report(flight, case: FlightCase) -> dict:
                                 "per_run_p50": float(np.percentile(values, 50)) / flight.runs}
     if "failures" in flight.stats:
         report["solve_failures"] = flight.stats["failures"]
+    if "fallbacks" in flight.stats:  # solves that flew the DDP step: the horizon game had no saddle point
+        report["fallbacks"] = flight.stats["fallbacks"]
     if case.controller == "mpc" and case.estimator in ("wind", "known-wind") and "estimates" in flight.stats:
         report["wind_estimate"] = {**wind_estimate_error(flight), "lag_s": wind_estimate_lag(flight)}
         if case.wind_budget is not None:
@@ -193,6 +195,10 @@ def run(args: argparse.Namespace) -> int:
     if "latency_ms" in report:
         lat = report["latency_ms"]
         print(f"solve step: median {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms for {flight.runs} runs")
+    if "fallbacks" in report:
+        fallbacks, failures = report["fallbacks"], report.get("solve_failures", [])
+        print(f"solves: {sum(fallbacks)} flew the DDP step where the game had no saddle point "
+              f"(in {sum(f > 0 for f in fallbacks)} of {flight.runs} runs), {sum(failures)} kept the last plan")
     if "wind_estimate" in report:
         est = report["wind_estimate"]
         lags = ", ".join(f"{axis} {lag:.2f} s" for axis, lag in est["lag_s"].items() if lag is not None)

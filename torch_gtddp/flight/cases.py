@@ -334,7 +334,7 @@ def fly_cases(cases: list[FlightCase], *, progress: bool = False) -> list[Flight
         rows = slice(start, start + case.runs)
         start += case.runs
         stats = {**flight.stats, "case": case_settings(case)}
-        for name in ("failures", "estimates", "planned_v"):
+        for name in ("failures", "fallbacks", "fallback_steps", "estimates", "planned_v"):
             if name in stats:
                 stats[name] = stats[name][rows]
         flights.append(dataclasses.replace(

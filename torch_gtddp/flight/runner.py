@@ -42,8 +42,10 @@ class Flight:
         truth, controller: their names.
         wall_time_s: time of the call.
         stats: the controller's figures where it keeps them (``latency_ms``: each solve
-            step's wall time; ``feedback_ms``; ``failures`` per run; ``estimates`` and
-            ``planned_v``, (R, T-1, k) per run and control step) and the settings.
+            step's wall time; ``feedback_ms``; ``failures`` and ``fallbacks`` (solves that
+            flew the DDP step where the horizon game had no saddle point) per run;
+            ``fallback_steps`` (R, T-1) bool, which control steps started such a solution;
+            ``estimates`` and ``planned_v``, (R, T-1, k) per run and control step) and the settings.
     """
 
     t: Tensor
@@ -74,7 +76,7 @@ def concatenate(flights: Sequence[Flight]) -> Flight:
     stats = dict(first.stats)
     if all("latency_ms" in f.stats for f in flights):
         stats["latency_ms"] = [v for f in flights for v in f.stats["latency_ms"]]
-    for name in ("failures", "estimates", "planned_v"):
+    for name in ("failures", "fallbacks", "fallback_steps", "estimates", "planned_v"):
         if name in stats:
             parts = [f.stats.get(name) for f in flights]
             if any(part is None for part in parts):
@@ -158,8 +160,11 @@ def fly(
     for name in ("latency_ms", "feedback_ms"):
         if hasattr(controller, name):
             stats[name] = list(getattr(controller, name))
-    if hasattr(controller, "failures"):
-        stats["failures"] = controller.failures.tolist()
+    for name in ("failures", "fallbacks"):
+        if hasattr(controller, name):
+            stats[name] = getattr(controller, name).tolist()
+    if getattr(controller, "fallback_steps", None):  # per run and control step: (R, T-1)
+        stats["fallback_steps"] = torch.stack(controller.fallback_steps, dim=1)
     for name in ("estimates", "planned_v"):  # per run and control step: (R, T-1, k)
         history = getattr(controller, name, None)
         if history:

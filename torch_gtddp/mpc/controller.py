@@ -11,8 +11,15 @@ the disturbance estimate as a known input, which makes the tracking offset-free:
 one on the task's acceleration rows (`torch_gtddp.mpc.estimator`), or, for a model with a
 wind input, the wind itself (`torch_gtddp.mpc.wind_estimator`).
 
-Failure is per run: a run whose solve is not finite, or leaves ``max_state``, keeps flying
-its last policy, shifted, and is counted in ``failures``; the other runs are unaffected.
+Where the horizon game has no saddle point the step is the DDP step: a run whose game
+iteration reports a knot where Theta_vv is not negative definite (Remark 2 clamped it; under
+``regularization="adaptive"`` even after mu_v was raised), or is not finite, or leaves
+``max_state``, flies instead that step's real-time iteration of the same horizon problem with
+the maximiser removed (v held at 0, `torch_gtddp.mpc.rti.ddp_iteration`), and is counted in
+``fallbacks``; with `solve` (``iterations=None``, the continuous method), a run whose status is
+no saddle point or diverged is solved again as DDP. Only a run whose DDP step fails as well
+keeps flying its last policy, shifted, and is counted in ``failures``. The fallbacks are
+computed for those runs alone, so the other runs are unaffected.
 """
 
 from __future__ import annotations
@@ -22,13 +29,14 @@ import math
 import time
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
+from torch_gtddp.core.problem import Problem
 from torch_gtddp.core.result import SolveResult, Status
 from torch_gtddp.core.trajectory import Trajectory
 from torch_gtddp.mpc.estimator import DisturbanceEstimator, EstimatorOptions
 from torch_gtddp.mpc.options import MPCOptions
-from torch_gtddp.mpc.rti import MultipleShooting, advance, uses_numba
+from torch_gtddp.mpc.rti import MultipleShooting, advance, ddp_iteration, uses_numba
 from torch_gtddp.mpc.target import SteadyTarget
 from torch_gtddp.mpc.task import Task, horizon_problem
 from torch_gtddp.mpc.wind_estimator import WindEstimator
@@ -42,6 +50,12 @@ class MPCController:
     Call `reset` with the runs' first measured states, then `control` once per control
     step, at the task's rate (t advancing by ``task.dt``).
 
+    Where a run's horizon game has no saddle point at some knot (or its iteration is not
+    finite, or leaves max_state), that run's step is the DDP step of the same horizon, the
+    maximiser removed (v = 0), counted in ``fallbacks``; the other runs are computed as if it
+    did not exist. Only where the DDP step fails too does the run keep its last plan
+    (``failures``). See the module docstring.
+
     ``estimator``: a ready estimate (an object with ``enters`` ("rates" or "wind"),
     ``estimate`` (R, n_d), ``reset(t0)`` and ``update(x_before, u, x_after, t_before)``, such
     as `torch_gtddp.mpc.wind_estimator.KnownWind`) in place of the one ``options.estimator``
@@ -54,8 +68,13 @@ class MPCController:
         gains: (R, S, m_u + m_v, n) its feedback gains K, rows [u, v].
         estimate: (R, n_d) the disturbance estimate (the wind [m/s] for a wind estimate), or
             None without an estimator.
-        failures: (R,) solves that kept the last policy (a non-finite pass or a state
-            beyond max_state).
+        fallbacks: (R,) solves that flew the DDP step, the maximiser removed, because the
+            horizon game had no saddle point (or its iteration was not finite, or left
+            max_state).
+        fallback_steps: (R,) bool per control step: True where the solution the step
+            started to fly (solved at it; for the first step, at `reset`) is such a DDP step.
+        failures: (R,) solves that kept the last policy (the game's and the DDP step's pass
+            not finite, or their states beyond max_state).
         latency_ms: the wall time of each solve step (shift, iterations, first control).
         feedback_ms: the time from a measurement to its control at the solve steps when the
             solution is already there (the feedback law alone): the floor of the latency
@@ -107,6 +126,9 @@ class MPCController:
         self.gains: Tensor | None = None
         self._result: SolveResult | None = None
         self.failures = torch.zeros(runs, dtype=torch.long)
+        self.fallbacks = torch.zeros(runs, dtype=torch.long)
+        self.fallback_steps: list[Tensor] = []
+        self._fell_back: Tensor | None = None
         self.latency_ms: list[float] = []
         self.feedback_ms: list[float] = []
         self.estimates: list[Tensor] = []
@@ -123,6 +145,8 @@ class MPCController:
         from the task's reference, with ``options.first_iterations``."""
         x = self._states(x)
         self.failures.zero_()
+        self.fallbacks.zero_()
+        self.fallback_steps.clear()
         self.latency_ms.clear()
         self.feedback_ms.clear()
         self.estimates.clear()
@@ -168,6 +192,8 @@ class MPCController:
         if self._estimator is not None:
             self.estimates.append(self.estimate.clone())
         self.planned_v.append(self.nominal.v[:, index].clone())
+        fell_back, self._fell_back = self._fell_back, None
+        self.fallback_steps.append(torch.zeros(self.runs, dtype=torch.bool) if fell_back is None else fell_back)
         self._last = (t, x, u)
         return u
 
@@ -240,10 +266,12 @@ class MPCController:
         self._solved_at = t
         kept, kept_gains = self.nominal, self.gains
         if self.continuous or iterations is None:
-            nominal, gains, ok = self._solve_by_solver(iterations, first)
+            nominal, gains, ok, fell_back = self._solve_by_solver(iterations, first)
         else:
-            nominal, gains, ok = self._real_time_iterations(x, iterations)
-        # A run whose iteration failed flies its last policy on.
+            nominal, gains, ok, fell_back = self._real_time_iterations(x, iterations)
+        self.fallbacks += fell_back.long()
+        self._fell_back = fell_back
+        # A run whose iteration failed, game and DDP step alike, flies its last policy on.
         keep = ~ok
         self.failures += keep.long()
         if bool(keep.any()):
@@ -251,11 +279,15 @@ class MPCController:
             gains = torch.where(keep[:, None, None, None], kept_gains, gains)
         self.nominal, self.gains = nominal, gains
 
-    def _real_time_iterations(self, x: Tensor, iterations: int) -> tuple[Trajectory, Tensor, Tensor]:
+    def _real_time_iterations(self, x: Tensor, iterations: int) -> tuple[Trajectory, Tensor, Tensor, Tensor]:
         """``iterations`` full steps of `torch_gtddp.mpc.rti` from the solution; the first closes the
-        gap to the measured states ``x``. Returns the new solution, its gains and which runs stayed sane."""
+        gap to the measured states ``x``. A run whose game lost its saddle point at some knot, or did
+        not stay sane, takes the same steps of the DDP problem instead (`_ddp_iterations`).
+        Returns the new solution, its gains, which runs stayed sane and which fell back (R,)."""
         problem, options = self.horizon.problem, self.options.solver
-        nominal, gains, ok = self.nominal, self.gains, torch.ones(self.runs, dtype=torch.bool)
+        start, ok = self.nominal, torch.ones(self.runs, dtype=torch.bool)
+        nominal, gains, saddle = start, self.gains, torch.ones(self.runs, dtype=torch.bool)
+        mu_u = self._mu[0].clone()  # the step's, for a fallback
         everyone = torch.arange(self.runs)
         for it in range(iterations):
             if options.regularization == "adaptive":
@@ -267,14 +299,42 @@ class MPCController:
             new = advance(nominal, policy, dx0, options.gamma, self._numba)
             sane = policy.finite & new.is_sane(options.max_state)
             ok &= sane
+            saddle &= policy.no_saddle == 0
             if options.regularization == "adaptive":
                 relax_after_step(*self._mu, everyone, sane, torch.full_like(self._mu[0], options.gamma), options)
             nominal, gains = new, policy.K
+        fell_back = torch.zeros(self.runs, dtype=torch.bool)
+        fall = (~(ok & saddle)).nonzero().flatten() if problem.m_v else everyone[:0]
+        if fall.numel():
+            ddp, ddp_gains, ddp_ok = self._ddp_iterations(start.select(fall), x[fall], iterations, fall, mu_u[fall])
+            nominal = nominal.scatter(fall, ddp)
+            gains = gains.clone()
+            gains[fall] = ddp_gains
+            ok[fall], fell_back[fall] = ddp_ok, ddp_ok
+        return nominal, gains, ok, fell_back
+
+    def _ddp_iterations(self, start: Trajectory, x: Tensor, iterations: int, members: Tensor,
+                        mu_u: Tensor) -> tuple[Trajectory, Tensor, Tensor]:
+        """The runs ``members`` (F,): ``iterations`` steps of the horizon's DDP problem
+        (`torch_gtddp.mpc.rti.ddp_iteration`) from their shifted solution ``start`` and measured
+        states ``x`` (F, n), under the step's mu_u (F,) where the regularisation is adaptive.
+        Returns their new solution (v = 0), its gains (v rows 0) and which stayed sane (F,)."""
+        problem, options = self.horizon.problem, self.options.solver
+        params = None if problem.params is None else problem.params[members]
+        damping = (mu_u, torch.zeros_like(mu_u)) if options.regularization == "adaptive" else None
+        nominal, ok = start, torch.ones(members.numel(), dtype=torch.bool)
+        for it in range(iterations):
+            dx0 = self.task.difference(x, nominal.x[:, 0]) if it == 0 else torch.zeros_like(x)
+            nominal, gains, finite = ddp_iteration(problem, nominal, params, options, damping, dx0, self._numba)
+            ok &= finite & nominal.is_sane(options.max_state)
         return nominal, gains, ok
 
-    def _solve_by_solver(self, iterations: int | None, first: bool) -> tuple[Trajectory, Tensor, Tensor]:
+    def _solve_by_solver(self, iterations: int | None, first: bool) -> tuple[Trajectory, Tensor, Tensor, Tensor]:
         """`solve` on the horizon: from the first guess's controls, or warm-started from the solution
-        (tracked from the measured states by its gains). Returns as `_real_time_iterations`."""
+        (tracked from the measured states by its gains). A run whose status is no saddle point or
+        diverged, or whose returned trajectory has knots without one (`SolveResult.no_saddle_knots`,
+        the game's own, without the adaptive regularisation), is solved again as DDP (`_ddp_solve`).
+        Returns as `_real_time_iterations`."""
         problem, options = self.horizon.problem, self.options.solver
         if iterations is not None:
             options = dataclasses.replace(options, max_iter=iterations)
@@ -288,8 +348,34 @@ class MPCController:
             result = solve(problem, options=options, warm_start=warm)
         self._result = result
         ok = torch.tensor([s is not Status.DIVERGED for s in result.status])
-        return (Trajectory(result.x, result.u, result.v, self.nominal.bounds),
-                torch.cat([result.K_u, result.K_v], dim=-2), ok)
+        nominal = Trajectory(result.x, result.u, result.v, self.nominal.bounds)
+        gains = torch.cat([result.K_u, result.K_v], dim=-2)
+        fell_back = torch.zeros(self.runs, dtype=torch.bool)
+        lost = torch.tensor([s in (Status.NO_SADDLE_POINT, Status.DIVERGED) for s in result.status])
+        fall = ((lost | (result.no_saddle_knots.cpu() > 0)) & (problem.m_v > 0)).nonzero().flatten()
+        if fall.numel():
+            ddp = self._ddp_solve(fall, options)
+            part = nominal.select(fall)
+            nominal = nominal.scatter(fall, Trajectory(ddp.x, ddp.u, torch.zeros_like(part.v), part.bounds))
+            gains = gains.clone()
+            gains[fall] = torch.cat([ddp.K_u, torch.zeros_like(gains[fall, :, problem.m_u:])], dim=-2)
+            done = torch.tensor([s is not Status.DIVERGED for s in ddp.status])
+            ok[fall], fell_back[fall] = done, done
+        return nominal, gains, ok, fell_back
+
+    def _ddp_solve(self, members: Tensor, options) -> SolveResult:
+        """`solve` of the horizon's DDP problem (the maximiser removed, v held at 0, m_v = 0) for the
+        runs ``members``, from the solution's controls u (its v dropped)."""
+        problem = self.horizon.problem
+        ddp = Problem(
+            dynamics=_VHeldAtZero(problem.dynamics, problem.m_v),
+            running_cost=_VHeldAtZero(problem.running_cost, problem.m_v), terminal_cost=problem.terminal_cost,
+            n=problem.n, m_u=problem.m_u, m_v=0, t_f=problem.t_f, dt=problem.dt, x0=problem.x0[members],
+            u_init=self.nominal.u[members, :self.steps].contiguous(),
+            params=None if problem.params is None else problem.params[members], batched=problem.batched,
+            u_bounds=None if problem.u_bounds is None else tuple(b[members] for b in problem.u_bounds),
+        )
+        return solve(ddp, options=options)
 
     @staticmethod
     def _step_size(old: Trajectory, new: Trajectory) -> Tensor:
@@ -299,3 +385,22 @@ class MPCController:
         dc = (c_new - c_old).abs().amax(1) / (1 + c_old.abs().amax(1))
         dx = (new.x - old.x).flatten(1).abs().amax(1) / (1 + old.x.flatten(1).abs().amax(1))
         return torch.nan_to_num(torch.maximum(dc, dx), nan=math.inf)
+
+
+class _VHeldAtZero(nn.Module):
+    """``f(x, u, 0_{m_v}, t, *p)``: a horizon function of the game (dynamics or running cost) as
+    the DDP problem's, given an empty v; the dynamics' own Jacobians passed on, F_v empty."""
+
+    def __init__(self, fn, m_v: int):
+        super().__init__()
+        self.fn, self.m_v = fn, m_v
+        self.time_invariant = bool(getattr(fn, "time_invariant", False))
+        own = getattr(fn, "jacobians", None)
+        if callable(own):
+            self.jacobians = lambda x, u, v, t, *p: own(x, u, self._zeros(u), t, *p)[:2] + (v.new_zeros(*x.shape, 0),)
+
+    def _zeros(self, u: Tensor) -> Tensor:
+        return torch.zeros(*u.shape[:-1], self.m_v, dtype=u.dtype, device=u.device)
+
+    def forward(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor, *p: Tensor) -> Tensor:
+        return self.fn(x, u, self._zeros(u), t, *p)

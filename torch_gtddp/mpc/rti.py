@@ -18,6 +18,9 @@ numba kernels on the CPU without control bounds (`torch_gtddp.mpc.kernels`, abou
 faster at B = 1 than the same arithmetic in eager PyTorch) and in PyTorch otherwise (bounds,
 CUDA, or ``kernel="torch"``). Near the optimum of a horizon one iteration is a Newton step of
 the game, so from a shifted solution the iterate converges over the control steps.
+
+`ddp_iteration` is the same iteration of the horizon's DDP problem, the maximiser removed
+(v held at 0): the step a controller falls back to where the game has no saddle point.
 """
 
 from __future__ import annotations
@@ -120,6 +123,15 @@ def uses_numba(kernel: str, problem: Problem, options: SolverOptions) -> bool:
     return True
 
 
+def without_maximiser(linearization: Linearization, n: int, m_u: int) -> Linearization:
+    """The local problem with the maximiser removed (m_v = 0): the step map's columns [A, B_u]
+    and the cost blocks of z = [x, u] only, so that v stays at its nominal. Shapes as
+    `Linearization`'s with m = m_u."""
+    lin, z = linearization, n + m_u
+    return Linearization(lin.F[..., :z], lin.defects, lin.cost_grad[..., :z], lin.cost_hess[..., :z, :z], lin.V_x,
+                         lin.V_xx)
+
+
 def _numpy(t: Tensor):
     return t.detach().cpu().numpy()
 
@@ -174,6 +186,36 @@ def advance(nominal: Trajectory, policy: Policy, dx0: Tensor, gamma: float, numb
         dx, dc = linear_rollout(F[..., :n], F[..., n:], policy.l, policy.K, dx0, gamma, defects, box)
     c = c_bar + dc
     return Trajectory(nominal.x + dx, c[..., :m_u], c[..., m_u:], nominal.bounds)
+
+
+def ddp_iteration(
+    problem: Problem,
+    nominal: Trajectory,
+    params: Tensor | None,
+    options: SolverOptions,
+    damping: tuple[Tensor, Tensor] | None,
+    dx0: Tensor,
+    numba: bool,
+) -> tuple[Trajectory, Tensor, Tensor]:
+    """One real-time iteration of ``problem``'s DDP problem, the game with the maximiser removed
+    (v held at 0), from ``nominal`` (x (B, N+1, n), u (B, N, m_u); its v is replaced by 0):
+    `linearize` at v = 0, `without_maximiser`, `backward` with m_v = 0 (u's box only) and
+    `advance` with dv = 0 from dx_0 = ``dx0`` (B, n). ``params`` (B, P) and ``damping`` (mu_u,
+    mu_v) (B,) are the members'; mu_v has no rows to act on.
+
+    Returns the new nominal (v = 0, ``nominal``'s bounds), its gains K (B, N, m_u + m_v, n)
+    with zero v rows, and (B,) where the pass was finite. With ``options.compile`` a batch of
+    a size not seen before compiles once more (`torch_gtddp.discrete.compiled`).
+    """
+    n, m_u, m_v = problem.n, problem.m_u, problem.m_v
+    held = Trajectory(nominal.x, nominal.u, torch.zeros_like(nominal.v), nominal.bounds)
+    lin = without_maximiser(linearize(problem, held, params, options), n, m_u)
+    bounds = None if nominal.bounds is None else tuple(b[:, :m_u] for b in nominal.bounds)
+    alone = Trajectory(nominal.x, nominal.u, nominal.v[..., :0], bounds)
+    policy = backward(problem, alone, lin, options, damping, numba)
+    new = advance(alone, policy, dx0, options.gamma, numba)
+    gains = torch.cat([policy.K, policy.K.new_zeros(*policy.K.shape[:-2], m_v, n)], dim=-2)
+    return Trajectory(new.x, new.u, torch.zeros_like(nominal.v), nominal.bounds), gains, policy.finite
 
 
 class MultipleShooting:
