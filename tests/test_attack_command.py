@@ -46,3 +46,22 @@ def test_the_box_centre_is_the_case_flown_in_its_mean_wind():
     assert float(costs[0]) == pytest.approx(float(reference.rmse[0]), rel=1e-6)
     assert float(costs[1]) != pytest.approx(float(costs[0]), rel=1e-3)  # the wind reached the truth
     assert target.flights == 1
+
+
+def test_the_wrench_attack_flies_the_offline_policy_in_the_model_it_was_solved_on():
+    from torch_gtddp.flight.attack import wrench_target
+    from torch_gtddp.flight.cases import policy_solve, reference_positions, sample_times
+
+    case = FlightCase(path="figure8", controller="policy", adversary=False, duration=0.3, start_error=0.0, max_iter=5)
+    target = wrench_target(case, 0.5, 0.01, 3)
+    # At the box's centre the truth is the solver's own step: the flight replays the solve.
+    solved = policy_solve(case).x[0]
+    flown = target.flight(torch.zeros(1, 3, 4, dtype=torch.float64)).x[0]
+    assert torch.allclose(flown, solved, rtol=0, atol=1e-12)
+    planned = ((solved[:, :3] - reference_positions(case, sample_times(case))) ** 2).sum(-1).mean().sqrt()
+    nominal = target.evaluate(torch.zeros(1, 3, 4, dtype=torch.float64))
+    assert float(nominal[0]) == pytest.approx(float(planned), rel=1e-9)
+    pushed = target.differentiable_cost(torch.ones(1, 3, 4, dtype=torch.float64))
+    assert float(pushed[0]) > float(nominal[0])
+    with pytest.raises(ValueError, match="policy"):
+        wrench_target(FlightCase(path="hover", controller="se3", duration=0.3), 0.5, 0.01, 3)

@@ -5,7 +5,8 @@ The case's controller and truth are built for as many runs as a generation has c
 all from the case's first start, and each run flies the mean wind plus its candidate's
 deviation (`DisturbanceBox`: pieces over the flight, within the budget per axis). The cost is
 each run's position RMSE against the path; a run that crashes is NaN (the searches count it
-as the worst outcome).
+as the worst outcome). `wrench_target` is the same case's offline policy in our analytic
+model against a disturbance wrench, where the gradient search applies too.
 """
 
 from __future__ import annotations
@@ -16,8 +17,22 @@ import torch
 from torch import Tensor
 
 from torch_gtddp.attack.disturbance import DisturbanceBox
-from torch_gtddp.flight.cases import FlightCase, build_controller, build_truth, reference_positions, start_states
+from torch_gtddp.attack.targets import PolicyRolloutTarget
+from torch_gtddp.feedback_policy import FeedbackPolicy
+from torch_gtddp.flight.cases import (
+    VEHICLE,
+    FlightCase,
+    build_controller,
+    build_truth,
+    policy_solve,
+    reference_positions,
+    sample_times,
+    start_states,
+)
 from torch_gtddp.flight.runner import Flight, fly
+from torch_gtddp.flight.truths import TorchTruth
+from torch_gtddp.models.quadrotor import QuadrotorDynamics, wrapped_difference
+from torch_gtddp.models.vehicles import vehicle_params
 
 
 def flight_box(case: FlightCase, budget: float | tuple[float, float, float], pieces: int) -> DisturbanceBox:
@@ -75,3 +90,28 @@ class FlightCaseTarget:
         """(R,) each candidate's position RMSE [m] (NaN: crashed)."""
         flight = self.flight(z)
         return torch.where(flight.crashed, torch.full_like(flight.rmse, float("nan")), flight.rmse)
+
+
+def wrench_target(case: FlightCase, force: float, moment: float, pieces: int) -> PolicyRolloutTarget:
+    """An offline policy case (``controller="policy"``) in our analytic quadrotor, written in torch,
+    against a disturbance wrench added to its input: thrust within +- ``force`` N and each
+    moment within +- ``moment`` N m (the control channel of eq. 44, the game's own), as
+    ``pieces`` pieces. The truth steps the model as the solver does (its integrator, one step
+    per control step), so the gradient search runs through the flight; the cost is the position
+    RMSE against the path, differentiable."""
+    if case.controller != "policy":
+        raise ValueError(f"case: the wrench attack flies an offline policy (controller='policy'), got "
+                         f"{case.controller!r}")
+    model = QuadrotorDynamics(vehicle_params(VEHICLE))
+    truth = TorchTruth(lambda x, u, d, t: model(x, u, d), integrator=vehicle_params(VEHICLE).stable_integrator(case.dt),
+                       name="analytic quadrotor, wrench disturbance")
+    steps = int(round(case.flight_time / case.dt))
+    box = DisturbanceBox((0.0,) * 4, (float(force),) + (float(moment),) * 3, pieces=pieces, samples=steps)
+    target = reference_positions(case, sample_times(case))
+
+    def rmse(x: Tensor, command: Tensor) -> Tensor:
+        return ((x[..., :3] - target.to(x)) ** 2).sum(-1).mean(-1).sqrt()
+
+    x0 = start_states(dataclasses.replace(case, runs=1))[0]
+    return PolicyRolloutTarget(truth, FeedbackPolicy.from_result(policy_solve(case), 0), x0, box, 1.0 / case.dt, rmse,
+                               wrap=lambda dx: wrapped_difference(dx, torch.zeros_like(dx)))
