@@ -27,7 +27,7 @@ def plot_disturbance(box: DisturbanceBox, z: list, rate: float, path: Path, axis
         for edge in (box.center[i] - box.half_width[i], box.center[i] + box.half_width[i]):
             ax.axhline(edge, color="k", ls="--", lw=0.8)
         ax.axhline(box.center[i], color="0.6", lw=0.8, label="box centre")
-        ax.set_ylabel(f"{axis_names[i]} [{unit}]")
+        ax.set_ylabel(f"{axis_names[i]} [{unit}]" if unit else axis_names[i])
     axes[0, 0].legend(loc="upper right", fontsize=8)
     axes[-1, 0].set_xlabel("t [s]")
     fig.tight_layout()

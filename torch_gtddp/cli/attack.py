@@ -5,7 +5,10 @@ its maximiser boxed with --box) in the Euler pendulum against a torque of at mos
 N m, one piece per knot; the gradient search runs through the rollout, the best response on
 the model seeds the cross-entropy search. ``attack figure8`` (or any flight path) flies the
 case's controller (MPC, an offline policy or SE3) in rotorpy in a mean wind (--wind-vector)
-against the wind's deviation of at most --budget m/s per axis, as --pieces pieces. Both write
+against the wind's deviation of at most --budget m/s per axis, as --pieces pieces; with
+--wrench F M an offline policy (--controller policy) flies our analytic model instead, against
+a disturbance wrench of at most F N of thrust and M N m per moment (the game's own channel),
+where the gradient search runs through the flight too. All write
 attack.json (the worst cost, the disturbance found, every search's progress), disturbance.png,
 flight.png and progress.png to --out.
 """
@@ -34,8 +37,9 @@ def register(commands: argparse._SubParsersAction) -> None:
                             description=__doc__)
     a.add_argument("target", help="pendulum, or a flight path (figure8, inclined_circle, hover)")
     a.add_argument("--out", type=Path, required=True, help="folder for attack.json and the PNGs")
-    a.add_argument("--budget", type=float, required=True,
-                   help="the disturbance's half-width per axis: N m (pendulum), m/s of wind (flights)")
+    a.add_argument("--budget", type=float, default=None,
+                   help="the disturbance's half-width per axis: N m (pendulum), m/s of wind (flights); not with "
+                        "--wrench")
     a.add_argument("--no-adversary", action="store_true", help="attack DDP's controller instead of GT-DDP's")
     a.add_argument("--Rv", type=float, default=None, help="the game's R_v (pendulum default 1; flights: fly's)")
     a.add_argument("--box", action="store_true", help="pendulum: GT-DDP's maximiser boxed to the budget")
@@ -45,13 +49,16 @@ def register(commands: argparse._SubParsersAction) -> None:
     a.add_argument("--truth", default="rotorpy-batched", help="flights: rotorpy-batched, rotorpy or model")
     a.add_argument("--wind-vector", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar="V",
                    help="flights: the mean wind X Y Z [m/s], the box's centre")
+    a.add_argument("--wrench", type=float, nargs=2, default=None, metavar=("F", "M"),
+                   help="flights, --controller policy: attack in the analytic model with a wrench of at most F N "
+                        "(thrust) and M N m (each moment) instead of the wind")
     a.add_argument("--duration", type=float, default=None, help="flights: flight time [s] (default one period)")
     a.add_argument("--pieces", type=int, default=None,
                    help="pieces of the disturbance over the flight (pendulum: one per knot; flights: 20)")
     a.add_argument("--population", type=int, default=None, help="cross-entropy candidates a generation")
     a.add_argument("--generations", type=int, default=None, help="cross-entropy generations at most")
     a.add_argument("--draws", type=int, default=None, help="random draws in the box (pendulum 1000, flights 64)")
-    a.add_argument("--restarts", type=int, default=8, help="pendulum: gradient-search restarts (0: none)")
+    a.add_argument("--restarts", type=int, default=8, help="pendulum, --wrench: gradient-search restarts (0: none)")
     a.add_argument("--seed", type=int, default=0, help="seed of the searches")
     a.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     a.set_defaults(run=run)
@@ -86,18 +93,25 @@ def _pendulum(args) -> tuple:
 
 
 def _flight(args) -> tuple:
-    from torch_gtddp.flight.attack import FlightCaseTarget, flight_box
+    from torch_gtddp.flight.attack import FlightCaseTarget, flight_box, wrench_target
     from torch_gtddp.flight.cases import FlightCase, reference_positions
     from torch_gtddp.flight.rotorpy_bridge import Wind
 
     case = FlightCase(path=args.target, controller=args.controller, adversary=not args.no_adversary, R_v=args.Rv,
                       truth=args.truth, wind=Wind("constant", tuple(args.wind_vector)), duration=args.duration,
                       dt=0.01 if args.dt is None else args.dt, start_error=0.0, seed=args.seed)
-    target = FlightCaseTarget(case, flight_box(case, args.budget, 20 if args.pieces is None else args.pieces))
+    pieces = 20 if args.pieces is None else args.pieces
+    if args.wrench is not None:
+        target = wrench_target(case, *args.wrench, pieces)
+        axes, unit = ("thrust [N]", "roll moment [N m]", "pitch moment [N m]", "yaw moment [N m]"), ""
+    else:
+        target = FlightCaseTarget(case, flight_box(case, args.budget, pieces))
+        axes, unit = ("wind x", "wind y", "wind z"), "m/s"
     options = AttackOptions(search=SearchOptions(population=args.population or 32, generations=args.generations or 10,
                                                  seed=args.seed),
-                            draws=64 if args.draws is None else args.draws, draw_batch=64, restarts=0)
-    describe = dict(controller=case.label, unit="m/s", axes=("wind x", "wind y", "wind z"), rows=(0, 1, 2),
+                            draws=64 if args.draws is None else args.draws, draw_batch=64,
+                            restarts=args.restarts if args.wrench is not None else 0, steps=40)
+    describe = dict(controller=case.label, unit=unit, axes=axes, rows=(0, 1, 2),
                     names=("x [m]", "y [m]", "z [m]"), reference=lambda t: reference_positions(case, t))
     return target, options, None, describe
 
@@ -107,6 +121,13 @@ def run(args: argparse.Namespace) -> int:
     clash = [p for p in planned if p.exists()]
     if clash and not args.overwrite:
         print(f"error: would overwrite {', '.join(map(str, clash))}; pass --overwrite", file=sys.stderr)
+        return 2
+    if args.target == "pendulum" and args.wrench is not None:
+        print("error: --wrench: the pendulum's disturbance is a torque; pass --budget", file=sys.stderr)
+        return 2
+    if (args.budget is None) == (args.wrench is None or args.target == "pendulum"):
+        print("error: --budget: expected a budget (or --wrench F M for a flight's policy), got "
+              + ("none" if args.budget is None else "both"), file=sys.stderr)
         return 2
     try:
         target, options, start, describe = (_pendulum if args.target == "pendulum" else _flight)(args)
