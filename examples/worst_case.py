@@ -95,12 +95,23 @@ def quadrotor_table(report: dict) -> str:
 
 
 def pareto(points: dict[str, tuple[float, float]], xlabel: str, ylabel: str, path: Path) -> None:
-    fig, ax = plt.subplots(figsize=(6, 4.5))
-    for i, (label, (x, y)) in enumerate(points.items()):
-        ax.plot(x, y, "o", color=f"C{i % 10}", label=label)
+    """One point per controller; GT-DDP's families (free, boxed, MPC) joined in R_v order."""
+    fig, ax = plt.subplots(figsize=(7, 5))
+    families: dict[str, list] = {}
+    for label, (x, y) in points.items():
+        family = "GT-DDP, box" if label.endswith(", box") else label.split(" R_v=")[0]
+        families.setdefault(family, []).append((label, x, y))
+    for i, (family, members) in enumerate(families.items()):
+        xs, ys = [m[1] for m in members], [m[2] for m in members]
+        ax.plot(xs, ys, "o-" if len(members) > 1 else "s", color=f"C{i % 10}", label=family)
+        for label, x, y in members:
+            if " R_v=" in label:
+                ax.annotate(label.split(" R_v=")[1].replace(", box", ""), (x, y), fontsize=7,
+                            textcoords="offset points", xytext=(4, 3))
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
-    ax.legend(fontsize=7)
+    ax.set_title("labels: R_v", fontsize=8)
+    ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
