@@ -9,7 +9,9 @@ torque in |d| <= 5 N m from 8 starts, the degradation paired with DDP's. The qua
 figure-eight in rotorpy's batched vehicle in a mean wind of 4.4 m/s on y, the wind's deviation
 inside +-2 m/s per axis as 20 pieces over the flight; for each controller the still-air RMSE,
 the RMSE in the mean wind, the mean and worst of random draws inside the box, and the worst
-case the cross-entropy search finds (seeded with the draws' worst). Writes pendulum.json,
+case the cross-entropy search finds (seeded with the draws' worst). The controllers: SE3, the
+offline DDP and GT-DDP policies, DDP-MPC and GT-DDP-MPC over R_v with the generic estimate,
+and DDP-MPC and the budgeted wind game (in the attack's box) with the wind estimate. Writes pendulum.json,
 quadrotor.json, pendulum_pareto.png and quadrotor_pareto.png, and prints the tables.
 """
 
@@ -40,6 +42,7 @@ MEAN_WIND = (0.0, 4.4, 0.0)
 BUDGET = 2.0
 PIECES = 20
 MPC_R_V = (20.0, 10.0, 5.0)  # the control-channel game's R_v in units of R_u (20: the path's default)
+WIND_GAME_R_V = (10.0,)  # the wind game's R_v [per (m/s)^2], its box the attack's
 
 
 def quadrotor_cases(duration: float) -> dict[str, FlightCase]:
@@ -51,10 +54,19 @@ def quadrotor_cases(duration: float) -> dict[str, FlightCase]:
              "DDP-MPC": FlightCase(controller="mpc", adversary=False, **common)}
     for R_v in MPC_R_V:
         cases[f"GT-DDP-MPC R_v={R_v:g}"] = FlightCase(controller="mpc", adversary=True, R_v=R_v, **common)
+    # The game in the attack's own channel: the wind, estimated through the analytic model with
+    # rotorpy's drag, the maximiser the wind's deviation from the estimate in the attack's box.
+    # (R_v on the wind; at R_v = 1 one real-time iteration a step is not safe: docs/limitations.md.)
+    cases["DDP-MPC (wind estimate)"] = FlightCase(controller="mpc", adversary=False, estimator="wind", **common)
+    for R_v in WIND_GAME_R_V:
+        cases[f"GT-DDP-MPC wind game R_v={R_v:g}"] = FlightCase(controller="mpc", adversary=True, R_v=R_v,
+                                                               estimator="wind", wind_budget=BUDGET, **common)
     return cases
 
 
-def run_quadrotor(duration: float, options: AttackOptions, only: list[str] | None) -> dict:
+def run_quadrotor(duration: float, options: AttackOptions, only: list[str] | None, path: Path) -> dict:
+    """Each controller's attack in turn; the report rewritten to ``path`` after each, so that a
+    long study keeps what it has measured."""
     report = {"settings": {"mean_wind": MEAN_WIND, "budget": BUDGET, "pieces": PIECES, "duration": duration,
                            "attack": dataclasses.asdict(options)}, "controllers": {}}
     for label, case in quadrotor_cases(duration).items():
@@ -75,20 +87,21 @@ def run_quadrotor(duration: float, options: AttackOptions, only: list[str] | Non
             "worst_rmse": attack["worst_cost"], "worst_crashed": attack["crashed"], "worst_z": attack["worst_z"],
             "cross_entropy": {k: attack["cross_entropy"][k] for k in ("best", "mean", "evaluations")},
             "failures": target.failures, "fallbacks": target.fallbacks, "wall_time_s": time.perf_counter() - started}
+        path.write_text(json.dumps(report, indent=2))
         print(f"{label}: {json.dumps({k: v for k, v in report['controllers'][label].items() if k.endswith('rmse')})}",
               flush=True)
     return report
 
 
 def quadrotor_table(report: dict) -> str:
-    lines = [f"{'controller':<22}{'still air':>11}{'mean wind':>11}{'random mean':>13}{'random worst':>14}"
+    lines = [f"{'controller':<34}{'still air':>11}{'mean wind':>11}{'random mean':>13}{'random worst':>14}"
              f"{'worst case':>12}{'fallbacks':>11}"]
 
     def cm(value):
         return "crashed" if value is None else f"{100 * value:.2f} cm"
 
     for label, row in report["controllers"].items():
-        lines.append(f"{label:<22}{cm(row['still_air_rmse']):>11}{cm(row['mean_wind_rmse']):>11}"
+        lines.append(f"{label:<34}{cm(row['still_air_rmse']):>11}{cm(row['mean_wind_rmse']):>11}"
                      f"{cm(row['random_mean_rmse']):>13}{cm(row['random_worst_rmse']):>14}"
                      f"{cm(row['worst_rmse']):>12}{row['fallbacks']:>11}")
     return "\n".join(lines)
@@ -147,7 +160,7 @@ def main(argv=None) -> int:
             options = AttackOptions(search=SearchOptions(population=args.population, generations=args.generations,
                                                          patience=3), draws=args.draws, draw_batch=args.draws,
                                     restarts=0)
-            report = run_quadrotor(args.duration, options, args.controllers)
+            report = run_quadrotor(args.duration, options, args.controllers, path)
             print(quadrotor_table(report))
             points = {c: (100 * r["random_mean_rmse"], 100 * r["worst_rmse"]) for c, r in report["controllers"].items()
                       if r["worst_rmse"] is not None and r["random_mean_rmse"] is not None}

@@ -2,8 +2,9 @@
 
 A learned model (`torch_gtddp.training.model.LearnedQuadrotorDynamics`) can take the
 maximiser in the control channel (v (4,) adds to u, the paper's eq. 44) or as the wind
-(v (3,) is the wind velocity [m/s, world], for a model trained with wind input); the
-analytic model only in the control channel.
+(v (3,) is the wind velocity [m/s, world], for a model trained with wind input), and so can
+the analytic model with rotorpy's aerodynamics (`torch_gtddp.models.aero_quadrotor`, which
+always takes the wind); the drag-free analytic model only in the control channel.
 """
 
 from __future__ import annotations
@@ -75,7 +76,7 @@ class WindInputDynamics(nn.Module):
 
 def wind_input_dynamics(model: nn.Module, adversary: bool) -> WindInputDynamics | None:
     """``model`` (as `quadrotor_dynamics` returns it) with the wind as an explicit input, for a
-    wind estimate; None for a model that does not take the wind (the analytic one, or a
+    wind estimate; None for a model that does not take the wind (the drag-free analytic one, or a
     learned one trained without wind input)."""
     config = getattr(model, "config", None)
     if not getattr(config, "wind_input", False) or not hasattr(model, "state_derivative"):
@@ -87,7 +88,8 @@ def with_adversary_kind(model: nn.Module, kind: str) -> nn.Module:
     """``model`` with its maximiser in the channel ``kind`` ("control": v (4,) adds to u; "wind":
     v (3,) is the wind velocity [m/s, world]).
 
-    A learned model (``training.model.LearnedQuadrotorDynamics``) carries the channel in its
+    A learned model (``training.model.LearnedQuadrotorDynamics``) or the analytic model with
+    aerodynamics (``models.aero_quadrotor.AeroQuadrotorDynamics``) carries the channel in its
     frozen config; a copy with the config replaced is returned when the channel differs (its
     ``forward`` reads ``config.adversary``). Any other model is taken as a control-channel one.
 
@@ -101,7 +103,7 @@ def with_adversary_kind(model: nn.Module, kind: str) -> nn.Module:
         if kind == "wind":
             raise ValueError(
                 f"adversary_kind: 'wind' needs a model with a wind input (a learned model trained with "
-                f"wind_input=True), got {type(model).__name__}"
+                f"wind_input=True, or AeroQuadrotorDynamics), got {type(model).__name__}"
             )
         return model
     if config.adversary == kind:
@@ -110,6 +112,17 @@ def with_adversary_kind(model: nn.Module, kind: str) -> nn.Module:
         raise ValueError("adversary_kind: 'wind' needs a model trained with wind_input=True, got wind_input=False")
     other = copy.deepcopy(model)
     other.config = dataclasses.replace(config, adversary=kind)
+    return other
+
+
+def with_fixed_wind(model: nn.Module, wind: Tensor | tuple[float, float, float]) -> nn.Module:
+    """A copy of a wind-input ``model`` whose ``wind`` buffer (3,) [m/s, world] is ``wind``: the
+    fixed wind its "control" channel flies in."""
+    wind = torch.as_tensor(wind, dtype=model.wind.dtype, device=model.wind.device)
+    if tuple(wind.shape) != (3,) or not torch.isfinite(wind).all():
+        raise ValueError(f"wind: expected a finite (3,) vector, got shape {tuple(wind.shape)}")
+    other = copy.deepcopy(model)
+    other.wind.copy_(wind)
     return other
 
 
@@ -142,8 +155,8 @@ def quadrotor_dynamics(
         raise ValueError(f"adversary_kind: expected one of {ADVERSARY_KINDS}, got {adversary_kind!r}")
     if model is None:
         if adversary_kind == "wind":
-            raise ValueError("adversary_kind: 'wind' needs a model with a wind input (pass model=), "
-                             "the analytic model has none")
+            raise ValueError("adversary_kind: 'wind' needs a model with a wind input (pass model=, e.g. "
+                             "models.aero_quadrotor.AeroQuadrotorDynamics), the drag-free analytic model has none")
         return QuadrotorDynamics(vehicle_params(vehicle), **analytic_options)
     if not callable(model):
         raise ValueError(f"model: expected a dynamics module F(x, u, v, t), got {type(model).__name__}")

@@ -330,6 +330,7 @@ def figure8_problem(
     device: str | torch.device = "cpu",
     vehicle: str = "rotorpy-hummingbird",
     model: nn.Module | None = None,
+    v_bounds: tuple | None = None,
 ) -> Problem:
     """The figure-eight tracking game on a vehicle's analytic model or on a given (learned) model.
 
@@ -348,7 +349,8 @@ def figure8_problem(
             worst-case wind over 2 s is ~0.03 m/s).
         adversary: False removes the maximiser (m_v = 0): DDP.
         adversary_kind: "control" (v (4,) adds to u, eq. 44) or "wind" (v (3,) is the wind
-            velocity; a learned model with wind input only).
+            velocity; a model with a wind input only: a learned one trained with it, or
+            ``models.aero_quadrotor.AeroQuadrotorDynamics``).
         batch: B members starting on the path with position errors evenly spaced on the y
             axis over [-spread/2, spread/2] m (B = 1: no error).
         spread: width of that line [m].
@@ -359,7 +361,11 @@ def figure8_problem(
         vehicle: a name of ``torch_gtddp.models.vehicles.VEHICLES``; the target and, without
             ``model``, the dynamics come from its analytic model.
         model: the dynamics ``F(x, u, v, t)`` to solve on, e.g. a loaded learned model
-            (``training.checkpoint.load_model``); None: ``QuadrotorDynamics`` of the vehicle.
+            (``training.checkpoint.load_model``) or the analytic model with rotorpy's drag
+            (``AeroQuadrotorDynamics``); None: ``QuadrotorDynamics`` of the vehicle.
+        v_bounds: the maximiser's box (lower, upper), in its channel's units: (thrust [N],
+            three moments [N m]) in the control channel, the wind [m/s] in the wind channel;
+            None: unbounded (the quadratic penalty R_v alone).
 
     Returns:
         a Problem with n = 16, m_u = 4, m_v = 4 (control), 3 (wind) or 0 (no adversary),
@@ -401,6 +407,7 @@ def figure8_problem(
         x0=x0,
         u_init=u_init,
         batched=game.batched,
+        v_bounds=v_bounds,
     )
 
 
@@ -431,7 +438,9 @@ def figure8_task(
     also gives the task its ``wind`` (the model with the wind as an input, fitted to the
     velocity rows 6-8), for an estimate of the wind itself; with ``adversary_kind="wind"`` the
     maximiser is then the wind's deviation from that estimate, and ``v_bounds`` (lower, upper)
-    its box (a budget of b m/s per axis: ``((-b,) * 3, (b,) * 3)``).
+    its box (a budget of b m/s per axis: ``((-b,) * 3, (b,) * 3)``). In the control channel
+    ``v_bounds`` boxes v in the input's units: f N of thrust and m N m of each moment is
+    ``((-f, -m, -m, -m), (f, m, m, m))``.
     """
     require_positive("duration", duration)
     game = _tracking_game(path, omega, duration, dt, R_u, R_v, adversary, adversary_kind, vehicle, model, dtype,

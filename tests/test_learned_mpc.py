@@ -66,7 +66,8 @@ def test_fly_with_the_wind_estimate_and_the_budgeted_wind_game_reports_both(tmp_
 
 
 @pytest.mark.parametrize(("argv", "named"), [
-    (["fly", "figure8", "--estimator", "wind"], "--estimator: 'wind' needs a learned model with a wind input"),
+    (["fly", "figure8", "--estimator", "wind", "--wind-budget", "1", "--no-adversary"],
+     "--wind-budget: the budgeted wind game needs"),
     (["fly", "figure8", "--wind-budget", "1"], "--wind-budget: the budgeted wind game needs"),
     (["fly", "figure8", "--estimator", "psychic"], "invalid choice"),
 ])

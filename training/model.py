@@ -32,12 +32,12 @@ continuous.
 
 from __future__ import annotations
 
-import copy
 from dataclasses import asdict, dataclass
 
 import torch
 from torch import Tensor, nn
 
+from torch_gtddp.models.adversary import with_fixed_wind
 from torch_gtddp.models.quadrotor import (
     BODY_RATES,
     EULER,
@@ -223,12 +223,7 @@ class LearnedQuadrotorDynamics(nn.Module):
         """
         if not self.config.wind_input:
             raise ValueError("wind: this model has no wind input (wind_input=False); a fixed wind would be ignored")
-        wind = torch.as_tensor(wind, dtype=self.wind.dtype, device=self.wind.device)
-        if tuple(wind.shape) != (WIND_DIM,) or not torch.isfinite(wind).all():
-            raise ValueError(f"wind: expected a finite (3,) vector, got shape {tuple(wind.shape)}")
-        other = copy.deepcopy(self)
-        other.wind.copy_(wind)
-        return other
+        return with_fixed_wind(self, wind)
 
     # ------------------------------------------------------------------ dynamics
     def features(self, x: Tensor, u_in: Tensor, wind: Tensor) -> Tensor:

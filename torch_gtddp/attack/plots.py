@@ -1,18 +1,20 @@
-"""Figures of one attack: the worst disturbance over time, the attacked flight beside the
-nominal one, and each search's progress."""
+"""Figures of one attack: the worst disturbance, the attacked and nominal flights, the progress."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import torch
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import torch  # noqa: E402
+from torch_gtddp.attack.disturbance import DisturbanceBox
+from torch_gtddp.flight.runner import Flight
 
-from torch_gtddp.attack.disturbance import DisturbanceBox  # noqa: E402
-from torch_gtddp.flight.runner import Flight  # noqa: E402
+
+def _subplots(*grid, figsize, **layout):
+    """A figure and its axes, without pyplot: the caller's matplotlib backend is left alone."""
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(*grid, **layout)
 
 
 def plot_disturbance(box: DisturbanceBox, z: list, rate: float, path: Path, axis_names: tuple[str, ...],
@@ -20,7 +22,7 @@ def plot_disturbance(box: DisturbanceBox, z: list, rate: float, path: Path, axis
     """The worst disturbance per axis against time, with the box's edges."""
     series = box.series(torch.tensor([z], dtype=torch.float64))[0]
     t = torch.arange(box.samples + 1, dtype=torch.float64) / rate
-    fig, axes = plt.subplots(box.axes, 1, figsize=(7, 1.8 * box.axes + 0.6), sharex=True, squeeze=False)
+    fig, axes = _subplots(box.axes, 1, figsize=(7, 1.8 * box.axes + 0.6), sharex=True, squeeze=False)
     for i, ax in enumerate(axes[:, 0]):
         values = torch.cat([series[:, i], series[-1:, i]])
         ax.step(t, values, where="post", color="C3", label="worst case found")
@@ -32,13 +34,12 @@ def plot_disturbance(box: DisturbanceBox, z: list, rate: float, path: Path, axis
     axes[-1, 0].set_xlabel("t [s]")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def plot_flights(nominal: Flight, attacked: Flight, path: Path, rows: tuple[int, ...], names: tuple[str, ...],
                  reference=None) -> None:
     """The tracked rows of the nominal and the attacked flight against time (and the reference)."""
-    fig, axes = plt.subplots(len(rows), 1, figsize=(7, 1.8 * len(rows) + 0.6), sharex=True, squeeze=False)
+    fig, axes = _subplots(len(rows), 1, figsize=(7, 1.8 * len(rows) + 0.6), sharex=True, squeeze=False)
     target = None if reference is None else torch.as_tensor(reference(nominal.t), dtype=torch.float64)
     for i, (row, ax) in enumerate(zip(rows, axes[:, 0])):
         if target is not None:
@@ -50,12 +51,11 @@ def plot_flights(nominal: Flight, attacked: Flight, path: Path, rows: tuple[int,
     axes[-1, 0].set_xlabel("t [s]")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def plot_progress(report: dict, path: Path) -> None:
     """Best cost so far per generation (cross-entropy), per step (gradient), and the random draws' worst."""
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig, ax = _subplots(figsize=(6, 3.5))
     ce = report["cross_entropy"]
     ax.plot(range(1, len(ce["best"]) + 1), ce["best"], "o-", color="C3", label="cross-entropy (per generation)")
     if "gradient" in report:
@@ -72,4 +72,3 @@ def plot_progress(report: dict, path: Path) -> None:
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)

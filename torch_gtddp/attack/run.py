@@ -1,5 +1,7 @@
-"""One controller's worst case: random draws, the cross-entropy search and (where the target is
-differentiable) the gradient search, against one target, as a JSON-ready report.
+"""One controller's worst case by random draws, cross-entropy and gradient searches, as a report.
+
+The draws, the cross-entropy search and (where the target is differentiable) the gradient
+search run against one target; the report is JSON-ready.
 
 The order is fixed: the random draws first (the baseline, and the mean cost under random
 disturbances of the budget's size), then the gradient search where available, then the

@@ -1,16 +1,16 @@
 """`python -m torch_gtddp attack pendulum|PATH`: a controller's worst case inside a disturbance budget.
 
 ``attack pendulum`` flies a solved swing-up policy (DDP with --no-adversary, GT-DDP at --Rv,
-its maximiser boxed with --box) in the Euler pendulum against a torque of at most --budget
-N m, one piece per knot; the gradient search runs through the rollout, the best response on
-the model seeds the cross-entropy search. ``attack figure8`` (or any flight path) flies the
-case's controller (MPC, an offline policy or SE3) in rotorpy in a mean wind (--wind-vector)
-against the wind's deviation of at most --budget m/s per axis, as --pieces pieces; with
---wrench F M an offline policy (--controller policy) flies our analytic model instead, against
-a disturbance wrench of at most F N of thrust and M N m per moment (the game's own channel),
-where the gradient search runs through the flight too. All write
-attack.json (the worst cost, the disturbance found, every search's progress), disturbance.png,
-flight.png and progress.png to --out.
+its maximiser boxed with --box) in the Euler pendulum against a torque of at most --budget N m,
+one piece per knot; the gradient search runs through the rollout, and the best response on the
+model is flown as one more candidate. ``attack figure8`` (or any flight path) flies the case's
+controller (MPC, with --estimator and the wind game's --wind-budget, an offline policy or SE3)
+in rotorpy in a mean wind (--wind-vector) against the wind's deviation of at most --budget m/s
+per axis, as --pieces pieces; with --wrench F M an offline policy (--controller policy) flies
+our analytic model instead, against a disturbance wrench of at most F N of thrust and M N m per
+moment (the game's own channel), where the gradient search runs through the flight too. All
+write attack.json (the worst cost, the disturbance found, every search's progress),
+disturbance.png, flight.png and progress.png to --out.
 """
 
 from __future__ import annotations
@@ -47,6 +47,10 @@ def register(commands: argparse._SubParsersAction) -> None:
     a.add_argument("--start", type=float, default=math.pi, help="pendulum: the initial angle [rad]")
     a.add_argument("--controller", default="mpc", help="flights: mpc, policy or se3")
     a.add_argument("--truth", default="rotorpy-batched", help="flights: rotorpy-batched, rotorpy or model")
+    a.add_argument("--estimator", default="generic", help="flights, --controller mpc: the disturbance estimate "
+                   "(generic, wind, known-wind or off; fly's --estimator)")
+    a.add_argument("--wind-budget", type=float, default=None, metavar="B",
+                   help="flights: GT-DDP-MPC's wind game in a box of B m/s per axis (with --estimator wind)")
     a.add_argument("--wind-vector", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar="V",
                    help="flights: the mean wind X Y Z [m/s], the box's centre")
     a.add_argument("--wrench", type=float, nargs=2, default=None, metavar=("F", "M"),
@@ -98,6 +102,7 @@ def _flight(args) -> tuple:
     from torch_gtddp.flight.rotorpy_bridge import Wind
 
     case = FlightCase(path=args.target, controller=args.controller, adversary=not args.no_adversary, R_v=args.Rv,
+                      estimator=args.estimator, wind_budget=args.wind_budget,
                       truth=args.truth, wind=Wind("constant", tuple(args.wind_vector)), duration=args.duration,
                       dt=0.01 if args.dt is None else args.dt, start_error=0.0, seed=args.seed)
     pieces = 20 if args.pieces is None else args.pieces

@@ -51,7 +51,8 @@ def register(commands: argparse._SubParsersAction) -> None:
     f.add_argument("--iterations", type=int, default=1, help="MPC iterations per solve (0: to convergence)")
     f.add_argument("--estimator", choices=("on",) + ESTIMATORS, default="generic",
                    help="the MPC's disturbance estimate: generic (on: on the accelerations), wind (the wind through "
-                        "the --model's wind input), known-wind (the truth's wind, a reference) or off")
+                        "the planning model's wind input: the --model's, or without --model the analytic model with "
+                        "rotorpy's drag), known-wind (the truth's wind, a reference) or off")
     f.add_argument("--bandwidth", type=float, default=FlightCase.bandwidth,
                    help="the generic estimate's corner [rad/s]")
     f.add_argument("--wind-process-noise", type=float, default=FlightCase.wind_process_noise,
@@ -60,7 +61,11 @@ def register(commands: argparse._SubParsersAction) -> None:
                    help="the wind estimate's acceleration noise density [m/s^2 per sqrt(Hz)]")
     f.add_argument("--wind-budget", type=float, default=None, metavar="B",
                    help="GT-DDP against the wind: the maximiser is the wind's deviation from the estimate, in a "
-                        "box of B m/s per axis (needs --estimator wind and a wind-input --model)")
+                        "box of B m/s per axis (needs --estimator wind or known-wind; without --model it plans on "
+                        "the analytic model with rotorpy's drag)")
+    f.add_argument("--control-budget", type=float, nargs=2, default=None, metavar=("F", "M"),
+                   help="GT-DDP in the control channel with the maximiser in a box: F N of thrust and M N m of "
+                        "each moment (--controller mpc or policy)")
     f.add_argument("--model", default=None, help="plan on a learned model (a train checkpoint)")
     f.add_argument("--compile", action="store_true",
                    help="the MPC's derivatives through torch.compile (a one-off compile, then faster steps)")
@@ -119,6 +124,7 @@ def build_case(args: argparse.Namespace) -> FlightCase:
                           estimator="generic" if args.estimator == "on" else args.estimator,
                           bandwidth=args.bandwidth, wind_process_noise=args.wind_process_noise,
                           wind_measurement_noise=args.wind_measurement_noise, wind_budget=args.wind_budget,
+                          control_budget=None if args.control_budget is None else tuple(args.control_budget),
                           compile=args.compile, model=args.model,
                           truth=args.truth, wind=wind, mass_scale=args.mass_scale, sling=args.sling, runs=args.runs,
                           seed=args.seed, start_error=args.start_error, duration=args.duration, dt=args.dt)
@@ -160,7 +166,22 @@ def flight_report(flight, case: FlightCase) -> dict:
         report["wind_estimate"] = {**wind_estimate_error(flight), "lag_s": wind_estimate_lag(flight)}
         if case.wind_budget is not None:
             report["worst_case_wind"] = worst_case_summary(flight, case.wind_budget)
+    if case.control_budget is not None and "planned_v" in flight.stats:
+        report["worst_case_control"] = control_worst_case(flight, case.control_budget)
     return report
+
+
+def control_worst_case(flight, budget: tuple[float, float]) -> dict:
+    """The control-channel game's planned worst case over the runs that did not crash: the largest
+    |v| in thrust [N] and in the moments [N m], and the fraction of steps with a component on the box."""
+    planned = flight.stats["planned_v"].numpy()[~flight.crashed.numpy()]
+    force, moment = np.abs(planned[..., 0]), np.abs(planned[..., 1:]).max(-1, initial=0.0)
+    box = np.asarray((budget[0],) + (budget[1],) * 3)
+    on_box = (np.abs(planned) >= box * (1 - 1e-9)) & (box > 0)
+    return {"budget_N": budget[0], "budget_N_m": budget[1],
+            "max_force_N": float(force.max()) if force.size else None,
+            "max_moment_N_m": float(moment.max()) if moment.size else None,
+            "on_box_fraction": float(on_box.any(-1).mean()) if on_box.size else None}
 
 
 def planned_outputs(case: FlightCase) -> tuple[str, ...]:
@@ -208,6 +229,11 @@ def run(args: argparse.Namespace) -> int:
         worst = report["worst_case_wind"]
         print(f"worst-case wind: up to {worst['max_m_s']:.2f} m/s from the estimate (mean {worst['mean_m_s']:.2f}), "
               f"on the {worst['budget_m_s']:g} m/s box at {100 * worst['on_box_fraction']:.0f} % of the steps")
+    if report.get("worst_case_control", {}).get("max_force_N") is not None:
+        worst = report["worst_case_control"]
+        print(f"worst-case input: up to {worst['max_force_N']:.3g} N of the {worst['budget_N']:g} N thrust budget and "
+              f"{worst['max_moment_N_m']:.3g} N m of the {worst['budget_N_m']:g} N m moment budget, on the box at "
+              f"{100 * worst['on_box_fraction']:.0f} % of the steps")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2))

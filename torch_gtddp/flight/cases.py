@@ -24,6 +24,7 @@ from torch_gtddp.flight.rotorpy_bridge import Wind, wind_series
 from torch_gtddp.flight.runner import Flight, fly
 from torch_gtddp.flight.truths import BatchedRotorpyTruth, RotorpyTruth, quadrotor_model_truth
 from torch_gtddp.models.adversary import quadrotor_dynamics
+from torch_gtddp.models.aero_quadrotor import AeroModelConfig, AeroQuadrotorDynamics
 from torch_gtddp.models.figure8 import PATHS, figure8_problem, figure8_task
 from torch_gtddp.models.payload import SlingLoad
 from torch_gtddp.models.quadrotor import QuadrotorDynamics
@@ -36,6 +37,7 @@ CONTROLLERS = ("mpc", "policy", "se3")
 # The MPC's disturbance estimate: a generic one on the accelerations, the wind through a
 # wind-input model, the truth's own wind (a reference), or none.
 ESTIMATORS = ("generic", "wind", "known-wind", "off")
+WIND_ESTIMATORS = ("wind", "known-wind")
 TRUTHS = ("rotorpy", "rotorpy-batched", "model")
 VEHICLE = "rotorpy-hummingbird"
 
@@ -55,16 +57,21 @@ class FlightCase:
         horizon, resolve_every, iterations: the MPC's (`MPCOptions`).
         estimator: the MPC's disturbance estimate (with its steady target): "generic" (on the
             accelerations, corner ``bandwidth`` [rad/s]; True means it), "wind" (the wind
-            through the learned model's wind input, `WindEstimatorOptions` with
+            through the planning model's wind input, `WindEstimatorOptions` with
             ``wind_process_noise`` and ``wind_measurement_noise``), "known-wind" (the truth's
             wind fed as the estimate: what a perfect wind estimate gives) or "off" (False).
-        wind_budget: the wind game (GT-DDP only, a wind-input model and a wind estimate): the
-            maximiser is the wind's deviation from the estimate, inside a box of this many m/s
-            per axis; None: the control-channel game.
+        wind_budget: the wind game (GT-DDP only, with a wind estimate): the maximiser is the
+            wind's deviation from the estimate, inside a box of this many m/s per axis; None:
+            the control-channel game.
+        control_budget: (f [N], m [N m]): the control-channel game (GT-DDP, "mpc" or "policy")
+            with the maximiser v, which adds to the wrench deviation u, inside the box
+            |v_thrust| <= f, |v_moment_i| <= m; None: unbounded (R_v's penalty alone).
         compile: the MPC's derivatives, recursion and rollouts through torch.compile
             (`SolverOptions.compile`): a one-off compile of tens of seconds, then a learned
             model's step several times faster.
-        model: a learned model to plan on (a ``train`` checkpoint); None: the analytic model.
+        model: a learned model to plan on (a ``train`` checkpoint); None: the analytic model,
+            with rotorpy's aerodynamics in the wind (`AeroQuadrotorDynamics`) where the MPC
+            estimates or is given the wind (estimator "wind" or "known-wind"; `planning_model`).
         truth: "rotorpy-batched" (rotorpy's BatchedMultirotor, dopri5), "rotorpy" (its
             Multirotor run by run, RK45) or "model" (our analytic model, RK4).
         wind: the wind of every run (gusts differ per run).
@@ -92,6 +99,7 @@ class FlightCase:
     wind_process_noise: float = WindEstimatorOptions().process_noise
     wind_measurement_noise: float = WindEstimatorOptions().measurement_noise
     wind_budget: float | None = None
+    control_budget: tuple[float, float] | None = None
     compile: bool = False
     model: str | None = None
     truth: str = "rotorpy-batched"
@@ -127,19 +135,27 @@ class FlightCase:
             object.__setattr__(self, "estimator", "generic" if self.estimator else "off")
         if self.estimator not in ESTIMATORS:
             raise ValueError(f"estimator: expected one of {ESTIMATORS} (or a bool), got {self.estimator!r}")
-        if self.estimator in ("wind", "known-wind") and self.controller == "mpc" and self.model is None:
-            raise ValueError(f"estimator: {self.estimator!r} needs a learned model with a wind input (model=...), "
-                             f"got model=None")
         if self.wind_budget is not None:
-            if not (isinstance(self.wind_budget, (int, float)) and math.isfinite(self.wind_budget)
-                    and self.wind_budget >= 0):
+            if not _is_budget(self.wind_budget):
                 raise ValueError(f"wind_budget: expected a finite number >= 0 [m/s], got {self.wind_budget!r}")
-            if self.controller != "mpc" or not self.adversary or self.estimator not in ("wind", "known-wind"):
+            if self.controller != "mpc" or not self.adversary or self.estimator not in WIND_ESTIMATORS:
                 raise ValueError("wind_budget: the budgeted wind game needs controller='mpc', adversary=True and "
                                  "estimator='wind' or 'known-wind'")
-            if self.compile:
-                raise ValueError("compile: the budgeted wind game's box is solved by active-set iterations, which "
-                                 "torch.compile cannot fuse; pass compile=False with wind_budget")
+        if self.control_budget is not None:
+            budget = self.control_budget
+            if not (isinstance(budget, (tuple, list)) and len(budget) == 2 and all(map(_is_budget, budget))):
+                raise ValueError(f"control_budget: expected (force [N], moment [N m]), two finite numbers >= 0, "
+                                 f"got {budget!r}")
+            object.__setattr__(self, "control_budget", tuple(float(b) for b in budget))
+            if self.controller not in ("mpc", "policy") or not self.adversary:
+                raise ValueError("control_budget: the budgeted control-channel game needs controller='mpc' or "
+                                 "'policy' and adversary=True")
+            if self.wind_budget is not None:
+                raise ValueError("control_budget: the game has one channel; pass wind_budget or control_budget, "
+                                 "not both")
+        if self.compile and (self.wind_budget is not None or self.control_budget is not None):
+            raise ValueError("compile: a budgeted game's box is solved by active-set iterations, which "
+                             "torch.compile cannot fuse; pass compile=False with wind_budget or control_budget")
         for name in ("start_error", "mass_scale", "dt", "horizon", "bandwidth", "wind_process_noise",
                      "wind_measurement_noise"):
             value = getattr(self, name)
@@ -160,17 +176,45 @@ class FlightCase:
         return self.dt * math.floor(period(omega) / self.dt + 1e-9)
 
     @property
+    def planning_model(self) -> str:
+        """What the controller plans on: "learned" (``model``), "analytic-aero" (the analytic
+        model with rotorpy's aerodynamics, for an MPC with a wind estimate and no ``model``)
+        or "analytic" (the drag-free analytic model)."""
+        if self.model is not None:
+            return "learned"
+        if self.controller == "mpc" and self.estimator in WIND_ESTIMATORS:
+            return "analytic-aero"
+        return "analytic"
+
+    @property
+    def v_bounds(self) -> tuple | None:
+        """The maximiser's box (lower, upper) of the budgeted game, in its channel's units; None without."""
+        if self.wind_budget is not None:
+            return (-self.wind_budget,) * 3, (self.wind_budget,) * 3
+        if self.control_budget is not None:
+            f, m = self.control_budget
+            return (-f, -m, -m, -m), (f, m, m, m)
+        return None
+
+    @property
     def label(self) -> str:
         """A short name of the controller: "SE3", "DDP policy", "GT-DDP-MPC (estimate)", ..."""
         if self.controller == "se3":
             return "SE3"
         player = "GT-DDP" if self.adversary else "DDP"
+        control = "" if self.control_budget is None else \
+            f"control budget {self.control_budget[0]:g} N, {self.control_budget[1]:g} N m"
         if self.controller == "policy":
-            return f"{player} policy"
+            return f"{player} policy" + (f" ({control})" if control else "")
         estimate = {"generic": "estimate", "wind": "wind estimate", "known-wind": "known wind",
                     "off": "no estimate"}[self.estimator]
         budget = "" if self.wind_budget is None else f", wind budget {self.wind_budget:g} m/s"
+        budget += f", {control}" if control else ""
         return f"{player}-MPC ({estimate}{budget})"
+
+
+def _is_budget(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value >= 0
 
 
 def reference_positions(case: FlightCase, times: Tensor) -> Tensor:
@@ -204,6 +248,14 @@ def _planning_model(path: str | None):
     return load_model(path)
 
 
+def planning_dynamics(case: FlightCase):
+    """The model the case's controller plans on (`FlightCase.planning_model`): the learned one
+    loaded, `AeroQuadrotorDynamics` of the vehicle, or None (the analytic model)."""
+    if case.planning_model == "analytic-aero":
+        return AeroQuadrotorDynamics(AeroModelConfig(vehicle=VEHICLE))
+    return _planning_model(case.model)
+
+
 def check_planning_model(case: FlightCase) -> None:
     """Load the case's learned model and check that its controller can plan on it, before any
     flight: a ValueError (or FileNotFoundError) names the file or the model's kind (and a wind
@@ -225,13 +277,14 @@ def sample_times(case: FlightCase) -> Tensor:
 
 @functools.lru_cache(maxsize=16)
 def solved_policy(path: str, adversary: bool, R_v: float, model: str | None, dt: float, t_f: float,
-                  max_iter: int | None = None) -> SolveResult:
+                  max_iter: int | None = None, v_bounds: tuple | None = None) -> SolveResult:
     """The offline solve a "policy" case flies: the path's tracking game (DDP with ``adversary``
-    False) over [0, t_f] from on the path, with the registry's settings; kept for the process,
-    so that the cases of a study that fly one policy solve it once."""
+    False) over [0, t_f] from on the path, with the registry's settings and the maximiser's box
+    ``v_bounds`` (None: unbounded); kept for the process, so that the cases of a study that fly
+    one policy solve it once."""
     spec = PROBLEMS["figure8"]
     problem = figure8_problem(path=path, dt=dt, t_f=t_f, adversary=adversary, R_v=R_v, vehicle=VEHICLE,
-                              model=None if model is None else _planning_model(model))
+                              model=None if model is None else _planning_model(model), v_bounds=v_bounds)
     overrides = {"integrator": vehicle_params(VEHICLE).stable_integrator(dt)}
     if max_iter is not None:
         overrides["max_iter"] = max_iter
@@ -253,11 +306,10 @@ def build_controller(cases: list[FlightCase], winds: Tensor | None = None):
         name = " + ".join(sorted({c.label for c in cases}))
         return quadrotor_policy_controller(FeedbackPolicy.concatenate(policies).take(rows), mixer, name=name)
     integrator = vehicle_params(VEHICLE).stable_integrator(case.dt)
-    budget = case.wind_budget
     task = figure8_task(path=case.path, duration=case.flight_time + case.horizon + 4 * case.dt, dt=case.dt,
                         adversary=case.adversary, R_v=game_weight(case), vehicle=VEHICLE,
-                        model=_planning_model(case.model), adversary_kind="control" if budget is None else "wind",
-                        v_bounds=None if budget is None else ((-budget,) * 3, (budget,) * 3))
+                        model=planning_dynamics(case), adversary_kind="control" if case.wind_budget is None else "wind",
+                        v_bounds=case.v_bounds)
     estimators = {"generic": EstimatorOptions(bandwidth=case.bandwidth),
                   "wind": WindEstimatorOptions(process_noise=case.wind_process_noise,
                                                measurement_noise=case.wind_measurement_noise),
@@ -299,7 +351,7 @@ def fly_case(case: FlightCase, *, progress: bool = False) -> Flight:
 # wind, and the mass where the truth takes one per run) and, for an offline policy, the policy
 # each run flies (one row of a concatenated policy).
 PER_RUN_FIELDS = ("wind", "start_error", "runs", "seed", "first_run")
-PER_RUN_POLICY_FIELDS = ("adversary", "R_v", "model", "max_iter")
+PER_RUN_POLICY_FIELDS = ("adversary", "R_v", "model", "max_iter", "control_budget")
 
 
 def batch_key(case: FlightCase) -> dict:
@@ -360,7 +412,7 @@ def game_weight(case: FlightCase) -> float:
 def policy_solve(case: FlightCase) -> SolveResult:
     """The offline solve a "policy" case flies (`solved_policy`, kept for the process)."""
     return solved_policy(case.path, case.adversary, game_weight(case), case.model, case.dt, case.flight_time,
-                         case.max_iter)
+                         case.max_iter, case.v_bounds)
 
 
 def case_settings(case: FlightCase) -> dict:
