@@ -65,3 +65,20 @@ def test_the_wrench_attack_flies_the_offline_policy_in_the_model_it_was_solved_o
     assert float(pushed[0]) > float(nominal[0])
     with pytest.raises(ValueError, match="policy"):
         wrench_target(FlightCase(path="hover", controller="se3", duration=0.3), 0.5, 0.01, 3)
+
+
+def test_attack_takes_the_wind_game_in_the_attacks_own_box(tmp_path, capsys):
+    out = tmp_path / "wind_game"
+    args = ["attack", "hover", "--controller", "mpc", "--estimator", "wind", "--wind-budget", "0.5", "--Rv", "10",
+            "--wind-vector", "1", "0", "0", "--budget", "0.5", "--duration", "0.1", "--pieces", "2",
+            "--population", "2", "--generations", "1", "--draws", "2", "--out", str(out)]
+    assert main(args) == 0
+    report = json.loads((out / "attack.json").read_text())
+    assert report["controller"] == "GT-DDP-MPC (wind estimate, wind budget 0.5 m/s)"
+    worst = torch.tensor(report["worst_z"])
+    assert tuple(worst.shape) == (2, 3) and float(worst.abs().max()) <= 1.0
+    assert report["worst_cost"] is not None and report["worst_cost"] > 0
+    capsys.readouterr()
+    bad = args[:5] + ["psychic"] + args[6:-1] + [str(tmp_path / "bad")]
+    assert main(bad) == 2  # the flight case's own refusal, by name
+    assert "estimator: expected one of" in capsys.readouterr().err
