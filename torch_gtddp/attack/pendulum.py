@@ -148,12 +148,14 @@ def run_pendulum_worst_case(settings: PendulumAttackSettings = PendulumAttackSet
 
 def format_table(report: dict) -> str:
     """One line per policy: nominal cost, degradation [95 % CI], its change from DDP's."""
-    lines = [f"{'policy':<20}{'nominal':>10}{'worst':>10}{'degradation [95 % CI]':>30}{'vs DDP':>9}{'nominal +':>11}"]
+    width = 2 + max(len("policy"), *(len(name) for name in report["policies"]))
+    lines = [f"{'policy':<{width}}{'nominal':>10}{'worst':>10}{'degradation [95 % CI]':>30}"
+             f"{'vs DDP':>9}{'nominal +':>11}"]
     for name, entry in report["policies"].items():
         d, runs = entry["degradation"], entry["runs"]
         worst = sum(r["worst_cost"] for r in runs) / len(runs)
         cut = "" if name == DDP else f"{-100 * entry['degradation_reduction']:+.0f} %"
         more = "" if name == DDP else f"{100 * entry['nominal_increase']:+.2f} %"
-        lines.append(f"{name:<20}{entry['nominal_cost']['mean']:>10.4f}{worst:>10.4f}"
+        lines.append(f"{name:<{width}}{entry['nominal_cost']['mean']:>10.4f}{worst:>10.4f}"
                      f"{d['mean']:>12.4f} [{d['ci_low']:.4f}, {d['ci_high']:.4f}]{cut:>9}{more:>11}")
     return "\n".join(lines)
