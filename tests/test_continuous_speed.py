@@ -196,3 +196,19 @@ def test_default_tolerance_keeps_J():
     # The same game solved with the value and state ODEs integrated at rtol 1e-10.
     reference = solve(problem, options=SolverOptions(method="continuous", rtol=1e-10, atol=1e-12))
     assert abs(J - float(reference.cost[0])) <= 1e-6 * abs(float(reference.cost[0])), J
+
+
+@pytest.mark.parametrize("reverse", [False, True])
+def test_a_member_escaping_faster_than_its_limit_is_stopped_and_the_others_finish(reverse):
+    # y' = y^2 from y(0) = y0 escapes at t = 1 / y0: member 0 inside the grid, member 1 not.
+    # Under a limit far above rounding's reach the escaping member drives dopri5's shared
+    # step below rounding; it must be stopped and reported, and member 1 keep its closed form.
+    y0 = torch.tensor([[1.0], [0.1]], dtype=torch.float64)
+    sign = -1.0 if reverse else 1.0  # backward in t is forward in tau = -t
+    field = _Field(lambda t, y: sign * y * y, y0, 1e30)
+    times = torch.linspace(0.0, 2.0, 21, dtype=torch.float64)
+    y = _integrate(field, times, SolverOptions(method="continuous", rtol=1e-8, atol=1e-10), reverse=reverse)
+    path = y.flip(0) if reverse else y  # integration order: y0 first
+    assert field.failed(path.transpose(0, 1)).tolist() == [True, False]
+    tau = times - times[0]
+    torch.testing.assert_close(path[:, 1, 0], 0.1 / (1.0 - 0.1 * tau), rtol=1e-6, atol=0.0)
