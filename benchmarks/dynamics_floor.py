@@ -17,9 +17,9 @@ import sys
 
 import numpy as np
 
-from torch_gtddp.flight.rotorpy_bridge import rotorpy_quad_params
 from torch_gtddp.models.quadrotor import QuadrotorDynamics
 from torch_gtddp.models.vehicles import vehicle_params
+from torch_gtddp.simulator.vehicle import rotorpy_quad_params
 from torch_gtddp.training.dataset import central_differences, flight_tensors
 from torch_gtddp.training.evaluate import one_step_errors
 from torch_gtddp.training.logs import load_logs

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from flight_log_aims import write_ulogs
 
-from torch_gtddp.flight.rotorpy_bridge import rotorpy_quad_params
+from torch_gtddp.simulator.vehicle import rotorpy_quad_params
 from torch_gtddp.training import simulate
 from torch_gtddp.training.logs import load_log
 from torch_gtddp.training.simulate import draw_wind, fly

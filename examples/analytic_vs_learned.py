@@ -30,9 +30,9 @@ import numpy as np
 import torch
 
 from torch_gtddp import SolverOptions, solve
-from torch_gtddp.flight.rotorpy_bridge import Wind
 from torch_gtddp.flight.solutions import fly_solution, realized_cost
 from torch_gtddp.models.figure8 import figure8_position, figure8_problem
+from torch_gtddp.simulator.wind import Wind
 
 VEHICLE = "rotorpy-hummingbird"
 WIND_SPEED = 4.4  # m/s, the paper's 9.8 mph

@@ -46,7 +46,6 @@ from pathlib import Path
 import torch
 
 from torch_gtddp.flight.cases import FlightCase, fly_case
-from torch_gtddp.flight.rotorpy_bridge import Wind
 from torch_gtddp.flight.wind_figures import (
     plot_wind_estimate,
     plot_worst_case_wind,
@@ -55,7 +54,8 @@ from torch_gtddp.flight.wind_figures import (
     worst_case_summary,
 )
 from torch_gtddp.robustness.plots import plot_rmse_by_case
-from torch_gtddp.robustness.statistics import mean_confidence_interval
+from torch_gtddp.simulator.wind import Wind
+from torch_gtddp.statistics import mean_confidence_interval
 from torch_gtddp.sweeps import Axis, SweepSpec, run_sweep
 
 PATHS = ("figure8", "inclined_circle")

@@ -41,9 +41,9 @@ from pathlib import Path
 import torch
 
 from torch_gtddp.flight.cases import FlightCase, fly_case
-from torch_gtddp.flight.rotorpy_bridge import Wind
 from torch_gtddp.robustness.plots import plot_rmse_by_case
-from torch_gtddp.robustness.statistics import mean_confidence_interval
+from torch_gtddp.simulator.wind import Wind
+from torch_gtddp.statistics import mean_confidence_interval
 
 PATHS = ("figure8", "inclined_circle")
 CASES = {

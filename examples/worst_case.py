@@ -35,8 +35,8 @@ from torch_gtddp.attack.run import AttackOptions, run_attack  # noqa: E402
 from torch_gtddp.attack.search import SearchOptions  # noqa: E402
 from torch_gtddp.flight.attack import FlightCaseTarget, flight_box  # noqa: E402
 from torch_gtddp.flight.cases import FlightCase  # noqa: E402
-from torch_gtddp.flight.rotorpy_bridge import Wind  # noqa: E402
-from torch_gtddp.robustness.statistics import mean_confidence_interval  # noqa: E402
+from torch_gtddp.simulator.wind import Wind  # noqa: E402
+from torch_gtddp.statistics import mean_confidence_interval  # noqa: E402
 
 MEAN_WIND = (0.0, 4.4, 0.0)
 BUDGET = 2.0

@@ -11,12 +11,12 @@ import torch
 
 from torch_gtddp.cli import main
 from torch_gtddp.flight.cases import FlightCase, fly_case, policy_solve
-from torch_gtddp.flight.rotorpy_bridge import Wind
 from torch_gtddp.models.adversary import quadrotor_dynamics, with_adversary_kind
 from torch_gtddp.models.aero_quadrotor import AeroModelConfig, AeroQuadrotorDynamics
 from torch_gtddp.models.figure8 import figure8_task
 from torch_gtddp.models.quadrotor import EULER, QuadrotorDynamics, rotation_matrix
 from torch_gtddp.models.vehicles import vehicle_params
+from torch_gtddp.simulator.wind import Wind
 
 VEHICLE = "rotorpy-hummingbird"
 F64 = torch.float64

@@ -8,7 +8,7 @@ import torch
 from torch_gtddp.cli import main
 from torch_gtddp.flight.attack import FlightCaseTarget, flight_box
 from torch_gtddp.flight.cases import FlightCase, fly_case
-from torch_gtddp.flight.rotorpy_bridge import Wind
+from torch_gtddp.simulator.wind import Wind
 
 
 def test_attack_pendulum_writes_its_report_and_refuses_to_overwrite(tmp_path, capsys):

@@ -11,9 +11,9 @@ import torch
 
 from torch_gtddp.cli import evaluate as evaluate_cli
 from torch_gtddp.cli import train as train_cli
-from torch_gtddp.flight.rotorpy_bridge import quaternion_from_euler_zxy
 from torch_gtddp.models.quadrotor import QuadrotorDynamics, rotation_matrix
 from torch_gtddp.models.vehicles import vehicle_params
+from torch_gtddp.quaternions import quaternion_from_euler_zxy
 from torch_gtddp.training.checkpoint import save_model
 from torch_gtddp.training.evaluate import evaluate_models, format_table
 from torch_gtddp.training.logs import FlightLog, save_log

@@ -11,7 +11,8 @@ import torch
 from torch_gtddp import SolverOptions, solve
 from torch_gtddp.core.result import SolveResult
 from torch_gtddp.feedback_policy import FeedbackPolicy
-from torch_gtddp.flight.rotorpy_bridge import Wind, rotorpy_quad_params
+from torch_gtddp.simulator.vehicle import rotorpy_quad_params
+from torch_gtddp.simulator.wind import Wind
 from torch_gtddp.flight.runner import concatenate
 from torch_gtddp.flight.solutions import fly_solution, realized_cost
 from torch_gtddp.flight.truths import BatchedRotorpyTruth, quadrotor_model_truth

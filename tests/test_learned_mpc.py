@@ -13,7 +13,7 @@ from helpers import rotor_drag_model
 
 from torch_gtddp.cli import main
 from torch_gtddp.flight.cases import FlightCase, fly_cases
-from torch_gtddp.flight.rotorpy_bridge import Wind
+from torch_gtddp.simulator.wind import Wind
 from torch_gtddp.training.checkpoint import save_model
 
 VEHICLE = "rotorpy-hummingbird"

@@ -10,8 +10,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from torch_gtddp.flight.rotorpy_bridge import euler_zxy_from_quaternion, quaternion_from_euler_zxy
 from torch_gtddp.models.quadrotor import rotation_matrix
+from torch_gtddp.quaternions import euler_zxy_from_quaternion, quaternion_from_euler_zxy
 from torch_gtddp.training.logs import (
     FlightLog,
     load_log,

@@ -13,7 +13,7 @@ from torch_gtddp.flight.controllers import PolicyController
 from torch_gtddp.flight.runner import fly
 from torch_gtddp.models.pendulum import pendulum_problem
 from torch_gtddp.robustness.pendulum import PendulumRobustnessSettings, pendulum_truth, run_pendulum_experiment
-from torch_gtddp.robustness.statistics import mean_confidence_interval, student_t_quantile
+from torch_gtddp.statistics import mean_confidence_interval, student_t_quantile
 
 F64 = torch.float64
 

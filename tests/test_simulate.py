@@ -12,7 +12,7 @@ import torch
 pytest.importorskip("rotorpy")
 
 from torch_gtddp.cli.simulate import register  # noqa: E402
-from torch_gtddp.flight.rotorpy_bridge import dryden_unit_std  # noqa: E402
+from torch_gtddp.simulator.wind import dryden_unit_std  # noqa: E402
 from torch_gtddp.training.logs import LOG_KEYS, load_log, load_logs  # noqa: E402
 from torch_gtddp.training.simulate import simulate_flights, simulate_to_folder  # noqa: E402
 

@@ -10,7 +10,7 @@ from torch_gtddp.sweeps import run_sweep, spec_from_dict
 
 pytest.importorskip("rotorpy")
 from torch_gtddp.flight.cases import FlightCase, fly_case, start_states  # noqa: E402
-from torch_gtddp.flight.rotorpy_bridge import Wind  # noqa: E402
+from torch_gtddp.simulator.wind import Wind# noqa: E402
 
 SPEC = {
     "name": "flights", "task": "flight", "draws": 3, "seed": 5,

@@ -8,9 +8,9 @@ import pytest
 import torch
 from helpers import rotor_drag_model
 
-from torch_gtddp.flight.rotorpy_bridge import quaternion_from_euler_zxy
 from torch_gtddp.models.quadrotor import QuadrotorDynamics, rotation_matrix
 from torch_gtddp.models.vehicles import vehicle_params
+from torch_gtddp.quaternions import quaternion_from_euler_zxy
 from torch_gtddp.training.checkpoint import FORMAT, load_checkpoint, load_model, save_model
 from torch_gtddp.training.dataset import flight_tensors, one_step_samples, rollout_windows, split_flights
 from torch_gtddp.training.fit import TrainingOptions, train_model

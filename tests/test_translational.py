@@ -16,7 +16,7 @@ from torch_gtddp.cli import evaluate as evaluate_cli
 from torch_gtddp.cli import main
 from torch_gtddp.cli import solve as solve_cli
 from torch_gtddp.cli import train as train_cli
-from torch_gtddp.flight.rotorpy_bridge import quaternion_from_euler_zxy
+from torch_gtddp.quaternions import quaternion_from_euler_zxy
 from torch_gtddp.models.figure8 import figure8_problem
 from torch_gtddp.models.quadrotor import rotation_matrix
 from torch_gtddp.models.quadrotor_flip import quadrotor_flip_problem

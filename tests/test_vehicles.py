@@ -9,9 +9,9 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from torch_gtddp.flight.rotorpy_bridge import euler_zxy_from_quaternion
 from torch_gtddp.models.quadrotor import QuadrotorDynamics, QuadrotorParams, euler_rates
 from torch_gtddp.models.vehicles import VEHICLES, vehicle_params
+from torch_gtddp.quaternions import euler_zxy_from_quaternion
 
 F64 = torch.float64
 

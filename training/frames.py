@@ -19,7 +19,7 @@ import math
 import torch
 from torch import Tensor
 
-from torch_gtddp.flight.rotorpy_bridge import quaternion_product
+from torch_gtddp.quaternions import quaternion_product
 
 WORLD_FRAMES = ("ENU", "NED")
 BODY_FRAMES = ("FLU", "FRD")

@@ -55,7 +55,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torch_gtddp.flight.rotorpy_bridge import euler_zxy_from_quaternion
+from torch_gtddp.quaternions import euler_zxy_from_quaternion
 
 REQUIRED_KEYS = ("t", "pos", "vel", "quat", "body_rates")
 # The keys of a log written by our own simulator (`training.simulate`).

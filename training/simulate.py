@@ -50,15 +50,9 @@ from pathlib import Path
 
 import numpy as np
 
-from torch_gtddp.flight.rotorpy_bridge import (
-    DRYDEN_ALTITUDE,
-    DRYDEN_PRE_RUN,
-    build_wind,
-    rotorpy_modules,
-    rotorpy_quad_params,
-    rotorpy_version,
-)
 from torch_gtddp.models.vehicles import VEHICLES
+from torch_gtddp.simulator.vehicle import rotorpy_modules, rotorpy_quad_params, rotorpy_version
+from torch_gtddp.simulator.wind import DRYDEN_ALTITUDE, DRYDEN_PRE_RUN, build_wind
 from torch_gtddp.training.logs import FlightLog, log_from_arrays, save_log
 
 WIND_KINDS = ("none", "constant", "dryden", "mixed", "windy")

@@ -29,8 +29,8 @@ from torch_gtddp.core.result import SolveResult
 from torch_gtddp.feedback_policy import FeedbackPolicy
 from torch_gtddp.models.pendulum import pendulum_problem
 from torch_gtddp.robustness.pendulum import pendulum_truth, realised_cost
-from torch_gtddp.robustness.statistics import mean_confidence_interval
 from torch_gtddp.solver.solve import solve
+from torch_gtddp.statistics import mean_confidence_interval
 
 DDP = "DDP"
 

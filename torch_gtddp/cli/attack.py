@@ -99,7 +99,7 @@ def _pendulum(args) -> tuple:
 def _flight(args) -> tuple:
     from torch_gtddp.flight.attack import FlightCaseTarget, flight_box, wrench_target
     from torch_gtddp.flight.cases import FlightCase, reference_positions
-    from torch_gtddp.flight.rotorpy_bridge import Wind
+    from torch_gtddp.simulator.wind import Wind
 
     case = FlightCase(path=args.target, controller=args.controller, adversary=not args.no_adversary, R_v=args.Rv,
                       estimator=args.estimator, wind_budget=args.wind_budget,

@@ -20,7 +20,7 @@ from torch_gtddp.flight.cases import (
     fly_case,
     reference_positions,
 )
-from torch_gtddp.flight.rotorpy_bridge import WIND_KINDS, Wind
+from torch_gtddp.simulator.wind import WIND_KINDS, Wind
 from torch_gtddp.flight.wind_figures import (
     plot_wind_estimate,
     plot_worst_case_wind,
@@ -29,7 +29,7 @@ from torch_gtddp.flight.wind_figures import (
     worst_case_summary,
 )
 from torch_gtddp.models.figure8 import PATHS
-from torch_gtddp.robustness.statistics import mean_confidence_interval
+from torch_gtddp.statistics import mean_confidence_interval
 
 OUTPUTS = ("paths.png", "tracking_error.png", "rotor_speeds.png", "latency.png")
 WIND_OUTPUTS = ("wind_estimate.png",)  # with a wind estimate

@@ -1,1 +1,1 @@
-"""Closed-loop flights: controllers, truth simulators, the runner between them, and the bridge to rotorpy."""
+"""Closed-loop flights: controllers, truth simulators, and the runner between them."""

@@ -20,7 +20,7 @@ from torch import Tensor
 from torch_gtddp.core.result import SolveResult
 from torch_gtddp.feedback_policy import FeedbackPolicy
 from torch_gtddp.flight.controllers import MotorCommands, SE3Controller, quadrotor_policy_controller
-from torch_gtddp.flight.rotorpy_bridge import Wind, wind_series
+from torch_gtddp.simulator.wind import Wind, wind_series
 from torch_gtddp.flight.runner import Flight, fly
 from torch_gtddp.flight.truths import BatchedRotorpyTruth, RotorpyTruth, quadrotor_model_truth
 from torch_gtddp.models.adversary import quadrotor_dynamics

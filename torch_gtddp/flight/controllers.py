@@ -24,7 +24,8 @@ from torch import Tensor
 from torch.func import jacfwd, vmap
 
 from torch_gtddp.feedback_policy import FeedbackPolicy
-from torch_gtddp.flight.rotorpy_bridge import rotorpy_modules, rotorpy_quad_params, rotorpy_state
+from torch_gtddp.flight.rotorpy_states import rotorpy_state
+from torch_gtddp.simulator.vehicle import rotorpy_modules, rotorpy_quad_params
 from torch_gtddp.models.quadrotor import QuadrotorDynamics, wrapped_difference
 
 

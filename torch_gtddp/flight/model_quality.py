@@ -14,9 +14,9 @@ import math
 
 import numpy as np
 
-from torch_gtddp.flight.rotorpy_bridge import quaternion_from_euler_zxy
 from torch_gtddp.flight.runner import Flight
 from torch_gtddp.models.vehicles import vehicle_params
+from torch_gtddp.quaternions import quaternion_from_euler_zxy
 from torch_gtddp.training.evaluate import EvaluationOptions, evaluate_models
 from torch_gtddp.training.logs import FlightLog, log_from_arrays
 

@@ -6,7 +6,7 @@ its later samples NaN; the controller's command (`Controller.control`); one step
 with the command and the exogenous input (the wind) held over [t_k, t_k+1).
 
 Determinism: the exogenous inputs are drawn before the flight, per run from its own seed
-(`torch_gtddp.flight.rotorpy_bridge.wind_series`), and every truth and controller treats the
+(`torch_gtddp.simulator.wind.wind_series`), and every truth and controller treats the
 runs independently, so a run depends on its seed and start only: the runs of one call equal
 the same runs in any chunks.
 """

@@ -14,11 +14,11 @@ from torch_gtddp.core.derivatives import evaluate_at_knots, evaluate_over_member
 from torch_gtddp.core.result import SolveResult
 from torch_gtddp.feedback_policy import FeedbackPolicy
 from torch_gtddp.flight.controllers import quadrotor_policy_controller
-from torch_gtddp.flight.rotorpy_bridge import Wind, wind_series
 from torch_gtddp.flight.runner import Flight, fly
 from torch_gtddp.flight.truths import BatchedRotorpyTruth, RotorpyTruth, Truth
 from torch_gtddp.models.quadrotor import QuadrotorDynamics
 from torch_gtddp.models.vehicles import vehicle_params
+from torch_gtddp.simulator.wind import Wind, wind_series
 
 STATE_DIM = 16
 

@@ -24,9 +24,10 @@ import torch
 from torch import Tensor
 
 from torch_gtddp.core.checks import require_choice, require_int
-from torch_gtddp.flight.rotorpy_bridge import our_state, rotorpy_modules, rotorpy_quad_params, rotorpy_state
+from torch_gtddp.flight.rotorpy_states import our_state, rotorpy_state
 from torch_gtddp.models.quadrotor import QuadrotorDynamics
 from torch_gtddp.models.vehicles import vehicle_params
+from torch_gtddp.simulator.vehicle import rotorpy_modules, rotorpy_quad_params
 
 SPEED_LIMIT = 20.0  # m/s per axis, rotorpy's safety_exit
 SPIN_LIMIT = 100.0  # rad/s per axis, rotorpy's safety_exit

@@ -29,8 +29,8 @@ from torch_gtddp.flight.controllers import PolicyController
 from torch_gtddp.flight.runner import fly
 from torch_gtddp.flight.truths import TorchTruth
 from torch_gtddp.models.pendulum import PendulumDynamics, pendulum_problem
-from torch_gtddp.robustness.statistics import mean_confidence_interval
 from torch_gtddp.solver.solve import solve
+from torch_gtddp.statistics import mean_confidence_interval
 
 DDP = "DDP"
 

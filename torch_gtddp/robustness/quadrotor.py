@@ -45,7 +45,7 @@ from torch import Tensor
 
 from torch_gtddp.models.figure8 import PATHS
 from torch_gtddp.models.registry import PROBLEMS
-from torch_gtddp.robustness.statistics import mean_confidence_interval
+from torch_gtddp.statistics import mean_confidence_interval
 from torch_gtddp.sweeps import Axis, SweepSpec, run_sweep
 
 POLICIES = ("DDP", "GT-DDP")

@@ -13,8 +13,8 @@ import numpy as np
 import torch
 
 from torch_gtddp.flight.cases import FlightCase, batch_key, fly_cases, policy_solve, reference_positions
-from torch_gtddp.flight.rotorpy_bridge import Wind
 from torch_gtddp.flight.wind_figures import wind_estimate_error, worst_case_per_run
+from torch_gtddp.simulator.wind import Wind
 from torch_gtddp.sweeps.plan import group_settings
 
 # Each metric's column type in the results table ("positions": run's positions every

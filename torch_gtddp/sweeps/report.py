@@ -12,7 +12,7 @@ import pyarrow as pa
 import torch
 from matplotlib.figure import Figure
 
-from torch_gtddp.robustness.statistics import mean_confidence_interval
+from torch_gtddp.statistics import mean_confidence_interval
 from torch_gtddp.sweeps.spec import SweepSpec
 
 MAX_LINES = 12  # lines per plot; more combinations of the other axes are pooled

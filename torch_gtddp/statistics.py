@@ -31,20 +31,13 @@ def normal_quantile(p: float) -> float:
 
 
 def student_t_quantile(p: float, dof: int) -> float:
-    """The Student t quantile t_{p, dof}, by the Cornish-Fisher expansion in 1/dof
-    (Abramowitz and Stegun 26.7.5); within 1e-4 of the exact value for dof >= 10, which
-    the tests check against scipy."""
+    """The Student t quantile t_{p, dof}, exact (scipy's): the fly command and the studies
+    average a handful of runs, where a series in 1/dof is off (by 11 % at dof = 1)."""
     if dof < 1:
         raise ValueError(f"dof: expected an integer >= 1, got {dof!r}")
-    z = normal_quantile(p)
-    v = float(dof)
-    return (
-        z
-        + (z**3 + z) / (4 * v)
-        + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * v**2)
-        + (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / (384 * v**3)
-        + (79 * z**9 + 776 * z**7 + 1482 * z**5 - 1920 * z**3 - 945 * z) / (92160 * v**4)
-    )
+    from scipy.stats import t
+
+    return float(t.ppf(p, dof))
 
 
 def mean_confidence_interval(samples: Tensor, level: float = 0.95) -> MeanCI:

@@ -1,8 +1,4 @@
-"""What connects us to rotorpy: its vehicle parameters, its winds, and its quaternions against our Euler angles.
-
-The closed-loop runner, ``simulate`` and training all read rotorpy through this module, so
-that a wind, a vehicle or an attitude means the same in each. rotorpy itself is imported
-only where a function needs it (it is the optional ``sim`` extra).
+"""rotorpy's winds built from our settings: constant, Dryden gusts, sinusoids, and a run's wind series.
 
 Two facts about rotorpy's ``DrydenGust`` shape its use: its filter is driven by uniform noise
 that is not scaled with dt, so ``sig_wind`` is not the standard deviation one gets
@@ -17,159 +13,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from importlib import metadata
 from typing import Sequence
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from torch_gtddp.models.vehicles import vehicle_params
-
 DRYDEN_PRE_RUN = 60.0  # s, five horizontal time constants
 DRYDEN_ALTITUDE = 2.0  # m, sets the Dryden length scales
 WIND_KINDS = ("none", "constant", "dryden", "sinusoid")
 
 
-# ----------------------------------------------------------------------------- rotorpy
-def rotorpy_modules():
-    """rotorpy's Multirotor, SE3Control and hummingbird parameters, imported lazily (an optional dependency)."""
-    try:
-        from rotorpy.controllers.quadrotor_control import SE3Control
-        from rotorpy.vehicles.hummingbird_params import quad_params
-        from rotorpy.vehicles.multirotor import Multirotor
-    except ImportError as error:
-        raise ImportError(
-            f"flying in rotorpy needs it: pip install 'torch-gtddp[sim]' (or pip install rotorpy) ({error})"
-        ) from error
-    return Multirotor, SE3Control, quad_params
-
-
-def rotorpy_version() -> str:
-    try:
-        return metadata.version("rotorpy")
-    except metadata.PackageNotFoundError:
-        return "unknown"
-
-
-def rotorpy_quad_params(vehicle: str, mass_scale: float = 1.0) -> dict:
-    """rotorpy's parameter dict for one of our vehicles (``mass_scale``: an unmodelled payload
-    rigidly at the centre of mass, 1.21 for +21 %; the rotors are the vehicle's own).
-
-    Starts from rotorpy's hummingbird dict (for the keys we do not model, such as its
-    controller gains) and writes our preset's physical numbers over it; for
-    ``rotorpy-hummingbird`` the result equals rotorpy's own dict (tests/test_vehicles.py).
-    """
-    if not (isinstance(mass_scale, (int, float)) and math.isfinite(mass_scale) and mass_scale > 0):
-        raise ValueError(f"mass_scale: expected a finite number > 0, got {mass_scale!r}")
-    _, _, base = rotorpy_modules()
-    p = vehicle_params(vehicle)
-    params = dict(base)
-    params.update(
-        mass=p.mass * mass_scale,
-        Ixx=p.inertia_xx,
-        Iyy=p.inertia_yy,
-        Izz=p.inertia_zz,
-        Ixy=0.0,
-        Iyz=0.0,
-        Ixz=0.0,
-        num_rotors=4,
-        rotor_pos={f"r{i + 1}": np.array([x, y, 0.0]) for i, (x, y) in enumerate(p.rotor_positions)},
-        rotor_directions=np.array(p.rotor_directions),
-        c_Dx=p.parasitic_drag[0],
-        c_Dy=p.parasitic_drag[1],
-        c_Dz=p.parasitic_drag[2],
-        k_eta=p.thrust_coefficient,
-        k_m=p.moment_coefficient,
-        k_d=p.rotor_drag_coefficient,
-        k_z=p.induced_inflow_coefficient,
-        k_h=p.translational_lift_coefficient,
-        k_flap=p.flapping_coefficient,
-        tau_m=1.0 / p.motor_gain,
-        rotor_speed_min=p.rotor_speed_min,
-        rotor_speed_max=p.rotor_speed_max,
-        motor_noise_std=0.0,
-    )
-    return params
-
-
-# ---------------------------------------------------------------------------- attitude
-def _check_last_dim(name: str, tensor: Tensor, size: int) -> None:
-    if tensor.shape[-1:] != (size,):
-        raise ValueError(f"{name}: expected shape (..., {size}), got {tuple(tensor.shape)}")
-
-
-def euler_zxy_from_quaternion(quat: Tensor) -> Tensor:
-    """Z-X-Y Euler angles of a body-to-world quaternion.
-
-    Matches `torch_gtddp.models.quadrotor.rotation_matrix`: ``R = Rz(psi) Rx(phi) Ry(theta)``,
-    whose entries give ``R[2,1] = sin(phi)``, ``R[2,0] = -cos(phi) sin(theta)``,
-    ``R[2,2] = cos(phi) cos(theta)``, ``R[0,1] = -cos(phi) sin(psi)``, ``R[1,1] = cos(phi) cos(psi)``.
-
-    Args:
-        quat: (..., 4) quaternion (x, y, z, w), any sign; normalised here.
-
-    Returns:
-        (..., 3) angles (phi, theta, psi) [rad]: phi in [-pi/2, pi/2], theta and psi in (-pi, pi].
-    """
-    _check_last_dim("quat", quat, 4)
-    q = quat / torch.linalg.vector_norm(quat, dim=-1, keepdim=True)
-    x, y, z, w = q.unbind(-1)
-    r21 = 2.0 * (y * z + w * x)
-    r20 = 2.0 * (x * z - w * y)
-    r22 = 1.0 - 2.0 * (x * x + y * y)
-    r01 = 2.0 * (x * y - w * z)
-    r11 = 1.0 - 2.0 * (x * x + z * z)
-    # atan2 rather than asin for phi: accurate near +-90 deg, where asin loses digits.
-    phi = torch.atan2(r21, torch.sqrt(r20 * r20 + r22 * r22))
-    theta = torch.atan2(-r20, r22)
-    psi = torch.atan2(-r01, r11)
-    return torch.stack((phi, theta, psi), dim=-1)
-
-
-def quaternion_from_euler_zxy(euler: Tensor) -> Tensor:
-    """Body-to-world quaternion (x, y, z, w) of Z-X-Y Euler angles, ``q = q_z(psi) q_x(phi) q_y(theta)``.
-
-    Args:
-        euler: (..., 3) angles (phi, theta, psi) [rad].
-
-    Returns:
-        (..., 4) unit quaternion, scalar last; the sign is the product's (w may be negative).
-    """
-    _check_last_dim("euler", euler, 3)
-    half = 0.5 * euler
-    c, s = torch.cos(half), torch.sin(half)
-    zero = torch.zeros_like(half[..., 0])
-    q_x = torch.stack((s[..., 0], zero, zero, c[..., 0]), dim=-1)
-    q_y = torch.stack((zero, s[..., 1], zero, c[..., 1]), dim=-1)
-    q_z = torch.stack((zero, zero, s[..., 2], c[..., 2]), dim=-1)
-    return quaternion_product(quaternion_product(q_z, q_x), q_y)
-
-
-def quaternion_product(a: Tensor, b: Tensor) -> Tensor:
-    """Hamilton product ``a b`` of scalar-last quaternions (rotation b first, then a). (..., 4)."""
-    av, aw = a[..., :3], a[..., 3:]
-    bv, bw = b[..., :3], b[..., 3:]
-    vector = aw * bv + bw * av + torch.linalg.cross(av, bv, dim=-1)
-    scalar = aw * bw - (av * bv).sum(-1, keepdim=True)
-    return torch.cat((vector, scalar), dim=-1)
-
-
-def rotorpy_state(x: Tensor) -> dict[str, Tensor]:
-    """rotorpy's state (``x``, ``v``, ``q``, ``w``, ``wind``, ``rotor_speeds``) of our states x (..., 16)."""
-    return {"x": x[..., 0:3], "q": quaternion_from_euler_zxy(x[..., 3:6]), "v": x[..., 6:9], "w": x[..., 9:12],
-            "wind": torch.zeros_like(x[..., 0:3]), "rotor_speeds": x[..., 12:16]}
-
-
-def our_state(state: dict) -> Tensor:
-    """Our 16-state form (..., 16) of a rotorpy state (numpy arrays or tensors)."""
-    parts = {key: torch.as_tensor(np.asarray(state[key]) if not isinstance(state[key], Tensor) else state[key],
-                                  dtype=torch.float64) for key in ("x", "q", "v", "w", "rotor_speeds")}
-    return torch.cat((parts["x"], euler_zxy_from_quaternion(parts["q"]), parts["v"], parts["w"],
-                      parts["rotor_speeds"]), dim=-1)
-
-
-# -------------------------------------------------------------------------------- wind
 def dryden_unit_std(dt: float, altitude: float = DRYDEN_ALTITUDE) -> np.ndarray:
     """Stationary standard deviation (3,) [m/s] of rotorpy's Dryden gust per unit ``sig_wind`` at step dt.
 
