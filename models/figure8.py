@@ -13,7 +13,9 @@ and the input that flies it exactly on the analytic model (`flat_reference`):
     rotor speeds w = sqrt(A^-1 [m |f|, M]),  command w_cmd = w + w_dot / k_m  ->  u = u(w_cmd)
 
 All the time derivatives (up to the fifth of the position, for w_dot) come from nested
-``torch.func.jacfwd`` on the scalar time, so any smooth path works (`PATHS`).
+``torch.func.jacfwd`` on the scalar time, so any smooth path works: the paper's, by name
+(`PATHS`), or a user's `torch_gtddp.models.paths.Path` (a function of t, a rotorpy
+trajectory, timed waypoints through a minimum-snap fit).
 
 The cost is quadratic in the deviation from that target,
 
@@ -29,6 +31,7 @@ the knots and smooth enough for the continuous method's intermediate times.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Callable, NamedTuple
 
@@ -39,6 +42,7 @@ from torch.func import jacfwd, vmap
 from torch_gtddp.core.checks import require_choice, require_positive
 from torch_gtddp.core.problem import Problem
 from torch_gtddp.models.adversary import WithoutAdversary, model_m_v, quadrotor_dynamics, wind_input_dynamics
+from torch_gtddp.models.paths import Path
 from torch_gtddp.models.quadrotor import (
     BODY_RATES,
     CONTROL_DIM,
@@ -92,12 +96,38 @@ def hover_position(t: Tensor, *, omega: float = 1.0) -> Tensor:
     return torch.stack((0.0 * t, 0.0 * t, 0.0 * t + HEIGHT), dim=-1)
 
 
-# The tracked paths: position function of (t, omega), its period in omega, the paper's omega.
-PATHS: dict[str, tuple[Callable[..., Tensor], Callable[[float], float], float]] = {
+# The paper's paths as families in the rate omega: position function of (t, omega), its period
+# in omega, the paper's omega.
+_PAPER_PATHS: dict[str, tuple[Callable[..., Tensor], Callable[[float], float], float]] = {
     "figure8": (figure8_position, figure8_period, OMEGA),
     "inclined_circle": (inclined_circle_position, lambda omega: 2.0 * math.pi / omega, CIRCLE_OMEGA),
     "hover": (hover_position, lambda omega: 10.0 / omega, 1.0),
 }
+
+
+def registered_path(name: str, omega: float | None = None) -> Path:
+    """The paper's path ``name`` (a key of `PATHS`) at the rate ``omega`` [rad/s] (None: the paper's)."""
+    require_choice("path", name, _PAPER_PATHS)
+    position, period, paper_omega = _PAPER_PATHS[name]
+    omega = paper_omega if omega is None else omega
+    require_positive("omega", omega)
+    return Path(functools.partial(position, omega=omega), period(omega), name)
+
+
+# The registered paths, by name, at the paper's rates.
+PATHS: dict[str, Path] = {name: registered_path(name) for name in _PAPER_PATHS}
+
+
+def resolve_path(path: str | Path, omega: float | None = None) -> Path:
+    """A path given by name (a key of `PATHS`, at ``omega``) or as a `Path` (``omega`` then None)."""
+    if isinstance(path, Path):
+        if omega is not None:
+            raise ValueError(f"omega: sets the rate of a registered path; {path.name!r} is a Path, got omega={omega!r}")
+        return path
+    if not isinstance(path, str):
+        raise ValueError(f"path: expected one of {tuple(PATHS)} or a torch_gtddp.models.paths.Path, "
+                         f"got {type(path).__name__}")
+    return registered_path(path, omega)
 
 
 def _derivative(fn: Callable[[Tensor], Tensor]) -> Callable[[Tensor], Tensor]:
@@ -325,7 +355,7 @@ def figure8_problem(
     spread: float = 0.2,
     start_errors: Tensor | None = None,
     omega: float | None = None,
-    path: str = "figure8",
+    path: str | Path = "figure8",
     dtype: torch.dtype = torch.float64,
     device: str | torch.device = "cpu",
     vehicle: str = "rotorpy-hummingbird",
@@ -356,7 +386,9 @@ def figure8_problem(
         spread: width of that line [m].
         start_errors: explicit initial position errors (B, 3) [m], overriding batch and spread.
         omega: the path's w [rad/s]; None: the paper's (1.256 for the eight, 0.98 for the circle).
-        path: "figure8", or "inclined_circle", the paper's other tracking path (`PATHS`).
+            A registered path's only.
+        path: "figure8", or "inclined_circle", the paper's other tracking path, or "hover"
+            (`PATHS`); or a user's `torch_gtddp.models.paths.Path` (t_f None: its period).
         dtype, device: of the problem's tensors.
         vehicle: a name of ``torch_gtddp.models.vehicles.VEHICLES``; the target and, without
             ``model``, the dynamics come from its analytic model.
@@ -371,12 +403,11 @@ def figure8_problem(
         a Problem with n = 16, m_u = 4, m_v = 4 (control), 3 (wind) or 0 (no adversary),
         ``u_init`` the flatness feedforward u_ref at the knots.
     """
+    path = resolve_path(path, omega)
     if t_f is None:
-        require_choice("path", path, PATHS)
-        position, period, paper_omega = PATHS[path]
-        t_f = dt * math.floor(period(paper_omega if omega is None else omega) / dt + 1e-9)
+        t_f = dt * math.floor(path.period / dt + 1e-9)
     require_positive("t_f", t_f)
-    game = _tracking_game(path, omega, t_f, dt, R_u, R_v, adversary, adversary_kind, vehicle, model, dtype, device)
+    game = _tracking_game(path, t_f, dt, R_u, R_v, adversary, adversary_kind, vehicle, model, dtype, device)
     factory = dict(dtype=dtype, device=device)
     if start_errors is None:
         start_errors = start_errors_on_a_line(batch, spread, **factory)
@@ -420,7 +451,7 @@ def figure8_task(
     adversary: bool = True,
     adversary_kind: str = "control",
     omega: float | None = None,
-    path: str = "figure8",
+    path: str | Path = "figure8",
     dtype: torch.dtype = torch.float64,
     device: str | torch.device = "cpu",
     vehicle: str = "rotorpy-hummingbird",
@@ -440,11 +471,12 @@ def figure8_task(
     maximiser is then the wind's deviation from that estimate, and ``v_bounds`` (lower, upper)
     its box (a budget of b m/s per axis: ``((-b,) * 3, (b,) * 3)``). In the control channel
     ``v_bounds`` boxes v in the input's units: f N of thrust and m N m of each moment is
-    ``((-f, -m, -m, -m), (f, m, m, m))``.
+    ``((-f, -m, -m, -m), (f, m, m, m))``. ``path`` and ``omega`` are as in `figure8_problem`: a
+    registered name at a rate, or a user's `torch_gtddp.models.paths.Path`.
     """
     require_positive("duration", duration)
-    game = _tracking_game(path, omega, duration, dt, R_u, R_v, adversary, adversary_kind, vehicle, model, dtype,
-                          device)
+    game = _tracking_game(resolve_path(path, omega), duration, dt, R_u, R_v, adversary, adversary_kind, vehicle,
+                          model, dtype, device)
     wind = None if game.wind is None else WindInput(game.wind, rows=tuple(range(VELOCITY.start, VELOCITY.stop)))
     return Task(
         dynamics=game.dynamics,
@@ -474,23 +506,19 @@ class _TrackingGame(NamedTuple):
     wind: nn.Module | None
 
 
-def _tracking_game(path, omega, span, dt, R_u, R_v, adversary, adversary_kind, vehicle, model, dtype,
+def _tracking_game(path: Path, span, dt, R_u, R_v, adversary, adversary_kind, vehicle, model, dtype,
                    device) -> _TrackingGame:
     """What `figure8_problem` and `figure8_task` share: the dynamics, the running cost, the
-    flatness target tabulated over [0, span] at dt / 4, and Q_f."""
+    flatness target of ``path`` tabulated over [0, span] at dt / 4, and Q_f."""
     require_positive("dt", dt)
     require_positive("R_u", R_u)
-    require_choice("path", path, PATHS)
-    position, period, paper_omega = PATHS[path]
-    omega = paper_omega if omega is None else omega
-    require_positive("omega", omega)
     if R_v is None:
         R_v = 20.0 if adversary_kind == "control" else 1.0
     require_positive("R_v", R_v)
     params = vehicle_params(vehicle)
     factory = dict(dtype=dtype, device=device)
 
-    model = quadrotor_dynamics(model, vehicle, adversary_kind, task=f"figure8_problem(path={path!r}, model=...)",
+    model = quadrotor_dynamics(model, vehicle, adversary_kind, task=f"figure8_problem(path={str(path)!r}, model=...)",
                                **factory)
     m_v_model = model_m_v(model)
     m_v = m_v_model if adversary else 0
@@ -498,7 +526,7 @@ def _tracking_game(path, omega, span, dt, R_u, R_v, adversary, adversary_kind, v
     spacing = dt / TABLE_SUBDIVISIONS
     count = int(math.ceil(span / spacing - 1e-9)) + 1
     table_times = spacing * torch.arange(count, dtype=torch.float64)
-    x_table, u_table = flat_reference(lambda t: position(t, omega=omega), table_times, params)
+    x_table, u_table = flat_reference(path.position_fn, table_times, params)
     reference = ReferenceTable(x_table.to(**factory), u_table.to(**factory), spacing)
 
     q, r = tracking_weights(**factory)

@@ -29,6 +29,7 @@ from torch_gtddp.models.figure8 import (
     ReferenceTable,
     TrackingRunningCost,
     TrackingTerminalCost,
+    registered_path,
     start_errors_on_a_line,
 )
 from torch_gtddp.models.translational import CONTROL_DIM, GRAVITY, KIND, STATE_DIM, TranslationalDynamics
@@ -121,11 +122,9 @@ def translational_tracking_problem(
             f"specific thrust, roll, pitch, yaw), got {type(model).__name__} with state_dim "
             f"{getattr(model, 'state_dim', '?')}; a 16-state model flies figure8_problem"
         )
-    position, period, paper_omega = PATHS[path]
-    omega = paper_omega if omega is None else omega
-    require_positive("omega", omega)
+    reference_path = registered_path(path, omega)
     if t_f is None:
-        t_f = dt * math.floor(period(omega) / dt + 1e-9)
+        t_f = dt * math.floor(reference_path.period / dt + 1e-9)
     require_positive("t_f", t_f)
     factory = dict(dtype=dtype, device=device)
     model = model.to(**factory) if isinstance(model, nn.Module) else model
@@ -142,7 +141,7 @@ def translational_tracking_problem(
     spacing = dt / TABLE_SUBDIVISIONS
     count = int(math.ceil(t_f / spacing - 1e-9)) + 1
     table_times = spacing * torch.arange(count, dtype=torch.float64)
-    x_table, u_table = translational_reference(lambda t: position(t, omega=omega), table_times, gravity)
+    x_table, u_table = translational_reference(reference_path.position_fn, table_times, gravity)
     reference = ReferenceTable(x_table.to(**factory), u_table.to(**factory), spacing)
 
     q, r = tracking_weights(**factory)

@@ -20,7 +20,6 @@ from torch_gtddp.flight.cases import (
     fly_case,
     reference_positions,
 )
-from torch_gtddp.simulator.wind import WIND_KINDS, Wind
 from torch_gtddp.flight.wind_figures import (
     plot_wind_estimate,
     plot_worst_case_wind,
@@ -29,6 +28,9 @@ from torch_gtddp.flight.wind_figures import (
     worst_case_summary,
 )
 from torch_gtddp.models.figure8 import PATHS
+from torch_gtddp.models.paths import Path as ReferencePath
+from torch_gtddp.models.paths import csv_path
+from torch_gtddp.simulator.wind import WIND_KINDS, Wind
 from torch_gtddp.statistics import mean_confidence_interval
 
 OUTPUTS = ("paths.png", "tracking_error.png", "rotor_speeds.png", "latency.png")
@@ -40,7 +42,13 @@ def register(commands: argparse._SubParsersAction) -> None:
     """Add the ``fly`` command to the command line's subcommands."""
     f = commands.add_parser("fly", help="fly a controller (MPC, an offline policy, or rotorpy's SE3) in closed loop",
                             description=__doc__)
-    f.add_argument("path", help=f"the path to track: {', '.join(PATHS)}")
+    f.add_argument("path", nargs="?", default=None,
+                   help=f"a registered path to track: {', '.join(PATHS)}; leave it out with --trajectory")
+    f.add_argument("--trajectory", type=Path, default=None, metavar="FILE",
+                   help="track your own path instead of a registered one: a CSV of timed waypoints (a header "
+                        "t, x, y, z, optionally yaw, which must be 0; t [s] strictly increasing from >= 0), flown "
+                        "along the minimum-snap spline through them, at rest at the first and the last; the "
+                        "default --duration is the last waypoint's time")
     f.add_argument("--controller", default="mpc", help=f"one of {', '.join(CONTROLLERS)} (default mpc)")
     f.add_argument("--no-adversary", action="store_true", help="DDP instead of GT-DDP")
     f.add_argument("--Rv", type=float, default=None,
@@ -82,7 +90,8 @@ def register(commands: argparse._SubParsersAction) -> None:
     f.add_argument("--runs", type=int, default=1, help="runs (different start errors and gusts)")
     f.add_argument("--seed", type=int, default=0, help="seed of the start errors and gusts")
     f.add_argument("--start-error", type=float, default=0.05, help="start position error per axis, std [m]")
-    f.add_argument("--duration", type=float, default=None, help="flight time [s] (default: one period)")
+    f.add_argument("--duration", type=float, default=None,
+                   help="flight time [s] (default: one period, or up to the --trajectory's last waypoint)")
     f.add_argument("--dt", type=float, default=0.01, help="control step [s]")
     f.add_argument("--out", type=Path, default=None, help="folder for the PNGs")
     f.add_argument("--json", type=Path, default=None, help="write the figures of the runs to this JSON file")
@@ -99,6 +108,24 @@ def _three(name: str, values: list[float] | None, default=(0.0, 0.0, 0.0)) -> tu
     return tuple(values)
 
 
+def tracked_path(args: argparse.Namespace) -> str | ReferencePath:
+    """The path to fly: the positional registered name, or the minimum-snap path through the
+    ``--trajectory`` CSV's waypoints (one of the two); a ValueError names the argument."""
+    trajectory = getattr(args, "trajectory", None)
+    if trajectory is None:
+        if args.path is None:
+            raise ValueError(f"path: expected one of {tuple(PATHS)}, or --trajectory FILE")
+        if args.path not in PATHS:
+            raise ValueError(f"path: expected one of {tuple(PATHS)}, got {args.path!r}")
+        return args.path
+    if args.path is not None:
+        raise ValueError(f"--trajectory: flies the file's own path; leave out the registered path {args.path!r}")
+    try:
+        return csv_path(trajectory)
+    except ValueError as error:  # csv_path names its argument `file`: here it is the flag
+        raise ValueError(f"--trajectory: {str(error).removeprefix('file: ')}") from None
+
+
 def build_case(args: argparse.Namespace) -> FlightCase:
     """The `FlightCase` of the command line's flags; a ValueError names the bad one."""
     if args.wind not in WIND_KINDS:
@@ -113,12 +140,11 @@ def build_case(args: argparse.Namespace) -> FlightCase:
         raise ValueError(f"--runs: expected an integer >= 1, got {args.runs}")
     if args.iterations < 0:
         raise ValueError(f"--iterations: expected an integer >= 0 (0: to convergence), got {args.iterations}")
-    if args.path not in PATHS:
-        raise ValueError(f"path: expected one of {tuple(PATHS)}, got {args.path!r}")
+    path = tracked_path(args)
     if args.controller not in CONTROLLERS:
         raise ValueError(f"--controller: expected one of {CONTROLLERS}, got {args.controller!r}")
     try:
-        return FlightCase(path=args.path, controller=args.controller, adversary=not args.no_adversary, R_v=args.Rv,
+        return FlightCase(path=path, controller=args.controller, adversary=not args.no_adversary, R_v=args.Rv,
                           horizon=args.horizon, resolve_every=args.resolve_every,
                           iterations=None if args.iterations == 0 else args.iterations,
                           estimator="generic" if args.estimator == "on" else args.estimator,
@@ -192,6 +218,23 @@ def planned_outputs(case: FlightCase) -> tuple[str, ...]:
     return names
 
 
+def shown(value: float | None, spec: str) -> str:
+    """A figure of the summary, or "-" where the flight has none (every run crashed)."""
+    return "-" if value is None or not math.isfinite(value) else format(value, spec)
+
+
+def json_ready(value):
+    """The report with every non-finite number as None: JSON has no NaN, and a figure that
+    the crashed runs could not give is missing, not a number."""
+    if isinstance(value, dict):
+        return {key: json_ready(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_ready(item) for item in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         case = build_case(args)
@@ -223,12 +266,14 @@ def run(args: argparse.Namespace) -> int:
     if "wind_estimate" in report:
         est = report["wind_estimate"]
         lags = ", ".join(f"{axis} {lag:.2f} s" for axis, lag in est["lag_s"].items() if lag is not None)
-        print(f"wind estimate: RMS error after {est['after_s']:g} s {est['rms_mean_m_s']:.3f} m/s"
+        print(f"wind estimate: RMS error after {est['after_s']:g} s {shown(est['rms_mean_m_s'], '.3f')} m/s"
               + (f", lag {lags}" if lags else ""))
     if "worst_case_wind" in report:
         worst = report["worst_case_wind"]
-        print(f"worst-case wind: up to {worst['max_m_s']:.2f} m/s from the estimate (mean {worst['mean_m_s']:.2f}), "
-              f"on the {worst['budget_m_s']:g} m/s box at {100 * worst['on_box_fraction']:.0f} % of the steps")
+        on_box = None if worst["on_box_fraction"] is None else 100 * worst["on_box_fraction"]
+        print(f"worst-case wind: up to {shown(worst['max_m_s'], '.2f')} m/s from the estimate "
+              f"(mean {shown(worst['mean_m_s'], '.2f')}), on the {worst['budget_m_s']:g} m/s box at "
+              f"{shown(on_box, '.0f')} % of the steps")
     if report.get("worst_case_control", {}).get("max_force_N") is not None:
         worst = report["worst_case_control"]
         print(f"worst-case input: up to {worst['max_force_N']:.3g} N of the {worst['budget_N']:g} N thrust budget and "
@@ -236,7 +281,7 @@ def run(args: argparse.Namespace) -> int:
               f"{100 * worst['on_box_fraction']:.0f} % of the steps")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=2))
+        args.json.write_text(json.dumps(json_ready(report), indent=2, allow_nan=False))
         print(f"wrote {args.json}")
     if args.out:
         from torch_gtddp.flight.plots import plot_flight

@@ -20,17 +20,18 @@ from torch import Tensor
 from torch_gtddp.core.result import SolveResult
 from torch_gtddp.feedback_policy import FeedbackPolicy
 from torch_gtddp.flight.controllers import MotorCommands, SE3Controller, quadrotor_policy_controller
-from torch_gtddp.simulator.wind import Wind, wind_series
 from torch_gtddp.flight.runner import Flight, fly
 from torch_gtddp.flight.truths import BatchedRotorpyTruth, RotorpyTruth, quadrotor_model_truth
 from torch_gtddp.models.adversary import quadrotor_dynamics
 from torch_gtddp.models.aero_quadrotor import AeroModelConfig, AeroQuadrotorDynamics
-from torch_gtddp.models.figure8 import PATHS, figure8_problem, figure8_task
+from torch_gtddp.models.figure8 import PATHS, figure8_problem, figure8_task, flat_reference, resolve_path
+from torch_gtddp.models.paths import Path
 from torch_gtddp.models.payload import SlingLoad
 from torch_gtddp.models.quadrotor import QuadrotorDynamics
 from torch_gtddp.models.registry import PROBLEMS
 from torch_gtddp.models.vehicles import vehicle_params
 from torch_gtddp.mpc import EstimatorOptions, KnownWind, MPCController, MPCOptions, WindEstimatorOptions
+from torch_gtddp.simulator.wind import Wind, wind_series
 from torch_gtddp.solver.solve import solve
 
 CONTROLLERS = ("mpc", "policy", "se3")
@@ -47,7 +48,9 @@ class FlightCase:
     """R closed-loop runs of one controller on one path, in one truth and wind.
 
     Attributes:
-        path: "figure8", "inclined_circle" or "hover" (`torch_gtddp.models.figure8.PATHS`).
+        path: "figure8", "inclined_circle" or "hover" (`torch_gtddp.models.figure8.PATHS`), or a
+            user's `torch_gtddp.models.paths.Path` (a function of t, a rotorpy trajectory, timed
+            waypoints): the MPC's target, the SE3 baseline's and the RMSE's reference.
         controller: "mpc" (receding-horizon GT-DDP, or DDP with ``adversary=False``),
             "policy" (the offline solve over the flight, flown with its gains) or "se3"
             (rotorpy's SE3Control).
@@ -87,7 +90,7 @@ class FlightCase:
         max_iter: the offline policy's iterations; None: the registry's for the path (30).
     """
 
-    path: str = "figure8"
+    path: str | Path = "figure8"
     controller: str = "mpc"
     adversary: bool = True
     R_v: float | None = None
@@ -117,8 +120,9 @@ class FlightCase:
     max_iter: int | None = None
 
     def __post_init__(self) -> None:
-        if self.path not in PATHS:
-            raise ValueError(f"path: expected one of {tuple(PATHS)}, got {self.path!r}")
+        if not isinstance(self.path, Path) and self.path not in PATHS:
+            raise ValueError(f"path: expected one of {tuple(PATHS)} or a torch_gtddp.models.paths.Path, "
+                             f"got {self.path!r}")
         if self.controller not in CONTROLLERS:
             raise ValueError(f"controller: expected one of {CONTROLLERS}, got {self.controller!r}")
         if self.truth not in TRUTHS:
@@ -172,8 +176,12 @@ class FlightCase:
         """The flight's length [s]: ``duration``, or one period of the path to a whole dt below."""
         if self.duration is not None:
             return self.duration
-        _, period, omega = PATHS[self.path]
-        return self.dt * math.floor(period(omega) / self.dt + 1e-9)
+        return self.dt * math.floor(self.reference_path.period / self.dt + 1e-9)
+
+    @property
+    def reference_path(self) -> Path:
+        """The tracked `Path`: the registered one of that name, or the case's own."""
+        return resolve_path(self.path)
 
     @property
     def planning_model(self) -> str:
@@ -219,19 +227,26 @@ def _is_budget(value) -> bool:
 
 def reference_positions(case: FlightCase, times: Tensor) -> Tensor:
     """The path's positions (T, 3) at ``times`` (T,)."""
-    position, _, omega = PATHS[case.path]
-    return position(torch.as_tensor(times, dtype=torch.float64), omega=omega)
+    return case.reference_path.position(torch.as_tensor(times, dtype=torch.float64))
 
 
 def start_states(case: FlightCase) -> Tensor:
     """Every run's first state (R, 16): the path's flatness target at t = 0, its position moved
     by N(0, start_error^2) per axis from the case's seed."""
-    task = figure8_task(path=case.path, duration=case.dt * 4, dt=case.dt, adversary=False, vehicle=VEHICLE)
-    x0 = task.reference(torch.zeros(1, dtype=torch.float64))[0].expand(case.runs, 16).clone()
+    x0 = path_start(case.path).expand(case.runs, 16).clone()
     rng = np.random.default_rng(case.seed)
     errors = rng.standard_normal((case.first_run + case.runs, 3))[case.first_run:]
     x0[:, :3] += torch.from_numpy(case.start_error * errors)
     return x0
+
+
+@functools.lru_cache(maxsize=16)
+def path_start(path: str | Path) -> Tensor:
+    """The path's flatness target at t = 0 (16,), kept for the process (nested derivatives of a
+    path cost seconds; every flight of a study starts there)."""
+    x, _ = flat_reference(resolve_path(path).position_fn, torch.zeros(1, dtype=torch.float64),
+                          vehicle_params(VEHICLE))
+    return x[0]
 
 
 def run_seeds(case: FlightCase) -> list[int]:
@@ -276,7 +291,7 @@ def sample_times(case: FlightCase) -> Tensor:
 
 
 @functools.lru_cache(maxsize=16)
-def solved_policy(path: str, adversary: bool, R_v: float, model: str | None, dt: float, t_f: float,
+def solved_policy(path: str | Path, adversary: bool, R_v: float, model: str | None, dt: float, t_f: float,
                   max_iter: int | None = None, v_bounds: tuple | None = None) -> SolveResult:
     """The offline solve a "policy" case flies: the path's tracking game (DDP with ``adversary``
     False) over [0, t_f] from on the path, with the registry's settings and the maximiser's box
@@ -299,7 +314,7 @@ def build_controller(cases: list[FlightCase], winds: Tensor | None = None):
     case, runs = cases[0], sum(c.runs for c in cases)
     mixer = QuadrotorDynamics(vehicle_params(VEHICLE))
     if case.controller == "se3":
-        return SE3Controller(lambda t: reference_positions(case, t), VEHICLE, times=sample_times(case))
+        return SE3Controller(case.reference_path, VEHICLE, times=sample_times(case))
     if case.controller == "policy":
         policies = [FeedbackPolicy.from_result(policy_solve(c)) for c in cases]
         rows = torch.cat([torch.full((c.runs,), i, dtype=torch.long) for i, c in enumerate(cases)])
@@ -361,7 +376,8 @@ def batch_key(case: FlightCase) -> dict:
         varying |= set(PER_RUN_POLICY_FIELDS)
     if case.truth == "rotorpy-batched" and not case.sling:
         varying.add("mass_scale")
-    return {name: value for name, value in case_settings(case).items() if name not in varying}
+    settings = {**case_settings(case), "path": case.path}  # a user's Path by identity, not by its name
+    return {name: value for name, value in settings.items() if name not in varying}
 
 
 def fly_cases(cases: list[FlightCase], *, progress: bool = False) -> list[Flight]:
@@ -416,7 +432,8 @@ def policy_solve(case: FlightCase) -> SolveResult:
 
 
 def case_settings(case: FlightCase) -> dict:
-    """The case's fields, JSON-ready."""
-    settings = dataclasses.asdict(case)
+    """The case's fields, JSON-ready (a user's `Path` by its name)."""
+    settings = {field.name: getattr(case, field.name) for field in dataclasses.fields(case)}
     settings["wind"] = case.wind.settings()
+    settings["path"] = str(case.path)
     return settings

@@ -25,8 +25,9 @@ from torch.func import jacfwd, vmap
 
 from torch_gtddp.feedback_policy import FeedbackPolicy
 from torch_gtddp.flight.rotorpy_states import rotorpy_state
-from torch_gtddp.simulator.vehicle import rotorpy_modules, rotorpy_quad_params
+from torch_gtddp.models.paths import Path
 from torch_gtddp.models.quadrotor import QuadrotorDynamics, wrapped_difference
+from torch_gtddp.simulator.vehicle import rotorpy_modules, rotorpy_quad_params
 
 
 class Controller(Protocol):
@@ -105,8 +106,9 @@ class SE3Controller:
     """rotorpy's ``SE3Control`` (its stock geometric controller and gains) on a path, run by run.
 
     Args:
-        position: the path, times (T,) -> positions (T, 3) [m], differentiable four times in t
-            (the flat outputs' derivatives come from torch.func); yaw held at 0.
+        position: the path, a `torch_gtddp.models.paths.Path` or a function of times (T,) ->
+            positions (T, 3) [m], differentiable four times in t (the flat outputs'
+            derivatives come from torch.func); yaw held at 0.
         vehicle: the vehicle whose parameters (and rotorpy's gains) the controller takes.
         times: the control times, if known: their flat outputs are computed in one call
             (nested derivatives of the path cost milliseconds a call).
@@ -114,10 +116,12 @@ class SE3Controller:
 
     name = "SE3"
 
-    def __init__(self, position: Callable[[Tensor], Tensor], vehicle: str = "rotorpy-hummingbird",
+    def __init__(self, position: Path | Callable[[Tensor], Tensor], vehicle: str = "rotorpy-hummingbird",
                  times: Tensor | None = None):
         _, SE3Control, _ = rotorpy_modules()
         self._controller = SE3Control(rotorpy_quad_params(vehicle))
+        if isinstance(position, Path):
+            position = position.position_fn
         self.position = position
 
         def p(t: Tensor) -> Tensor:

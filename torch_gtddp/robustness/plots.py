@@ -84,9 +84,8 @@ def _plot_flown(report: dict, path_png: Path) -> Path:
     fig = Figure(figsize=(3.6 * len(cases), 3.4 * len(flown)))
     axes = fig.subplots(len(flown), len(cases), squeeze=False)
     for row, (name, by_case) in zip(axes, flown.items()):
-        position, period, omega = PATHS[name]
-        times = torch.linspace(0.0, period(omega), 400, dtype=torch.float64)
-        target = position(times, omega=omega).numpy()
+        times = torch.linspace(0.0, PATHS[name].period, 400, dtype=torch.float64)
+        target = PATHS[name].position(times).numpy()
         for ax, case in zip(row, cases):
             ax.plot(target[:, 0], target[:, 1], "k--", lw=1, label="target")
             for policy, style in (("DDP", "C0"), ("GT-DDP", "C1")):
