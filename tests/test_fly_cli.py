@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import statistics
 
 import pytest
 import torch
+from scipy import stats as scipy_stats
 
 from torch_gtddp.cli import main
 
@@ -60,9 +62,16 @@ def test_a_short_mpc_flight_reports_the_runners_figures(tmp_path, monkeypatch, c
     assert data["runs"] == 2 and data["crashed"] == 0
     assert data["rmse_m"] == pytest.approx(expected.tolist(), rel=1e-12)
     assert data["rmse_mean_m"] == pytest.approx(float(expected.mean()), rel=1e-12)
-    low, high = data["rmse_ci95_m"]
-    assert low < data["rmse_mean_m"] < high
-    assert data["latency_ms"]["p50"] > 0 and data["latency_ms"]["solves"] == len(flight.stats["latency_ms"])
+    # The 95 % interval of the mean by Student's t (one degree of freedom), from the flown runs.
+    runs = expected.numpy()
+    half = scipy_stats.t.ppf(0.975, runs.size - 1) * runs.std(ddof=1) / math.sqrt(runs.size)
+    assert data["rmse_ci95_m"] == pytest.approx([runs.mean() - half, runs.mean() + half], rel=1e-9)
+    # 0.2 s at 0.01 s is 20 control steps: a solve at each but the first, which flies the start's plan.
+    latency = sorted(flight.stats["latency_ms"])
+    assert data["latency_ms"]["solves"] == len(latency) == 19
+    assert data["latency_ms"]["p50"] == pytest.approx(statistics.median(latency), rel=1e-12)
+    assert data["latency_ms"]["max"] == latency[-1]
+    assert data["latency_ms"]["per_run_p50"] == pytest.approx(statistics.median(latency) / 2, rel=1e-12)
     assert all(math.isfinite(v) for v in data["rmse_m"])
     assert torch.isfinite(flight.x).all()
 
