@@ -11,14 +11,14 @@ import torch
 from torch_gtddp import SolverOptions, solve
 from torch_gtddp.core.result import SolveResult
 from torch_gtddp.feedback_policy import FeedbackPolicy
-from torch_gtddp.simulator.vehicle import rotorpy_quad_params
-from torch_gtddp.simulator.wind import Wind
 from torch_gtddp.flight.runner import concatenate
 from torch_gtddp.flight.solutions import fly_solution, realized_cost
 from torch_gtddp.flight.truths import BatchedRotorpyTruth, quadrotor_model_truth
 from torch_gtddp.models.figure8 import figure8_position, figure8_problem
 from torch_gtddp.models.quadrotor import QuadrotorDynamics, wrapped_difference
 from torch_gtddp.models.vehicles import vehicle_params
+from torch_gtddp.simulator.vehicle import rotorpy_quad_params
+from torch_gtddp.simulator.wind import Wind
 
 
 @pytest.fixture(scope="module")
@@ -92,7 +92,7 @@ def test_own_model_as_truth_reproduces_the_discrete_rollout(solved):
 
 def test_rotorpy_without_aero_reproduces_the_nominal(solved, tmp_path):
     pytest.importorskip("rotorpy")
-    problem, result = solved
+    _, result = solved
     flight = fly_solution(result, truth="rotorpy-no-aero", reference=reference)
     # rotorpy integrates the same rigid body and motors (RK45) with the same command held
     # over each 10 ms step as the discrete model does; what is left is rk4's error on the
@@ -103,8 +103,6 @@ def test_rotorpy_without_aero_reproduces_the_nominal(solved, tmp_path):
     assert error.max() < 1e-4
     assert float(flight.rmse[0]) < 1e-4
     assert not bool(flight.crashed[0])
-    # Its realised cost is the solve's own cost (same trajectory and inputs, v = 0).
-    assert float(realized_cost(problem, flight)[0]) == pytest.approx(float(result.cost[0]), rel=1e-2, abs=1e-8)
     # A saved result flies exactly as the one in memory.
     path = result.save(tmp_path / "figure8.pt")
     again = fly_solution(path, truth="rotorpy-no-aero", reference=reference)
@@ -113,6 +111,20 @@ def test_rotorpy_without_aero_reproduces_the_nominal(solved, tmp_path):
     # rotorpy's batched simulator (torchdiffeq's dopri5 over each step) flies the same flight.
     batched = fly_solution(result, truth=BatchedRotorpyTruth(aero=False), reference=reference)
     assert float((batched.x[0, :, :3] - flight.x[0, :, :3]).norm(dim=-1).max()) < 1e-5
+
+
+def test_the_realised_cost_of_a_flight_from_off_the_path_is_the_solves_cost():
+    pytest.importorskip("rotorpy")
+    # From 5 cm off the path the cost is ~0.09, 7 % of it terminal: on the path it would be
+    # ~1e-9, and any tolerance an absolute one. rotorpy flies the nominal to ~0.1 mm (the test
+    # above), which moves a cost quadratic in a 5 cm error by 2 x 0.1 / 50 = 0.4 % at most.
+    problem = figure8_problem(t_f=0.5, adversary=False,
+                              start_errors=torch.tensor([[0.0, 0.05, 0.0]], dtype=torch.float64))
+    result = solve(problem, options=SolverOptions(integrator="rk4", max_iter=3, gamma=1.0,
+                                                  step_rule="backtracking", regularization="adaptive"))
+    flight = fly_solution(result, truth="rotorpy-no-aero")
+    assert float(result.cost[0]) > 0.05
+    assert float(realized_cost(problem, flight)[0]) == pytest.approx(float(result.cost[0]), rel=5e-3)
 
 
 def test_runs_are_deterministic_per_seed_and_chunkable(solved):

@@ -268,7 +268,6 @@ def test_bad_csvs_are_refused_naming_file_column_and_row(tmp_path, mapping_chang
 
 def test_an_empty_span_longer_than_the_resampling_bridges_is_refused(tmp_path):
     flight = smooth_flight()
-    rows = list(range(flight.t.size))
     write_ned_csv(tmp_path / "gap.csv", flight)
     lines = (tmp_path / "gap.csv").read_text().splitlines()
     for k in range(100, 131):  # empty velocity cells for 0.31 s
@@ -282,7 +281,11 @@ def test_an_empty_span_longer_than_the_resampling_bridges_is_refused(tmp_path):
     # Without resampling the same empty cells are refused by the checks of our own logs, by column.
     with pytest.raises(ValueError, match=r"row 100: columns 'vn', 've', 'vd' is not finite"):
         load_log(tmp_path / "gap.csv", mapping=tmp_path / "map.toml")
-    assert rows  # the flight was whole before the cells were emptied
+    # A max_gap longer than the span bridges it, linearly from row 99 to row 131: off the true
+    # velocity by at most h^2 max|v''| / 8 = 0.043 m/s (h = 0.32 s, |v''| <= w^3, w <= 1.5 rad/s).
+    (tmp_path / "map.toml").write_text(MAPPING_TOML.replace("[fields]", "max_gap = 0.4\n[fields]"))
+    bridged = load_log(tmp_path / "gap.csv", mapping=tmp_path / "map.toml", rate=100.0)
+    np.testing.assert_allclose(bridged.vel.numpy(), flight.vel, rtol=0, atol=0.32**2 * 1.5**3 / 8)
 
 
 def test_units_parse_or_are_refused_by_name():

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 from helpers import central_jacobian
-from torch.func import jacrev, vmap
+from torch.func import hessian, jacrev, vmap
 
 from torch_gtddp import Problem, SolverOptions, solve
 from torch_gtddp.models.costs import QuadraticRunningCost, QuadraticTerminalCost
@@ -133,10 +133,45 @@ def test_bad_configs_and_inputs_are_value_errors():
         model(random_state(), torch.zeros(3, 4), torch.zeros(3, 3), 0.0)
 
 
-DISCRETE = SolverOptions(method="discrete", integrator="rk4", max_iter=1)
+# A full step (gamma = 1) of Algorithm 1's linearised forward pass: one iteration from zero
+# controls is then the saddle point of the local LQ game, which `lq_game_saddle` finds apart.
+DISCRETE = SolverOptions(method="discrete", integrator="rk4", max_iter=1, step_rule="fixed", forward_pass="linearized")
 # The quadrotor's own continuous tolerances (`solve quadrotor`): one iteration's interface is
 # under test here, not the integration error.
 CONTINUOUS = SolverOptions(method="continuous", ode_solver="rosenbrock23", rtol=1e-4, atol=1e-6, max_iter=1)
+
+
+def lq_game_saddle(model, running, terminal, x0: torch.Tensor, dt: float, steps: int) -> torch.Tensor:
+    """The stationary point (steps, 4 + m_v) of the cost of the rk4 rollout linearised about zero controls.
+
+    The cost is quadratic in the states and controls, so on the linearised rollout it is a
+    quadratic in the stacked controls z; for a zero-sum LQ game its stationary point is the
+    trajectory of the feedback saddle point that the backward pass computes. The rollout's
+    sensitivity comes from torch.func through ``forward``, not from the model's closed forms.
+    """
+    def rk4_step(x, z_k, t):
+        f = lambda y, s: model(y, z_k[:4], z_k[4:], s)  # noqa: E731
+        k1 = f(x, t)
+        k2 = f(x + 0.5 * dt * k1, t + 0.5 * dt)
+        k3 = f(x + 0.5 * dt * k2, t + 0.5 * dt)
+        return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + f(x + dt * k3, t + dt))
+
+    def states(z):
+        xs = [x0]
+        for k in range(steps):
+            xs.append(rk4_step(xs[-1], z[k], torch.tensor(k * dt)))
+        return torch.stack(xs)
+
+    zero = torch.zeros(steps, 4 + model.m_v)
+    nominal, sensitivity = states(zero), jacrev(states)(zero)  # (N+1, n), (N+1, n, N, m)
+
+    def cost(z):
+        xs = nominal + (sensitivity * z).sum((-1, -2))
+        stages = sum(running(xs[k], z[k, :4], z[k, 4:], torch.tensor(k * dt)) * dt for k in range(steps))
+        return stages + terminal(xs[steps])
+
+    gradient, curvature = jacrev(cost)(zero).reshape(-1), hessian(cost)(zero).reshape(zero.numel(), -1)
+    return torch.linalg.solve(curvature, -gradient).reshape(zero.shape)
 
 
 # Continuous for the wind adversary only: its stiff value ODEs cost 15-40 s a solve on a
@@ -160,7 +195,9 @@ def test_problem_accepts_the_model_and_gtddp_runs_one_iteration(options, adversa
     # weights on the moments the value ODEs' fastest mode is so fast that rosenbrock23
     # takes hundreds of steps per iteration (measured: 600 evaluations, 50 s, at t_f = 0.04).
     R_u = torch.diag(torch.tensor([1.0, 1e4, 1e4, 1e4]))
-    R_v = 10.0 * (R_u if adversary == "control" else torch.eye(3))  # the wind in m/s
+    # The control channel's v moves the thrust and moments as u does: it needs a far larger
+    # weight than the wind for Theta_vv to stay negative definite (a saddle point at each knot).
+    R_v = 1e4 * R_u if adversary == "control" else 10.0 * torch.eye(3)  # the wind in m/s
     running = QuadraticRunningCost(Q, R_u, R_v, x_goal, scale=0.5)
     terminal = QuadraticTerminalCost(100.0 * Q, x_goal, scale=0.5)
     x0 = model.analytic.hover_state().repeat(2, 1)
@@ -170,8 +207,14 @@ def test_problem_accepts_the_model_and_gtddp_runs_one_iteration(options, adversa
     problem = Problem(model, running, terminal, n=n, m_u=4, m_v=m_v, t_f=0.04, dt=0.02, x0=x0, batched=True)
     result = solve(problem, options=options)
     assert torch.isfinite(result.x).all() and torch.isfinite(result.cost).all()
+    assert result.iterations.tolist() == [1, 1]
     # The iteration moved both players off their zero initial guess toward / against the goal.
     assert result.u.abs().amax() > 0 and result.v.abs().amax() > 0
+    if options.method == "discrete":
+        for member in range(2):
+            saddle = lq_game_saddle(model, running, terminal, x0[member], problem.dt, 2)
+            for got, want in ((result.u[member], saddle[:, :4]), (result.v[member], saddle[:, 4:])):
+                torch.testing.assert_close(got, want, rtol=1e-7, atol=1e-9 * float(want.abs().max()))
 
 
 def _random_model(generator: torch.Generator, **config) -> LearnedQuadrotorDynamics:

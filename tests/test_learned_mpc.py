@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import time
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from helpers import rotor_drag_model
 
 from torch_gtddp.cli import main
 from torch_gtddp.flight.cases import FlightCase, fly_cases
+from torch_gtddp.models.vehicles import vehicle_params
 from torch_gtddp.simulator.wind import Wind
 from torch_gtddp.training.checkpoint import save_model
 
@@ -45,7 +47,17 @@ def test_learned_mpc_told_the_true_wind_tracks_better_than_told_there_is_none(le
     assert float(known.rmse.max()) < 0.5 * float(blind.rmse.min())
 
 
-def test_fly_with_the_wind_estimate_and_the_budgeted_wind_game_reports_both(tmp_path, capsys):
+def test_fly_with_the_wind_estimate_and_the_budgeted_wind_game_reports_both(tmp_path, capsys, monkeypatch):
+    from torch_gtddp.cli import fly as fly_cli
+
+    flown = []
+
+    def keeping_the_flight(flight, case):
+        flown.append(flight)
+        return report_of(flight, case)
+
+    report_of = fly_cli.flight_report
+    monkeypatch.setattr(fly_cli, "flight_report", keeping_the_flight)
     model = save_model(rotor_drag_model(VEHICLE), tmp_path / "drag.pt")
     out, report = tmp_path / "pngs", tmp_path / "fly.json"
     argv = ["fly", "hover", "--truth", "model", "--model", str(model), "--estimator", "wind", "--wind-budget", "0.5",
@@ -54,15 +66,59 @@ def test_fly_with_the_wind_estimate_and_the_budgeted_wind_game_reports_both(tmp_
     assert main(argv) == 0
     data = json.loads(report.read_text())
     assert data["controller"] == "GT-DDP-MPC (wind estimate, wind budget 0.5 m/s)"
-    # Our own model as the truth is blind to the wind: the estimate is the wind that explains what
-    # the drag model predicts and the truth does not do (its drag), finite and bounded.
+    (flight,) = flown
+    assert not bool(flight.crashed.any())
+    # The figures against the flight's own series: the estimate planned with at step k against the
+    # true wind of step k (2 m/s along x), measured from after_s on (a flight shorter than that:
+    # its last step).
+    estimates, wind = flight.stats["estimates"].numpy(), flight.exogenous.numpy()
+    steps = estimates.shape[1]
+    assert wind.shape[1] == steps + 1 and np.all(wind == [2.0, 0.0, 0.0])
     estimate = data["wind_estimate"]
-    assert all(math.isfinite(v) for v in estimate["rms_m_s"]) and set(estimate["lag_s"]) == {"x", "y", "z"}
+    start = min(round(estimate["after_s"] / float(flight.t[1] - flight.t[0])), steps - 1)
+    error = estimates[:, start:] - np.array([2.0, 0.0, 0.0])
+    np.testing.assert_allclose(estimate["rms_m_s"], np.sqrt((error**2).sum(-1).mean(-1)), rtol=1e-12)
+    # Our own model as the truth is blind to the wind: the estimate is the wind that explains what
+    # the drag model predicts and the truth does not do (its drag), not the 2 m/s blown.
+    assert min(estimate["rms_m_s"]) > 0.1
+    assert estimate["lag_s"] == {"x": None, "y": None, "z": None}  # a constant wind has no lag to measure
+    # The worst case: the largest planned deviation from the estimate, inside the 0.5 m/s box.
+    deviation = flight.stats["planned_v"].numpy()
+    assert deviation.shape == estimates.shape and np.abs(deviation).max() <= 0.5 * (1 + 1e-9)
     worst = data["worst_case_wind"]
-    assert worst["budget_m_s"] == 0.5 and 0 <= worst["max_m_s"] <= 0.5 * math.sqrt(3) * (1 + 1e-9)
+    assert worst["budget_m_s"] == 0.5
+    assert worst["max_m_s"] == pytest.approx(float(np.linalg.norm(deviation, axis=-1).max()), rel=1e-12)
+    assert worst["max_m_s"] > 0  # the wind plays: the game is not DDP
     for name in ("paths.png", "wind_estimate.png", "worst_wind.png"):
         assert (out / name).stat().st_size > 0
     assert "worst-case wind" in capsys.readouterr().out
+
+
+def test_the_estimate_of_step_k_is_compared_with_the_wind_of_step_k(tmp_path):
+    from torch_gtddp.flight.wind_figures import wind_estimate_error, wind_estimate_lag
+
+    # The known wind, told a wind that changes every step along x and y: the estimate planned with
+    # at step k is the wind held over step k, so against it the error is nought and the lag none.
+    model = save_model(rotor_drag_model(VEHICLE), tmp_path / "drag.pt")
+    case = FlightCase(path="hover", controller="mpc", truth="model", adversary=False, model=str(model), horizon=0.1,
+                      duration=0.3, runs=1, estimator="known-wind",
+                      wind=Wind.sinusoid((1.0, 0.0, 0.0), (1.0, 0.5, 0.0), (2.0, 3.0, 0.2)))
+    (flight,) = fly_cases([case])
+    estimates, wind = flight.stats["estimates"], flight.exogenous
+    dt = float(flight.t[1] - flight.t[0])
+    assert float((wind[:, 1:, :2] - wind[:, :-1, :2]).abs().amax((0, 1)).min()) > 1e-2  # a step late would show
+    torch.testing.assert_close(estimates, wind[:, :-1], rtol=0, atol=0)
+    assert wind_estimate_lag(flight) == {"x": 0.0, "y": 0.0, "z": None}
+    assert wind_estimate_error(flight, after=0.0)["rms_m_s"] == [0.0]
+    # An estimate that trails the wind by three steps: the lag found is those three steps, and the
+    # RMS error that of the delayed copy.
+    late = torch.cat((wind[:, :1].expand(-1, 3, -1), wind[:, :-4]), 1)
+    trailing = dataclasses.replace(flight, stats={**flight.stats, "estimates": late})
+    lags = wind_estimate_lag(trailing)
+    assert lags["x"] == pytest.approx(3 * dt) and lags["y"] == pytest.approx(3 * dt) and lags["z"] is None
+    error = (late - wind[:, :-1]).numpy()
+    rms = wind_estimate_error(trailing, after=0.0)["rms_m_s"]
+    np.testing.assert_allclose(rms, np.sqrt((error**2).sum(-1).mean(-1)), rtol=1e-12)
 
 
 @pytest.mark.parametrize(("argv", "named"), [
@@ -80,8 +136,21 @@ def test_wind_estimates_and_wind_games_are_refused_without_what_they_need(capsys
     assert named in capsys.readouterr().err
 
 
+def _accel_rmse_by_hand(flight, model, run: int) -> float:
+    """The model's one-step RMSE [m/s^2] on one run of a flight, from the flight's own samples: the
+    model's acceleration at each interior sample, under the command as the vehicle took it (clipped
+    to the rotor limits) and the wind, against central differences of the velocity."""
+    params = vehicle_params(VEHICLE)
+    x, wind = flight.x[run], flight.exogenous[run]
+    u = flight.command[run].clamp(params.rotor_speed_min, params.rotor_speed_max)
+    dt = float(flight.t[1] - flight.t[0])
+    with torch.no_grad():
+        central = (x[2:, 6:9] - x[:-2, 6:9]) / (2 * dt)
+        error = model.state_derivative(x[1:-1], u[1:], wind[1:-1])[:, 6:9] - central
+    return float(error.square().sum(-1).mean().sqrt())
+
+
 def test_a_flight_sweep_records_the_wind_estimate_and_the_models_errors_where_there_are_some(tmp_path):
-    from torch_gtddp.flight.model_quality import model_errors
     from torch_gtddp.sweeps import run_sweep, spec_from_dict
 
     model = save_model(rotor_drag_model(VEHICLE), tmp_path / "drag.pt")
@@ -93,18 +162,24 @@ def test_a_flight_sweep_records_the_wind_estimate_and_the_models_errors_where_th
         "metrics": ["rmse", "wind_estimate_rms", "worst_wind_max", "model_accel_rmse", "model_position_error_1s",
                     "latency_p50_ms"],
     })
+    started = time.perf_counter()
     table = run_sweep(spec, tmp_path / "sweep").raise_if_failed().table.to_pandas().sort_values(["estimator", "draw"])
+    elapsed_ms = 1e3 * (time.perf_counter() - started)
     generic, wind = table[table.estimator == "generic"], table[table.estimator == "wind"]
     assert generic.wind_estimate_rms.isna().all() and np.isfinite(wind.wind_estimate_rms).all()
     assert table.worst_wind_max.isna().all()  # no wind game
-    assert (table.latency_p50_ms > 0).all()
-    # The model's errors are those of the runs flown: the same figures as model_errors on the flight.
+    # The model's errors are those of the runs flown, worked out here from the flight's samples: the
+    # truth lacks the drag the model predicts, so they are far from nought.
     flight = fly_cases([FlightCase(path="hover", controller="mpc", truth="model", duration=1.2, horizon=0.2,
                                    adversary=False, model=str(model), estimator="wind", runs=2, seed=1,
                                    wind=Wind.constant((1.0, 0.0, 0.0)))])[0]
-    expected = model_errors(flight, rotor_drag_model(VEHICLE))
-    np.testing.assert_allclose(wind.model_accel_rmse, expected["model_accel_rmse"], rtol=1e-9)
-    np.testing.assert_allclose(wind.model_position_error_1s, expected["model_position_error_1s"], rtol=1e-9)
+    # The median solve step is at most twice the mean one, and a flight's solve steps together took
+    # less than the sweep: a latency in microseconds or nanoseconds would not fit.
+    solves = len(flight.stats["latency_ms"])
+    assert solves >= 100 and ((table.latency_p50_ms > 0) & (table.latency_p50_ms <= 2 * elapsed_ms / solves)).all()
+    expected = [_accel_rmse_by_hand(flight, rotor_drag_model(VEHICLE), run) for run in range(2)]
+    np.testing.assert_allclose(wind.model_accel_rmse, expected, rtol=1e-9)
+    assert min(expected) > 0.1 and (wind.model_position_error_1s > 0.1).all()
 
 
 def test_a_model_that_is_the_truth_scores_no_error_on_the_flights_it_flies():

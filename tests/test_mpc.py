@@ -283,12 +283,15 @@ def test_a_batched_mpc_equals_its_runs_one_at_a_time_and_a_failed_run_leaves_the
             x = plant(x, torch.nan_to_num(u))
         return torch.stack(us, 1), controller.failures
 
+    # Equal to rounding (a batch of 3 may reduce in another order than a batch of 1 on another
+    # CPU); a run that saw its neighbours' steps, damping or failure would be off far more.
+    to_rounding = dict(rtol=1e-9, atol=1e-9)  # the commands are O(1)
     batched, failures = fly(starts)
     assert int(failures.sum()) == 0
     for r in range(3):
         alone, _ = fly(starts[r:r + 1])
-        assert torch.equal(alone[0], batched[r]), r
+        torch.testing.assert_close(alone[0], batched[r], **to_rounding, msg=lambda m, r=r: f"run {r}: {m}")
     poisoned, failures = fly(starts, poison=1)
     assert failures.tolist() == [0, 1, 0]
     for r in (0, 2):
-        assert torch.equal(poisoned[r], batched[r]), r
+        torch.testing.assert_close(poisoned[r], batched[r], **to_rounding, msg=lambda m, r=r: f"run {r}: {m}")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -14,6 +15,8 @@ from ulog_writer import FlightSignals, write_flight_ulog
 
 from torch_gtddp.cli import evaluate as evaluate_cli
 from torch_gtddp.cli import train as train_cli
+from torch_gtddp.cli.train import log_options
+from torch_gtddp.models.quadrotor import QuadrotorDynamics
 from torch_gtddp.models.vehicles import vehicle_params
 from torch_gtddp.training.checkpoint import load_checkpoint
 from torch_gtddp.training.model import LearnedQuadrotorDynamics
@@ -81,7 +84,37 @@ def test_train_on_ulogs_with_per_motor_commands_and_a_preset_trains_the_16_state
     fitted = ThrustMap.from_dict(metadata["training"]["rotor_estimate"]["thrust_map"])
     assert float(fitted.specific_thrust(hover)) == pytest.approx(9.81, rel=0.03)
     args = parser.parse_args(["evaluate", "--logs", str(tmp_path / "flight_3.ulg"), "--model",
-                              str(tmp_path / "model.pt")])  # fmt: skip
+                              str(tmp_path / "model.pt"), "--json", str(tmp_path / "scores.json")])  # fmt: skip
     assert args.run(args) == 0
     table = capsys.readouterr().out
-    assert "angular_accel_rmse" in table and np.isfinite(float(table.split("accel_rmse [m/s^2]")[1].split()[1]))
+    scores = json.loads((tmp_path / "scores.json").read_text())
+    reading = log_options(args, metadata["training"]["log_options"])
+    held_out = estimated_rotor_log(reading.load(reading.paths(args.logs))[0], fitted, P)
+    expected = one_step_rmse(held_out, model)
+    for name in ("analytic", "learned"):
+        for key in ("accel_rmse", "angular_accel_rmse"):
+            assert scores[name][key] == pytest.approx(expected[name][key], rel=1e-9), (name, key)
+    row = next(line for line in table.splitlines() if line.startswith("accel_rmse"))
+    assert [float(word) for word in row.split()[2:4]] == pytest.approx(
+        [expected["analytic"]["accel_rmse"], expected["learned"]["accel_rmse"]], rel=1e-3)  # fmt: skip
+
+
+def one_step_rmse(log, model: LearnedQuadrotorDynamics) -> dict[str, dict[str, float]]:
+    """{"analytic", "learned"}: {"accel_rmse", "angular_accel_rmse"}, sqrt(mean |model - log|^2) over
+    the interior samples against central differences of the logged velocity and body rates."""
+    t = log.t.numpy()[:, None]
+    logged = {key: (values[2:] - values[:-2]) / (t[2:] - t[:-2])
+              for key, values in (("accel_rmse", log.vel.numpy()), ("angular_accel_rmse", log.body_rates.numpy()))}
+    analytic = QuadrotorDynamics(P)
+    x, u = log.states(), analytic.input_from_motor_command(log.rotor_speeds_cmd)
+    with torch.no_grad():
+        rows = {"analytic": analytic(x, u, torch.zeros_like(u)).numpy(),
+                "learned": model.state_derivative(x, u, log.wind).numpy()}  # fmt: skip
+    # The analytic translational row written out: thrust k_F sum w^2 along the body z axis, gravity.
+    x_q, y_q, z_q, w_q = log.quat.numpy().T
+    body_z = np.stack((2 * (x_q * z_q + w_q * y_q), 2 * (y_q * z_q - w_q * x_q), 1 - 2 * (x_q**2 + y_q**2)), -1)
+    thrust = P.thrust_coefficient * (log.rotor_speeds.numpy() ** 2).sum(-1, keepdims=True) / P.mass
+    np.testing.assert_allclose(rows["analytic"][:, 6:9], body_z * thrust - [0.0, 0.0, 9.81], atol=1e-6)
+    predicted = {name: {"accel_rmse": r[1:-1, 6:9], "angular_accel_rmse": r[1:-1, 9:12]} for name, r in rows.items()}
+    return {name: {key: float(np.sqrt(((a - logged[key]) ** 2).sum(-1).mean())) for key, a in figures.items()}
+            for name, figures in predicted.items()}  # fmt: skip

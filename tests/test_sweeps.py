@@ -9,6 +9,7 @@ import textwrap
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
@@ -31,6 +32,18 @@ PENDULUM = {
 
 def spec(**changes):
     return spec_from_dict({**PENDULUM, **changes})
+
+
+def assert_same_rows(table: pa.Table, expected: pa.Table) -> None:
+    """The same columns and rows: floats to rounding (a batch of another size may reduce in
+    another order), everything else exactly."""
+    assert table.column_names == expected.column_names
+    for name in expected.column_names:
+        got, want = table.column(name).to_pylist(), expected.column(name).to_pylist()
+        if pa.types.is_floating(expected.schema.field(name).type):
+            np.testing.assert_allclose(got, want, rtol=1e-9, atol=0, err_msg=name)
+        else:
+            assert got == want, name
 
 
 @pytest.mark.parametrize("changes, field", [
@@ -113,13 +126,20 @@ def test_chunks_cover_every_point_once_and_keep_their_keys_when_the_grid_grows()
     assert not {c.key for c in chunks} & {c.key for c in plan_chunks(spec(seed=4))}
 
 
+@pytest.mark.outcome  # iterations and status, solved in chunks of 3, 3, 1 against one batch of 7
 def test_the_rows_are_the_solves_of_their_starts(tmp_path):
     result = run_sweep(spec(), tmp_path / "s")
     rows = result.table.to_pydict()
     assert rows["point"] == list(range(14)) and result.computed == result.chunks == 6 and not result.failed
-    # The same draws for both R_v (paired), drawn N(0, 0.3^2).
-    assert rows["dx0_0"][:7] == rows["dx0_0"][7:] and rows["draw"] == list(range(7)) * 2
-    assert 0.0 < np.std(rows["dx0_0"]) < 1.0
+    # The same draws for both R_v (paired): the axis's draws for the spec's seed.
+    (axis,) = spec().random_axes
+    assert rows["dx0_0"][:7] == rows["dx0_0"][7:] == axis.draw(7, PENDULUM["seed"]).tolist()
+    assert rows["draw"] == list(range(7)) * 2
+    # Drawn N(0, 0.3^2): a larger sample's mean and std within 5 standard errors, 0.3 / sqrt(n)
+    # and 0.3 / sqrt(2 n) (0.011 and 0.0075).
+    sample = axis.draw(20_000, PENDULUM["seed"])
+    assert abs(sample.mean()) < 5 * 0.3 / math.sqrt(sample.size)
+    assert abs(sample.std() - 0.3) < 5 * 0.3 / math.sqrt(2 * sample.size)
     for R_v, members in ((1.0, slice(0, 7)), (0.5, slice(7, 14))):
         theta0 = math.pi + torch.tensor(rows["dx0_0"][members], dtype=torch.float64)
         reference = solve(pendulum_problem(dt=0.02, t_f=0.2, R_v=R_v, theta0=theta0),
@@ -177,14 +197,18 @@ def test_a_failing_chunk_is_retried_and_one_that_keeps_failing_is_reported(tmp_p
     assert run_sweep(spec(retries=2), tmp_path / "s").computed == 1
 
 
+@pytest.mark.outcome  # iterations and status, solved in chunks of 3, 3, 1 against chunks of 7
 def test_another_spec_is_not_written_over_an_existing_sweep(tmp_path):
-    run_sweep(spec(), tmp_path / "s")
+    first = run_sweep(spec(), tmp_path / "s")
     with pytest.raises(ValueError, match="^out: .* holds another sweep"):
         run_sweep(spec(seed=9), tmp_path / "s")
     with pytest.raises(ValueError, match="^resume: "):
         run_sweep(spec(), tmp_path / "new", resume=True)
-    # A different chunk size is the same sweep, cut otherwise.
-    assert run_sweep(spec(chunk=7), tmp_path / "s").table.equals(read_results(tmp_path / "s"))
+    # A different chunk size is the same sweep, cut otherwise: its own solves, the same rows.
+    recut = run_sweep(spec(chunk=7), tmp_path / "s")
+    assert recut.computed == recut.chunks == 2
+    assert_same_rows(recut.table, first.table)
+    assert recut.table.equals(read_results(tmp_path / "s"))
 
 
 def test_a_spec_built_in_python_is_the_same_sweep_on_a_re_run(tmp_path):

@@ -4,6 +4,7 @@ checkpoints, `solve` on it and refusals by name, and `train` / `evaluate` on ULo
 from __future__ import annotations
 
 import argparse
+import json
 import math
 
 import numpy as np
@@ -16,13 +17,14 @@ from torch_gtddp.cli import evaluate as evaluate_cli
 from torch_gtddp.cli import main
 from torch_gtddp.cli import solve as solve_cli
 from torch_gtddp.cli import train as train_cli
-from torch_gtddp.quaternions import quaternion_from_euler_zxy
+from torch_gtddp.cli.train import log_options
 from torch_gtddp.models.figure8 import figure8_problem
 from torch_gtddp.models.quadrotor import rotation_matrix
 from torch_gtddp.models.quadrotor_flip import quadrotor_flip_problem
 from torch_gtddp.models.registry import PROBLEMS
 from torch_gtddp.models.translational import TranslationalDynamics, describe_interface
 from torch_gtddp.models.translational_tracking import translational_tracking_problem
+from torch_gtddp.quaternions import quaternion_from_euler_zxy
 from torch_gtddp.solver.solve import solve
 from torch_gtddp.training.checkpoint import load_checkpoint, save_model
 from torch_gtddp.training.evaluate import evaluate_models
@@ -31,7 +33,7 @@ from torch_gtddp.training.logs import FlightLog
 from torch_gtddp.training.model import LearnedModelConfig, LearnedQuadrotorDynamics, freeze
 from torch_gtddp.training.thrust_map import ThrustMap
 from torch_gtddp.training.translational import LearnedTranslationalDynamics, TranslationalConfig
-from torch_gtddp.training.translational_fit import train_translational
+from torch_gtddp.training.translational_fit import DEFAULT_CONFIG, train_translational
 
 G = 9.81
 C2 = 25.0  # m/s^2 per motor per unit command squared: s = sum_i 25 x_i^2
@@ -109,13 +111,28 @@ def test_learned_model_is_the_analytic_one_plus_its_rotated_correction():
 
 
 def test_short_training_learns_a_drag_the_analytic_model_lacks():
-    logs = translational_logs(range(5), drag=0.6)
+    drag = 0.6  # 1/s: the flights' extra acceleration is -drag v
+    logs = translational_logs(range(5), drag=drag)
     options = TrainingOptions(epochs=8, steps_per_epoch=20, rollout_batch_size=8, window_duration=0.1,
                               validation_fraction=0.2, test_fraction=0.2, progress=False)  # fmt: skip
-    model, report = train_translational(logs, THRUST_MAP, TranslationalConfig(hidden_sizes=(16, 16)), options)
+    model, report = train_translational(logs, THRUST_MAP, DEFAULT_CONFIG, options)
     held_out = [logs[i] for i in report.split["test"]]
     results = evaluate_models(held_out, model)
     assert results["learned"]["accel_rmse"] < 0.5 * results["analytic"]["accel_rmse"]
+    # What the model adds to the analytic acceleration R e3 s - g e3 on the held-out flights must be
+    # the truth's -drag v. The head reads sqrt(s) v_body, not v_body, and s moves by 15 % over a
+    # flight, so even a perfect fit of three 2 s flights leaves some error: measured 0.66 for the
+    # coefficient and 15 % for the term; 20 % and 30 % leave room for a path-dependent fit.
+    for log in held_out:
+        euler, thrust = log.euler(), THRUST_MAP.log_specific_thrust(log)
+        u = torch.cat(((thrust - G).unsqueeze(-1), euler), -1)
+        with torch.no_grad():
+            accel = model.state_derivative(log.translational_states(), u, log.body_rates, torch.zeros_like(log.vel))
+        analytic = rotation_matrix(euler)[..., :, 2] * thrust.unsqueeze(-1) - torch.tensor([0.0, 0.0, G])
+        learned_term, true_term = accel[:, 3:] - analytic, -drag * log.vel
+        coefficient = -float((learned_term * log.vel).sum() / (log.vel * log.vel).sum())
+        assert coefficient == pytest.approx(drag, rel=0.2)
+        assert float((learned_term - true_term).norm() / true_term.norm()) < 0.3
 
 
 def test_checkpoint_round_trip_keeps_kind_config_and_thrust_map(tmp_path):
@@ -180,6 +197,33 @@ def ulog_flight(seed: int, duration: float = 4.0) -> FlightSignals:
                          log.body_rates.numpy(), commands)  # fmt: skip
 
 
+def reading_logs(args: argparse.Namespace, metadata: dict) -> list[FlightLog]:
+    """The logs ``evaluate`` was given, read with the options the model was trained with."""
+    reading = log_options(args, metadata["training"]["log_options"])
+    return reading.load(reading.paths(args.logs))
+
+
+def one_step_rmse(log: FlightLog, model: LearnedTranslationalDynamics) -> dict[str, float]:
+    """{"analytic", "learned"}: sqrt(mean |a_model - a_log|^2) over the interior samples, a_log the
+    central differences of the logged velocity, the thrust the model's identified map at the command."""
+    t, vel = log.t.numpy(), log.vel.numpy()
+    logged = (vel[2:] - vel[:-2]) / (t[2:] - t[:-2])[:, None]
+    euler, thrust = log.euler(), model.thrust_map.log_specific_thrust(log)
+    body_z = quaternion_body_z(log.quat.numpy())
+    analytic = body_z * thrust.numpy()[:, None] - np.array([0.0, 0.0, model.config.gravity])
+    u = torch.cat(((thrust - model.config.gravity).unsqueeze(-1), euler), -1)
+    with torch.no_grad():
+        learned = model.state_derivative(log.translational_states(), u, log.body_rates, torch.zeros_like(log.vel))
+    predicted = {"analytic": analytic, "learned": learned[:, 3:].numpy()}
+    return {name: float(np.sqrt(((a[1:-1] - logged) ** 2).sum(-1).mean())) for name, a in predicted.items()}
+
+
+def quaternion_body_z(quat: np.ndarray) -> np.ndarray:
+    """(T, 3) the body z axis in the world, R e3, of unit quaternions (T, 4) [x, y, z, w] (body to world)."""
+    x, y, z, w = quat.T
+    return np.stack((2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)), -1)
+
+
 def test_train_and_evaluate_on_ulogs_then_solve_refuses_the_model_where_it_needs_16_states(tmp_path, capsys):
     for seed in range(4):
         write_flight_ulog(tmp_path / f"flight_{seed}.ulg", ulog_flight(seed))
@@ -197,9 +241,16 @@ def test_train_and_evaluate_on_ulogs_then_solve_refuses_the_model_where_it_needs
     assert float(model.thrust_map.specific_thrust(x)) == pytest.approx(G, rel=0.01)
     assert metadata["training"]["log_options"]["rate"] == 50.0
     args = _parser().parse_args(["evaluate", "--logs", str(tmp_path / "flight_3.ulg"), "--model",
-                                 str(tmp_path / "model.pt")])  # fmt: skip
+                                 str(tmp_path / "model.pt"), "--json", str(tmp_path / "scores.json")])  # fmt: skip
     assert args.run(args) == 0
-    assert "accel_rmse" in capsys.readouterr().out
+    table = capsys.readouterr().out
+    scores = json.loads((tmp_path / "scores.json").read_text())
+    expected = one_step_rmse(reading_logs(args, metadata)[0], model)
+    for name in ("analytic", "learned"):
+        assert scores[name]["accel_rmse"] == pytest.approx(expected[name], rel=1e-9)
+    row = next(line for line in table.splitlines() if line.startswith("accel_rmse"))
+    assert [float(word) for word in row.split()[2:4]] == pytest.approx(
+        [expected["analytic"], expected["learned"]], rel=1e-3)  # fmt: skip
     args = _parser().parse_args(["solve", "figure8", "--model", str(tmp_path / "model.pt"), "--tf", "0.1"])
     assert args.run(args) == 2
     assert "needs the 16-state quadrotor model" in capsys.readouterr().err
