@@ -45,11 +45,6 @@ FIELD_QUANTITIES = {
 }
 
 
-def si_unit(field: str) -> str:
-    """The unit a field is stored in (the first of its quantity's units)."""
-    return next(iter(UNITS[FIELD_QUANTITIES[field]]))
-
-
 def unit_factor(field: str, unit: str | None, where: str) -> float:
     """The factor that turns ``field``'s values in ``unit`` into our unit.
 
