@@ -2,7 +2,7 @@
 
     python tests/layout_table.py [ROOT]
 
-prints the table for the checkout at ROOT (default: this file's checkout), for the README.
+prints the table for the checkout at ROOT (default: this file's checkout), for docs/layout.md.
 """
 
 from __future__ import annotations
