@@ -65,3 +65,32 @@ def test_the_best_epoch_is_restored_when_patience_runs_out():
     assert last.validation_loss == stopped.validation_loss[: best + 1]
     for name, value in stopped_model.state_dict().items():
         torch.testing.assert_close(value, last_model.state_dict()[name], rtol=0, atol=0, msg=name)
+
+
+def test_a_held_out_figure_that_is_not_finite_is_saved_as_missing_and_the_model_is_kept(tmp_path, capsys,
+                                                                                        monkeypatch):
+    # A rollout that diverges on a held-out flight unlike the training ones gives a NaN figure;
+    # the trained model must still be written, with that figure null in its metadata.
+    import torch_gtddp.training.evaluate as evaluate_module
+    from torch_gtddp.training.checkpoint import load_checkpoint
+
+    evaluate_models = evaluate_module.evaluate_models
+
+    def with_a_diverged_rollout(logs, model, *args, **kwargs):
+        scores = evaluate_models(logs, model, *args, **kwargs)
+        key = next(k for k in scores["learned"] if k.startswith("position_error_"))
+        scores["learned"][key] = float("nan")
+        return scores
+
+    monkeypatch.setattr(evaluate_module, "evaluate_models", with_a_diverged_rollout)
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    for seed, log in zip(SEEDS, make_synthetic_logs(SEEDS), strict=True):
+        save_log(log, logs / f"flight_{seed}.npz")
+    model_path = tmp_path / "model.pt"
+    assert main(["train", "--logs", str(logs), "--out", str(model_path), "--vehicle", VEHICLE, "--quiet"]) == 0
+    held_out = load_checkpoint(model_path)[1]["training"]["held_out_evaluation"]["learned"]
+    missing = [k for k, v in held_out.items() if v is None]
+    assert len(missing) == 1 and missing[0].startswith("position_error_")
+    assert all(isinstance(v, (int, float)) for k, v in held_out.items() if k not in missing)
+    capsys.readouterr()

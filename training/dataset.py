@@ -161,7 +161,8 @@ def rollout_windows(flights: list[FlightTensors], duration: float, stride: float
     _check_flights(flights)
     dt = flights[0].dt
     if any(not math.isclose(f.dt, dt, rel_tol=1e-6) for f in flights):
-        raise ValueError(f"flights: expected one common dt, got {sorted({f.dt for f in flights})}")
+        raise ValueError(f"flights: expected one common dt, got {sorted({f.dt for f in flights})}: "
+                         "resample them onto one clock (train --rate HZ, LogOptions(rate=HZ))")
     steps = round(duration / dt)
     hop = round(stride / dt)
     if steps < 1 or hop < 1:

@@ -137,7 +137,8 @@ def translational_windows(flights: list[TranslationalFlight], duration: float, s
     """Windows of ``duration`` s every ``stride`` s inside each flight (one common dt)."""
     dt = flights[0].dt
     if any(not math.isclose(f.dt, dt, rel_tol=1e-6) for f in flights):
-        raise ValueError(f"flights: expected one common dt, got {sorted({f.dt for f in flights})}")
+        raise ValueError(f"flights: expected one common dt, got {sorted({f.dt for f in flights})}: "
+                         "resample them onto one clock (train --rate HZ, LogOptions(rate=HZ))")
     steps, hop = round(duration / dt), round(stride / dt)
     if steps < 1 or hop < 1:
         raise ValueError(f"duration, stride: expected at least one log step ({dt} s), got {duration} and {stride}")

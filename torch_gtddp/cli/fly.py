@@ -30,6 +30,7 @@ from torch_gtddp.flight.wind_figures import (
 from torch_gtddp.models.figure8 import PATHS
 from torch_gtddp.models.paths import Path as ReferencePath
 from torch_gtddp.models.paths import csv_path
+from torch_gtddp.reports import json_ready
 from torch_gtddp.simulator.wind import WIND_KINDS, Wind
 from torch_gtddp.statistics import mean_confidence_interval
 
@@ -221,18 +222,6 @@ def planned_outputs(case: FlightCase) -> tuple[str, ...]:
 def shown(value: float | None, spec: str) -> str:
     """A figure of the summary, or "-" where the flight has none (every run crashed)."""
     return "-" if value is None or not math.isfinite(value) else format(value, spec)
-
-
-def json_ready(value):
-    """The report with every non-finite number as None: JSON has no NaN, and a figure that
-    the crashed runs could not give is missing, not a number."""
-    if isinstance(value, dict):
-        return {key: json_ready(item) for key, item in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_ready(item) for item in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def run(args: argparse.Namespace) -> int:

@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 from torch_gtddp.models.vehicles import VEHICLES
+from torch_gtddp.reports import json_ready
 
 COMMANDS = ("rotor_speeds", "motors", "pwm", "collective")
 
@@ -218,7 +219,9 @@ def run(args: argparse.Namespace) -> int:
         # Per-file hashes of the files the model saw, so evaluate can warn about overlap.
         "training_files": {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(used_files)},
     }
-    save_model(model, out, json.loads(json.dumps(metadata, default=str)), overwrite=args.overwrite)
+    # A held-out figure that could not be computed (a rollout that diverged on a flight unlike
+    # the training ones) is recorded as missing: the model is saved whatever the figures.
+    save_model(model, out, json_ready(json.loads(json.dumps(metadata, default=str))), overwrite=args.overwrite)
     save_loss_curve(report, curve, overwrite=args.overwrite)
     for log in logs:
         for line in log.provenance:
