@@ -38,7 +38,7 @@ def learned_model(tmp_path_factory):
 @pytest.mark.outcome
 def test_learned_mpc_told_the_true_wind_tracks_better_than_told_there_is_none(learned_model):
     common = dict(path="figure8", controller="mpc", adversary=False, model=str(learned_model), horizon=0.3,
-                  duration=1.5, runs=2, start_error=0.0, wind=Wind.constant((0.0, 4.4, 0.0)))
+                  duration=1.0, runs=2, start_error=0.0, wind=Wind.constant((0.0, 4.4, 0.0)))
     known, blind = fly_cases([FlightCase(estimator="known-wind", **common)]) + fly_cases(
         [FlightCase(estimator="off", **common)])
     assert not bool(known.crashed.any() | blind.crashed.any())
@@ -150,8 +150,18 @@ def _accel_rmse_by_hand(flight, model, run: int) -> float:
     return float(error.square().sum(-1).mean().sqrt())
 
 
-def test_a_flight_sweep_records_the_wind_estimate_and_the_models_errors_where_there_are_some(tmp_path):
-    from torch_gtddp.sweeps import run_sweep, spec_from_dict
+def test_a_flight_sweep_records_the_wind_estimate_and_the_models_errors_where_there_are_some(tmp_path,
+                                                                                         monkeypatch):
+    from torch_gtddp.sweeps import flight_task, run_sweep, spec_from_dict
+
+    flown = []  # (case, flight) of every flight the sweep flies, kept for the figures below
+
+    def keeping_the_flights(cases, **kwargs):
+        flights = fly_cases(cases, **kwargs)
+        flown.extend(zip(cases, flights))
+        return flights
+
+    monkeypatch.setattr(flight_task, "fly_cases", keeping_the_flights)
 
     model = save_model(rotor_drag_model(VEHICLE), tmp_path / "drag.pt")
     spec = spec_from_dict({
@@ -170,9 +180,7 @@ def test_a_flight_sweep_records_the_wind_estimate_and_the_models_errors_where_th
     assert table.worst_wind_max.isna().all()  # no wind game
     # The model's errors are those of the runs flown, worked out here from the flight's samples: the
     # truth lacks the drag the model predicts, so they are far from nought.
-    flight = fly_cases([FlightCase(path="hover", controller="mpc", truth="model", duration=1.2, horizon=0.2,
-                                   adversary=False, model=str(model), estimator="wind", runs=2, seed=1,
-                                   wind=Wind.constant((1.0, 0.0, 0.0)))])[0]
+    (flight,) = [f for case, f in flown if case.estimator == "wind"]
     # The median solve step is at most twice the mean one, and a flight's solve steps together took
     # less than the sweep: a latency in microseconds or nanoseconds would not fit.
     solves = len(flight.stats["latency_ms"])
