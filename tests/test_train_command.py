@@ -17,13 +17,19 @@ from torch_gtddp.training.model import LearnedModelConfig
 SEEDS = (0, 1, 2, 3, 4)
 
 
-def test_train_writes_a_model_that_evaluate_and_solve_reload(tmp_path, capsys):
+def trained(tmp_path):
+    """Five synthetic flights written as logs and `train` run on them: (logs folder, model path)."""
     logs = tmp_path / "logs"
     logs.mkdir()
     for seed, log in zip(SEEDS, make_synthetic_logs(SEEDS), strict=True):
         save_log(log, logs / f"flight_{seed}.npz")
     model_path = tmp_path / "model.pt"
     assert main(["train", "--logs", str(logs), "--out", str(model_path), "--vehicle", VEHICLE, "--quiet"]) == 0
+    return logs, model_path
+
+
+def test_train_writes_a_model_that_evaluate_and_solve_reload(tmp_path, capsys):
+    logs, model_path = trained(tmp_path)
     assert model_path.is_file() and (tmp_path / "model_loss.png").is_file()
     model = load_model(model_path)
     # The logs' truth is the analytic model plus a constant body-frame acceleration: the
@@ -83,12 +89,7 @@ def test_a_held_out_figure_that_is_not_finite_is_saved_as_missing_and_the_model_
         return scores
 
     monkeypatch.setattr(evaluate_module, "evaluate_models", with_a_diverged_rollout)
-    logs = tmp_path / "logs"
-    logs.mkdir()
-    for seed, log in zip(SEEDS, make_synthetic_logs(SEEDS), strict=True):
-        save_log(log, logs / f"flight_{seed}.npz")
-    model_path = tmp_path / "model.pt"
-    assert main(["train", "--logs", str(logs), "--out", str(model_path), "--vehicle", VEHICLE, "--quiet"]) == 0
+    _, model_path = trained(tmp_path)
     held_out = load_checkpoint(model_path)[1]["training"]["held_out_evaluation"]["learned"]
     missing = [k for k, v in held_out.items() if v is None]
     assert len(missing) == 1 and missing[0].startswith("position_error_")
