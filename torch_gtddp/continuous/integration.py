@@ -88,10 +88,11 @@ class _Field:
         ``t0`` comes in t, ``dt`` is the proposed step in tau (tau = -t when integrating
         backward). Raises `_Landing` for a step that would end exactly on a grid time.
         """
-        self.last_start, self.last_start_time = y0, t0
+        self.last_start = y0
         if self.knots is not None:  # Python floats: float64 like the solver's, far cheaper per step
             tau0 = -float(t0) if self.reverse else float(t0)
             j = bisect.bisect_right(self.knots, tau0)  # the next grid time
+            self.last_interval = j - 1
             if tau0 == self.knots[j - 1]:
                 self.knot_states[j - 1] = y0
             if j < len(self.knots) - 1 and tau0 + float(dt) == self.knots[j]:
@@ -104,18 +105,18 @@ class _Field:
         """`_integrate`'s grid (N+1,) float64 in integration order, or None when it is done."""
         self.knots = None if t is None else (-t if reverse else t).tolist()
         self.reverse, self.knot_states = reverse, {}
-        self.last_start, self.last_start_time = None, None
+        self.last_start, self.last_interval = None, None
 
-    def stop_runaway(self, interval: int, options: SolverOptions) -> None:
-        """Stop the member that grew most, relative to the tolerance, from grid time
-        ``interval`` to the last step's start: the one whose escape shrank the shared step
-        below rounding (dopri5's "underflow in dt").
+    def stop_runaway(self, options: SolverOptions) -> None:
+        """Stop the member that grew most, relative to the tolerance, from the grid time that
+        opens the last step's interval to that step's start: the one whose escape shrank the
+        shared step below rounding (dopri5's "underflow in dt").
 
         Raises:
             RuntimeError: when no member is left to stop (nothing ran away: the step underflowed
                 for another reason).
         """
-        start, last = self.knot_states.get(interval), self.last_start
+        start, last = self.knot_states.get(self.last_interval), self.last_start
         if start is None or last is None or bool(self.stopped.all()):
             raise RuntimeError("dopri5: the step underflowed with no member left to stop")
         growth = ((last - start).abs() / (options.atol + options.rtol * start.abs())).amax(dim=1)
@@ -185,9 +186,8 @@ def _integrate(field: _Field, times: Tensor, options: SolverOptions, *, reverse:
             # stop it, as the limit would have, and integrate its interval again without it.
             if "underflow in dt" not in str(error):
                 raise
-            tau = -float(field.last_start_time) if reverse else float(field.last_start_time)
-            start = bisect.bisect_right(field.knots, tau) - 1
-            field.stop_runaway(start, options)
+            field.stop_runaway(options)
+            start = field.last_interval
             y_start, t_start, first_step = field.knot_states[start], t[start : start + 1], None
     field.knot_states[start] = y_start
     y = torch.stack([field.knot_states[k] for k in range(start + 1)] + list(ys[1:]))
