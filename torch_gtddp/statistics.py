@@ -25,11 +25,6 @@ class MeanCI:
                 "level": self.level}
 
 
-def normal_quantile(p: float) -> float:
-    """The standard normal quantile z_p, 0 < p < 1."""
-    return math.sqrt(2.0) * float(torch.special.erfinv(torch.tensor(2.0 * p - 1.0, dtype=torch.float64)))
-
-
 def student_t_quantile(p: float, dof: int) -> float:
     """The Student t quantile t_{p, dof}, exact (scipy's): the fly command and the studies
     average a handful of runs, where a series in 1/dof is off (by 11 % at dof = 1)."""
