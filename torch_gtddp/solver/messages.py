@@ -82,7 +82,9 @@ def _diverged(options: SolverOptions, iteration: int) -> str:
 
 
 def _ending(status: Status, b: int, state: SolverState, options: SolverOptions) -> str:
-    figures = f"relative cost change {float(state.change[b]):.1e}, control step {float(state.step[b]):.1e}"
+    # detach: a solve run with autograd on (gradients unrolled through the iterations) carries a graph here.
+    figures = (f"relative cost change {float(state.change[b].detach()):.1e}, "
+               f"control step {float(state.step[b].detach()):.1e}")
     if status is Status.CONVERGED:
         test = REASONS[int(state.reason[b])]
         return f"converged in {int(state.iterations[b])} iterations by the {test} test ({figures})"

@@ -29,6 +29,8 @@ def solve(
     options: SolverOptions = SolverOptions(),
     progress: Progress | None = None,
     warm_start: SolveResult | None = None,
+    differentiable: bool = False,
+    on_unconverged: str = "raise",
 ) -> SolveResult:
     """Solve every member of ``problem`` by GT-DDP (DDP when ``problem.m_v == 0``).
 
@@ -44,7 +46,21 @@ def solve(
     gains, u = u_w + K_u (x - x_w), v likewise, under this problem's dynamics and method.
     Tracking, not replaying the controls open loop, keeps an unstable manoeuvre on course
     (the discrete flip's controls replayed in continuous time miss the goal by 5.9 m).
+
+    ``differentiable``: the returned x, u, v, gains and cost carry gradients to x0,
+    ``params`` and whatever the problem's functions depend on (an nn.Module's weights, tensor
+    cost weights), by implicit differentiation at the converged saddle point
+    (`torch_gtddp.differentiable`); discrete method, no control bounds. ``on_unconverged``:
+    "raise" (a backward through a member that did not converge raises naming it) or "detach".
     """
+    if differentiable:
+        # Imported here: torch_gtddp.differentiable's layer imports this module.
+        from torch_gtddp.differentiable.implicit import attach_gradients, require_differentiable
+
+        require_differentiable(problem, options, on_unconverged)
+        with torch.no_grad():
+            result = solve(problem, options=options, progress=progress, warm_start=warm_start)
+        return attach_gradients(problem, result, options, on_unconverged)
     method = method_named(options.method)
     require_supported(method, options)  # before any work: a refused setting costs nothing
     if options.compile and problem.control_bounds() is not None:
