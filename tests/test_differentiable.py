@@ -6,12 +6,12 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from helpers import central_jacobian
 from torch import nn
 
-from helpers import central_jacobian
 from tests.test_lq_game import N, _game, _riccati_reference, dt, m_u, m_v, n
 from torch_gtddp import Problem, SolverOptions, solve
-from torch_gtddp.differentiable import GTDDPLayer, saddle_value
+from torch_gtddp.differentiable import DifferentiableMPC, GTDDPLayer, saddle_value
 from torch_gtddp.models.costs import QuadraticRunningCost
 from torch_gtddp.models.pendulum import PendulumDynamics, pendulum_problem
 
@@ -204,3 +204,48 @@ def test_what_cannot_be_differentiated_is_refused_by_name(change, match):
         problem = dataclasses.replace(problem, u_bounds=(-5.0, 5.0))
     with pytest.raises(ValueError, match=match):
         solve(problem, differentiable=True, **{"options": OPTIONS, **change})
+
+
+class _TunablePendulum(nn.Module):
+    """The pendulum with its damping as a parameter: the model a closed loop tunes."""
+
+    def __init__(self, damping: float):
+        super().__init__()
+        self.damping = nn.Parameter(torch.tensor(damping, dtype=torch.float64))
+
+    def forward(self, x, u, v, t):
+        accel = (u.sum(-1) + v.sum(-1) - self.damping * x[..., 1] + 9.81 * 0.5 * torch.sin(x[..., 0])) / 0.25
+        return torch.stack([x[..., 1], accel], dim=-1)
+
+
+def _closed_loop_cost(damping, x0, steps=3):
+    """A flight of the differentiable MPC (horizon 0.3 s) in a torch truth with more damping."""
+    model = _TunablePendulum(0.0)
+    with torch.no_grad():
+        model.damping.copy_(damping)
+    base = _pendulum()
+    truth = PendulumDynamics(damping=0.3)
+
+    def horizon(x, t):
+        return Problem(model, base.running_cost, base.terminal_cost, n=2, m_u=1, m_v=1, t_f=0.3, dt=0.02, x0=x)
+
+    mpc = DifferentiableMPC(horizon, options=OPTIONS)
+    x, cost = x0, 0.0
+    for k in range(steps):
+        u = mpc(x, 0.02 * k)
+        x = x + 0.02 * truth(x, u, torch.zeros_like(u), 0.0)
+        cost = cost + x.pow(2).sum()
+    return cost, model.damping
+
+
+def test_a_closed_loop_flight_of_the_mpc_step_differentiates_to_the_model_and_the_start():
+    x0 = torch.tensor([[0.6, -0.5]], dtype=torch.float64, requires_grad=True)
+    cost, damping = _closed_loop_cost(torch.tensor(0.1, dtype=torch.float64), x0)
+    grad_x0, grad_damping = torch.autograd.grad(cost, (x0, damping))
+    with torch.no_grad():
+        numeric_x0 = central_jacobian(lambda z: _closed_loop_cost(torch.tensor(0.1, dtype=torch.float64),
+                                                                  z.reshape(1, 2))[0], x0.detach().flatten(), 1e-5)
+        numeric_damping = central_jacobian(lambda d: _closed_loop_cost(d[0], x0.detach())[0],
+                                           torch.tensor([0.1], dtype=torch.float64), 1e-5)
+    torch.testing.assert_close(grad_x0.flatten(), numeric_x0, rtol=1e-6, atol=1e-9)
+    torch.testing.assert_close(grad_damping.reshape(1), numeric_damping, rtol=1e-6, atol=1e-9)
