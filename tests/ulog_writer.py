@@ -169,6 +169,9 @@ def px4_topics(
     disarm_after: float = 0.5,
     ground_height: float = 0.0,
     t0_us: int = 5_000_000,
+    firmware: str = "1.14",
+    land_detector: bool = False,
+    gyro_bias: float = 0.0,
 ) -> list[Topic]:
     """The PX4 topics of a flight with ground phases around it, every topic at the flight's samples.
 
@@ -176,7 +179,14 @@ def px4_topics(
     ``armed_before`` of them, the flight's own samples, then on the ground armed for
     ``disarm_after`` s and disarmed after, ``ground_after`` s in all. On the ground the vehicle
     sits at ``ground_height`` [m, up], level, at rest, motors NaN while disarmed.
+
+    ``firmware`` picks the topics as that PX4 version writes them (`FIRMWARE_LAYOUTS`); with
+    ``land_detector``, vehicle_land_detected says landed outside the flight's own samples;
+    ``gyro_bias`` [rad/s] is added to every axis of sensor_combined's gyro (a raw gyro, not
+    corrected by the estimator's bias).
     """
+    if firmware not in FIRMWARE_LAYOUTS:
+        raise ValueError(f"firmware: expected one of {FIRMWARE_LAYOUTS}, got {firmware!r}")
     dt = float(np.median(np.diff(flight.t)))
     before = np.arange(round(ground_before / dt)) * dt
     after = np.arange(1, round(ground_after / dt) + 1) * dt
@@ -271,7 +281,98 @@ def px4_topics(
                                      ("float", "windspeed_east")],
                             {"timestamp": stamps, "windspeed_north": wind[:, 1].astype(f32),
                              "windspeed_east": wind[:, 0].astype(f32)}))
+    if land_detector:
+        flying = np.zeros(t.size, dtype=bool)
+        flying[n_b:n_b + n_f] = True
+        rows = np.unique(np.concatenate((status_rows, [n_b, n_b + n_f])))
+        rows = rows[rows < t.size]
+        topics.append(Topic("vehicle_land_detected", [("uint64_t", "timestamp"), ("bool", "landed"),
+                                                      ("bool", "maybe_landed")],
+                            {"timestamp": stamps[rows], "landed": (~flying[rows]).astype(np.uint8),
+                             "maybe_landed": (~flying[rows]).astype(np.uint8)}))
+    if firmware != "1.14":
+        topics = older_layout(topics, firmware, status_rows, armed, gyro_bias)
     return topics
+
+
+# ------------------------------------------------------------------ older firmware
+FIRMWARE_LAYOUTS = ("1.14", "1.11", "1.9")
+PWM_MIN, PWM_MAX, PWM_DISARMED = 1000.0, 2000.0, 900.0  # us, PX4's defaults (PWM_MAIN_MIN, _MAX, _DISARM)
+
+
+def older_layout(topics: list[Topic], firmware: str, status_rows: np.ndarray, armed: np.ndarray,
+                 gyro_bias: float = 0.0) -> list[Topic]:
+    """The 1.14 topics of `px4_topics` as PX4 1.11 (or 1.9) writes the same flight.
+
+    Before 1.14 there is no actuator_motors, vehicle_thrust_setpoint or vehicle_torque_setpoint:
+    the mixer's outputs are PWM pulses in actuator_outputs (``PWM_MIN + (PWM_MAX - PWM_MIN) c``
+    while armed, ``PWM_DISARMED`` otherwise), and the normalised torques and thrust are
+    actuator_controls_0's control[0..2] (FRD) and control[3] (>= 0). The wind estimate is
+    wind_estimate. 1.11 logs body rates in sensor_combined's gyro_rad (no vehicle_angular_velocity
+    in this layout), 1.9 in vehicle_attitude (rollspeed, pitchspeed, yawspeed) as well; both
+    log actuator_armed beside vehicle_status.
+    """
+    by_name = {topic.name: topic for topic in topics}
+    f32 = np.float32
+    out = [topic for topic in topics if topic.name not in (
+        "actuator_motors", "vehicle_thrust_setpoint", "vehicle_torque_setpoint", "vehicle_angular_velocity",
+        "vehicle_attitude", "wind")]
+    stamps = by_name["vehicle_attitude"].values["timestamp"]
+    n = stamps.size
+    rates = by_name["vehicle_angular_velocity"].values["xyz"].astype(float)  # FRD
+
+    attitude_fields = [("uint64_t", "timestamp"), ("float[4]", "q"), ("float[4]", "delta_q_reset"),
+                       ("uint8_t", "quat_reset_counter")]
+    attitude = {"timestamp": stamps, "q": by_name["vehicle_attitude"].values["q"],
+                "delta_q_reset": np.tile(np.array([1.0, 0.0, 0.0, 0.0], f32), (n, 1)),
+                "quat_reset_counter": np.zeros(n, np.uint8)}
+    if firmware == "1.9":
+        attitude_fields[1:1] = [("float", "rollspeed"), ("float", "pitchspeed"), ("float", "yawspeed")]
+        attitude.update(rollspeed=rates[:, 0].astype(f32), pitchspeed=rates[:, 1].astype(f32),
+                        yawspeed=rates[:, 2].astype(f32))
+    out.append(Topic("vehicle_attitude", attitude_fields, attitude))
+    accel = np.tile(np.array([0.0, 0.0, -9.81], f32), (n, 1))
+    out.append(Topic("sensor_combined",
+                     [("uint64_t", "timestamp"), ("float[3]", "gyro_rad"), ("uint32_t", "gyro_integral_dt"),
+                      ("int32_t", "accelerometer_timestamp_relative"), ("float[3]", "accelerometer_m_s2"),
+                      ("uint32_t", "accelerometer_integral_dt"), ("uint8_t", "accelerometer_clipping")],
+                     {"timestamp": stamps, "gyro_rad": (rates + gyro_bias).astype(f32),
+                      "gyro_integral_dt": np.full(n, 4000, np.uint32),
+                      "accelerometer_timestamp_relative": np.zeros(n, np.int32), "accelerometer_m_s2": accel,
+                      "accelerometer_integral_dt": np.full(n, 4000, np.uint32),
+                      "accelerometer_clipping": np.zeros(n, np.uint8)}))
+    if "actuator_motors" in by_name:
+        control = by_name["actuator_motors"].values["control"][:, :4].astype(float)
+        output = np.zeros((n, 16))
+        output[:, :8] = PWM_DISARMED
+        output[:, :4] = np.where(np.isfinite(control), PWM_MIN + (PWM_MAX - PWM_MIN) * control, PWM_DISARMED)
+        out.append(Topic("actuator_outputs", [("uint64_t", "timestamp"), ("uint32_t", "noutputs"),
+                                              ("float[16]", "output")],
+                         {"timestamp": stamps, "noutputs": np.full(n, 8, np.uint32), "output": output.astype(f32)}))
+    if "vehicle_thrust_setpoint" in by_name or "vehicle_torque_setpoint" in by_name:
+        control = np.zeros((n, 8))
+        if "vehicle_thrust_setpoint" in by_name:
+            control[:, 3] = -by_name["vehicle_thrust_setpoint"].values["xyz"][:, 2]
+        if "vehicle_torque_setpoint" in by_name:
+            control[:, :3] = by_name["vehicle_torque_setpoint"].values["xyz"]
+        out.append(Topic("actuator_controls_0", [("uint64_t", "timestamp"), ("uint64_t", "timestamp_sample"),
+                                                 ("float[8]", "control")],
+                         {"timestamp": stamps, "timestamp_sample": stamps, "control": control.astype(f32)}))
+    if "wind" in by_name:
+        wind = by_name["wind"].values
+        zeros = np.zeros(n, f32)
+        out.append(Topic("wind_estimate", [("uint64_t", "timestamp"), ("float", "windspeed_north"),
+                                           ("float", "windspeed_east"), ("float", "variance_north"),
+                                           ("float", "variance_east")],
+                         {"timestamp": stamps, "windspeed_north": wind["windspeed_north"],
+                          "windspeed_east": wind["windspeed_east"], "variance_north": zeros, "variance_east": zeros}))
+    out.append(Topic("actuator_armed", [("uint64_t", "timestamp"), ("uint64_t", "armed_time_ms"), ("bool", "armed"),
+                                        ("bool", "prearmed"), ("bool", "ready_to_arm"), ("bool", "lockdown")],
+                     {"timestamp": stamps[status_rows], "armed_time_ms": np.zeros(status_rows.size, np.uint64),
+                      "armed": armed[status_rows].astype(np.uint8), "prearmed": np.zeros(status_rows.size, np.uint8),
+                      "ready_to_arm": np.ones(status_rows.size, np.uint8),
+                      "lockdown": np.zeros(status_rows.size, np.uint8)}))
+    return out
 
 
 ESC_REPORT = [("int32_t", "esc_rpm"), ("float", "esc_voltage")]

@@ -1,34 +1,57 @@
 """PX4 ULog flight logs as `FlightLog`s (the optional extra ``torch-gtddp[px4]``, pyulog).
 
-Topics read (instance 0; fields as PX4 names them):
+Each quantity has an ordered list of sources, newest firmware first (`SOURCES`); the first
+whose topic is logged (instance 0) with all its fields is read. Fields as PX4 names them:
 
-    topic                       fields                      becomes
-    vehicle_local_position      x, y, z, vx, vy, vz          pos, vel (NED -> ENU)
-    vehicle_attitude            q[0..3] (w first, FRD->NED)  quat (ENU <- FLU, x y z w)
-    vehicle_angular_velocity    xyz[0..2] (FRD)              body_rates (FLU)
-    vehicle_status              arming_state (2 = armed)     the armed spans (or actuator_armed.armed)
-    actuator_motors             control[0..3] (NaN disarmed) motor_cmd, normalised
-    vehicle_thrust_setpoint     xyz[2] (FRD, <= 0)           thrust_cmd = -xyz[2]
-    vehicle_torque_setpoint     xyz[0..2] (FRD)              torque_cmd (FLU)
-    hover_thrust_estimate       hover_thrust                 hover_thrust
-    esc_status                  esc[0..3].esc_rpm            rotor_speeds [rad/s], where ESCs report RPM
-    wind                        windspeed_north, _east       wind (ENU, no vertical part)
+    quantity      topic (firmware that writes it)           fields                       becomes
+    position      vehicle_local_position (all)              x, y, z (NED)                pos (ENU)
+    velocity      vehicle_local_position (all)              vx, vy, vz (NED)             vel (ENU)
+    attitude      vehicle_attitude (all)                    q[0..3] (w first, FRD->NED)  quat (ENU <- FLU, x y z w)
+    body rates    vehicle_angular_velocity (1.10 on)        xyz[0..2] (FRD)              body_rates (FLU)
+                  vehicle_attitude (1.9 and before)         rollspeed, pitchspeed, yawspeed (FRD)
+                  sensor_combined (all)                     gyro_rad[0..2] (FRD)
+    motors        actuator_motors (1.14 on; 1.13 with CA)   control[0..3] (NaN disarmed) motor_cmd, normalised
+                  actuator_outputs (all)                    output[0..3] (PWM)           motor_pwm [us]
+    thrust        vehicle_thrust_setpoint (1.14 on; 1.13 CA) xyz[2] (FRD, <= 0)          thrust_cmd = -xyz[2]
+                  actuator_controls_0 (before 1.14)         control[3] (>= 0)            thrust_cmd = control[3]
+    torque        vehicle_torque_setpoint (1.14 on; 1.13 CA) xyz[0..2] (FRD)             torque_cmd (FLU)
+                  actuator_controls_0 (before 1.14)         control[0..2] (FRD)          torque_cmd (FLU)
+    hover thrust  hover_thrust_estimate (1.11 on)           hover_thrust                 hover_thrust
+    rotor speeds  esc_status (all)                          esc[0..3].esc_rpm            rotor_speeds [rad/s]
+    wind          wind (1.13 on)                            windspeed_north, _east       wind (ENU, no vertical)
+                  wind_estimate (before 1.13)               windspeed_north, _east       wind (ENU, no vertical)
 
-The first four are required, and at least one of actuator_motors and
-vehicle_thrust_setpoint; the rest are read when logged. ULog timestamps are microseconds
+"CA": PX4 1.13 with control allocation enabled (``SYS_CTRL_ALLOC = 1``); 1.14 removed
+actuator_controls. actuator_outputs is read as PWM pulses [us], as PX4 writes it for PWM
+outputs (a DShot output's values are not pulses: such a log needs actuator_motors). ESCs
+without RPM telemetry report 0 rpm: no rotor speeds then.
+
+The armed state comes from vehicle_status.arming_state (2 = armed) or actuator_armed.armed.
+Position, velocity, attitude and body rates are required, and one of the motors and the
+thrust (the commands). Torque, hover thrust, rotor speeds and wind are optional: each is
+used where its samples cover the flight kept, and otherwise left out with a note in
+``FlightLog.provenance`` (a topic that starts after the flight does, ends before it, or has
+a gap longer than ``max_gap`` inside it), never refused. ULog timestamps are microseconds
 since boot; the log's times stay seconds since boot.
+
+What matters most is refused first: a file that is not a ULog; no armed state logged; a log
+never armed; a log with no airborne span; then a missing topic or field. A bench log that
+was never armed is refused as such whatever else it lacks.
 
 The cut. PX4 logs from boot or from arming, with the vehicle on the ground at both ends. The
 reader keeps, of each armed span, the samples where the height above the ground (the
-height at arming) exceeds ``height_threshold``: take-off and landing are cut with the
-disarmed spans. The longest such airborne span is the flight; what was cut is reported in
-``FlightLog.provenance`` (and by `read_ulog` as a `ULogCut`).
+height at arming, from vehicle_local_position) exceeds ``height_threshold``: take-off and
+landing are cut with the disarmed spans. The longest such airborne span is the flight; none
+of ``min_duration`` is "no airborne span". A log without vehicle_local_position but with
+vehicle_land_detected whose ``landed`` never clears while armed is refused for no airborne
+span too, before its missing topics. What was cut is reported in ``FlightLog.provenance``
+(and by `read_ulog` as a `ULogCut`).
 
 Every topic is then resampled onto one even clock at ``rate`` (`training.resample`: states
-interpolated, commands averaged over each sample interval), and a NaN span or a gap in a
-topic longer than ``max_gap`` inside the flight is refused, naming the file, the topic and
-field, the row and the time. A non-monotonic timestamp, a missing topic or field and a
-quaternion that is not unit are refused by name too.
+interpolated, commands averaged over each sample interval), and a NaN span or a gap longer
+than ``max_gap`` inside the flight in a required topic or a command is refused, naming the
+file, the topic and field, the row and the time. A non-monotonic timestamp and a quaternion
+that is not unit are refused by name too.
 """
 
 from __future__ import annotations
@@ -60,23 +83,71 @@ from torch_gtddp.training.resample import (
 ARMING_STATE_ARMED = 2  # PX4 vehicle_status.arming_state
 RPM = 2.0 * math.pi / 60.0
 
-# (topic, fields) per log key; the order of fields is the order of the vector's entries.
-TOPICS = {
-    "pos": ("vehicle_local_position", ("x", "y", "z")),
-    "vel": ("vehicle_local_position", ("vx", "vy", "vz")),
-    "quat": ("vehicle_attitude", ("q[0]", "q[1]", "q[2]", "q[3]")),
-    "body_rates": ("vehicle_angular_velocity", ("xyz[0]", "xyz[1]", "xyz[2]")),
-    "motor_cmd": ("actuator_motors", ("control[0]", "control[1]", "control[2]", "control[3]")),
-    "thrust_cmd": ("vehicle_thrust_setpoint", ("xyz[2]",)),
-    "torque_cmd": ("vehicle_torque_setpoint", ("xyz[0]", "xyz[1]", "xyz[2]")),
-    "hover_thrust": ("hover_thrust_estimate", ("hover_thrust",)),
-    "rotor_speeds": ("esc_status", tuple(f"esc[{i}].esc_rpm" for i in range(4))),
-    "wind": ("wind", ("windspeed_north", "windspeed_east")),
+
+@dataclass(frozen=True)
+class Source:
+    """One place a quantity is logged.
+
+    Attributes:
+        topic: the ULog message name (instance 0).
+        fields: its fields, in the order of the vector's entries.
+        key: the `FlightLog` key the values become.
+        firmware: which PX4 firmware writes it (for the docs and messages).
+        scale: the factor into the key's sign convention (thrust along -z of FRD is negative).
+    """
+
+    topic: str
+    fields: tuple[str, ...]
+    key: str
+    firmware: str
+    scale: float = 1.0
+
+    @property
+    def label(self) -> str:
+        return f"{self.topic}.{'/'.join(self.fields)}"
+
+
+def _indexed(name: str, count: int) -> tuple[str, ...]:
+    return tuple(f"{name}[{i}]" for i in range(count))
+
+
+# Per quantity, newest firmware first: the first logged with all its fields is read.
+SOURCES: dict[str, tuple[Source, ...]] = {
+    "pos": (Source("vehicle_local_position", ("x", "y", "z"), "pos", "all"),),
+    "vel": (Source("vehicle_local_position", ("vx", "vy", "vz"), "vel", "all"),),
+    "quat": (Source("vehicle_attitude", _indexed("q", 4), "quat", "all"),),
+    "body_rates": (
+        Source("vehicle_angular_velocity", _indexed("xyz", 3), "body_rates", "1.10 and later"),
+        Source("vehicle_attitude", ("rollspeed", "pitchspeed", "yawspeed"), "body_rates", "1.9 and before"),
+        Source("sensor_combined", _indexed("gyro_rad", 3), "body_rates", "all"),
+    ),
+    "motors": (
+        Source("actuator_motors", _indexed("control", 4), "motor_cmd", "1.14 and later (1.13 with control allocation)"),
+        Source("actuator_outputs", _indexed("output", 4), "motor_pwm", "all; PWM in us"),
+    ),
+    "thrust": (
+        Source("vehicle_thrust_setpoint", ("xyz[2]",), "thrust_cmd", "1.14 and later (1.13 with control allocation)",
+               scale=-1.0),
+        Source("actuator_controls_0", ("control[3]",), "thrust_cmd", "before 1.14"),
+    ),
+    "torque": (
+        Source("vehicle_torque_setpoint", _indexed("xyz", 3), "torque_cmd",
+               "1.14 and later (1.13 with control allocation)"),
+        Source("actuator_controls_0", _indexed("control", 3), "torque_cmd", "before 1.14"),
+    ),
+    "hover_thrust": (Source("hover_thrust_estimate", ("hover_thrust",), "hover_thrust", "1.11 and later"),),
+    "rotor_speeds": (Source("esc_status", tuple(f"esc[{i}].esc_rpm" for i in range(4)), "rotor_speeds", "all"),),
+    "wind": (
+        Source("wind", ("windspeed_north", "windspeed_east"), "wind", "1.13 and later"),
+        Source("wind_estimate", ("windspeed_north", "windspeed_east"), "wind", "before 1.13"),
+    ),
 }
 REQUIRED = ("pos", "vel", "quat", "body_rates")
-COMMANDS = ("motor_cmd", "thrust_cmd")
+COMMANDS = ("motors", "thrust")
+OPTIONAL = ("torque", "hover_thrust", "rotor_speeds", "wind")
 ARMED_TOPICS = (("vehicle_status", "arming_state"), ("actuator_armed", "armed"))
-HELD = ("motor_cmd", "thrust_cmd", "torque_cmd", "hover_thrust")
+LAND_DETECTOR = ("vehicle_land_detected", "landed")
+HELD = ("motor_cmd", "motor_pwm", "thrust_cmd", "torque_cmd", "hover_thrust")
 
 
 @dataclass(frozen=True)
@@ -162,11 +233,12 @@ def read_topics(path: Path) -> dict[str, dict[str, np.ndarray]]:
         ValueError: a file pyulog cannot parse, naming it.
     """
     ULog, ULogException = _pyulog()
-    names = sorted({topic for topic, _ in TOPICS.values()} | {topic for topic, _ in ARMED_TOPICS})
+    names = {source.topic for sources in SOURCES.values() for source in sources}
+    names |= {topic for topic, _ in ARMED_TOPICS} | {LAND_DETECTOR[0]}
     try:
         # pyulog prints its corruption warnings; they become our message below instead.
         with contextlib.redirect_stdout(io.StringIO()):
-            ulog = ULog(str(path), message_name_filter_list=names)
+            ulog = ULog(str(path), message_name_filter_list=sorted(names))
     except (ULogException, OSError, ValueError, KeyError, IndexError) as error:
         raise ValueError(f"{path}: not a readable ULog file ({error})") from error
     topics = {}
@@ -180,18 +252,56 @@ def read_topics(path: Path) -> dict[str, dict[str, np.ndarray]]:
     return topics
 
 
-def _field_array(topics: dict, key: str, path: Path) -> tuple[np.ndarray, np.ndarray] | None:
-    """(t (N,), values (N, d)) of a key's topic and fields, None where the topic is not logged."""
-    topic, fields = TOPICS[key]
-    if topic not in topics:
-        return None
-    data = topics[topic]
-    missing = [f for f in fields if f not in data]
-    if missing:
-        raise ValueError(f"{path}: topic {topic} lacks field(s) {missing} (has {sorted(data)[:12]})")
+def choose_source(topics: dict, quantity: str) -> Source | None:
+    """The first of the quantity's `SOURCES` logged with all its fields, or None."""
+    for source in SOURCES[quantity]:
+        data = topics.get(source.topic)
+        if data is not None and all(f in data for f in source.fields):
+            return source
+    return None
+
+
+def _why_none(topics: dict, quantity: str) -> str:
+    """Why no source of a quantity was taken: each topic not logged, or logged without its fields."""
+    parts = []
+    for source in SOURCES[quantity]:
+        data = topics.get(source.topic)
+        if data is None:
+            parts.append(f"{source.topic} ({source.firmware}): not logged")
+        else:
+            missing = [f for f in source.fields if f not in data]
+            parts.append(f"{source.topic} ({source.firmware}): lacks field(s) {missing} (has {sorted(data)[:12]})")
+    return "; ".join(parts)
+
+
+def _source_array(topics: dict, source: Source, path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(t (N,), values (N, d)) of a source, in the key's sign convention."""
+    data = topics[source.topic]
     t = data["timestamp"]
-    check_increasing(t, str(path), f"topic {topic}")
-    return t, np.column_stack([data[f].astype(np.float64) for f in fields])
+    check_increasing(t, str(path), f"topic {source.topic}")
+    return t, source.scale * np.column_stack([data[f].astype(np.float64) for f in source.fields])
+
+
+def log_end(topics: dict) -> float:
+    """The last sample time [s] of the position topic, else of any topic read."""
+    position = topics.get(SOURCES["pos"][0].topic)
+    if position is not None and position["timestamp"].size:
+        return float(position["timestamp"][-1])
+    return max(float(data["timestamp"][-1]) for data in topics.values() if data["timestamp"].size)
+
+
+def _spans_of(t: np.ndarray, on: np.ndarray, end: float) -> list[tuple[float, float]]:
+    """(start, end) spans where a state held between messages at ``t`` is on; the last ends at ``end``."""
+    spans, start = [], None
+    for time, value in zip(t, on):
+        if value and start is None:
+            start = float(time)
+        elif not value and start is not None:
+            spans.append((start, float(time)))
+            start = None
+    if start is not None:
+        spans.append((start, max(end, start)))
+    return spans
 
 
 def armed_spans(topics: dict, path: Path) -> list[tuple[float, float]]:
@@ -208,23 +318,11 @@ def armed_spans(topics: dict, path: Path) -> list[tuple[float, float]]:
             check_increasing(t, str(path), f"topic {topic}")
             value = data[field].astype(np.int64)
             armed = value == ARMING_STATE_ARMED if field == "arming_state" else value != 0
-            break
-    else:
-        raise ValueError(
-            f"{path}: missing topic vehicle_status (or actuator_armed): the armed state is needed to cut "
-            "disarmed spans"
-        )
-    end = float(topics[TOPICS["pos"][0]]["timestamp"][-1])
-    spans, start = [], None
-    for time, on in zip(t, armed):
-        if on and start is None:
-            start = float(time)
-        elif not on and start is not None:
-            spans.append((start, float(time)))
-            start = None
-    if start is not None:
-        spans.append((start, max(end, start)))
-    return spans
+            return _spans_of(t, armed, log_end(topics))
+    raise ValueError(
+        f"{path}: missing topic vehicle_status (or actuator_armed): the armed state is needed to cut "
+        "disarmed spans"
+    )
 
 
 def airborne_span(
@@ -252,65 +350,31 @@ def airborne_span(
             run = (float(t[inside[a]]), float(t[inside[b - 1]]))
             if best is None or run[1] - run[0] > best[1] - best[0]:
                 best, ground_of_best = run, ground
-    if not spans:
-        raise ValueError(f"{path}: never armed (vehicle_status.arming_state is never {ARMING_STATE_ARMED})")
     if best is None or best[1] - best[0] < options.min_duration:
         longest = 0.0 if best is None else best[1] - best[0]
         raise ValueError(
-            f"{path}: no flight: while armed the vehicle stays above {options.height_threshold:g} m over its height at "
-            f"arming for at most {longest:.2f} s, less than min_duration = {options.min_duration:g} s"
+            f"{path}: no airborne span (no flight): while armed the vehicle stays above {options.height_threshold:g} m "
+            f"over its height at arming (vehicle_local_position) for at most {longest:.2f} s, less than "
+            f"min_duration = {options.min_duration:g} s (--height-threshold sets the height)"
         )
     return best, ground_of_best
 
 
-def read_ulog(path: str | Path, options: ULogOptions = ULogOptions()) -> tuple[dict, dict, ULogCut]:
-    """The flight of a ULog as log arrays on one clock, before the log checks.
+def check_lands_detected_airborne(topics: dict, spans: list[tuple[float, float]], path: Path) -> None:
+    """Without a position topic, refuse a log whose land detector says landed throughout every armed span."""
+    topic, field = LAND_DETECTOR
+    data = topics.get(topic)
+    if data is None or field not in data or data["timestamp"].size == 0:
+        return
+    t, landed = data["timestamp"], data[field].astype(np.int64) != 0
+    flying = _spans_of(t, ~landed, log_end(topics))
+    if not any(a < end and b > start for a, b in flying for start, end in spans):
+        raise ValueError(f"{path}: no airborne span (no flight): {topic}.{field} stays true while armed")
 
-    Returns:
-        (arrays: key -> array as `FlightLog` holds them, labels: key -> "topic.fields" for
-        messages, the `ULogCut`).
 
-    Raises:
-        ValueError: see the module docstring.
-    """
-    path = Path(path)
-    topics = read_topics(path)
-    missing = [TOPICS[key][0] for key in REQUIRED if TOPICS[key][0] not in topics]
-    if missing:
-        needed = sorted({TOPICS[k][0] for k in REQUIRED})
-        raise ValueError(f"{path}: missing topic(s) {sorted(set(missing))}; a flight needs {needed}")
-    if not any(TOPICS[key][0] in topics for key in COMMANDS):
-        raise ValueError(f"{path}: missing topic: a command is needed, one of {[TOPICS[k][0] for k in COMMANDS]}")
-    raw = {}
-    for key in TOPICS:
-        if key == "wind" and not options.read_wind:
-            continue
-        found = _field_array(topics, key, path)
-        if found is not None:
-            raw[key] = found
-
-    t_pos, ned = raw["pos"]
-    spans = armed_spans(topics, path)
-    (start, stop), ground = airborne_span(t_pos, -ned[:, 2], spans, options, path)
-    cut = ULogCut(
-        log_span=(float(t_pos[0]), float(t_pos[-1])),
-        armed_spans=tuple(spans),
-        ground_height=ground,
-        height_threshold=float(options.height_threshold),
-        kept=(start, stop),
-    )
-    clock = even_clock(start, stop, options.rate)
-    if "rotor_speeds" in raw:
-        # ESCs without telemetry report 0 rpm: no rotor speeds then, rather than stopped rotors.
-        t_esc, rpm = raw["rotor_speeds"]
-        during = (t_esc >= start) & (t_esc <= stop)
-        if not np.any(np.abs(rpm[during]) > 0):
-            del raw["rotor_speeds"]
-    labels = {key: f"{TOPICS[key][0]}.{'/'.join(TOPICS[key][1])}" for key in raw}
-
-    # Quaternion norms on the logged rows the flight uses, before nlerp renormalises them.
-    t_q, q = raw["quat"]
-    used = np.flatnonzero((t_q >= start - options.max_gap) & (t_q <= stop + options.max_gap))
+def _check_quaternion_norms(t: np.ndarray, q: np.ndarray, start: float, stop: float, max_gap: float, path) -> None:
+    """Norms of the logged rows the flight uses, before nlerp renormalises them."""
+    used = np.flatnonzero((t >= start - max_gap) & (t <= stop + max_gap))
     norms = np.linalg.norm(q[used], axis=1)
     bad = np.abs(norms - 1.0) > QUATERNION_NORM_TOLERANCE
     if bad.any():
@@ -320,37 +384,136 @@ def read_ulog(path: str | Path, options: ULogOptions = ULogOptions()) -> tuple[d
             f"{float(np.linalg.norm(q[row]))!r}, not 1 within {QUATERNION_NORM_TOLERANCE}"
         )
 
-    arrays = {"t": clock}
-    for key, (t, values) in raw.items():
-        what = f"topic {TOPICS[key][0]} ({', '.join(TOPICS[key][1])})"
-        common = dict(max_gap=options.max_gap, source=str(path), what=what)
-        if key == "quat":
-            arrays[key] = interpolate_quaternion(t, values, clock, **common)
-        elif key in HELD:
-            arrays[key] = average_held(t, values, clock, **common)
-        else:
-            arrays[key] = interpolate_linear(t, values, clock, **common)
 
-    tensor = {key: torch.from_numpy(np.ascontiguousarray(value)) for key, value in arrays.items()}
-    out = {"t": arrays["t"]}
-    out["pos"] = world_to_enu(tensor["pos"], "NED").numpy()
-    out["vel"] = world_to_enu(tensor["vel"], "NED").numpy()
-    out["quat"] = attitude_to_enu_flu(quaternion_to_xyzw(tensor["quat"], "wxyz"), "NED", "FRD").numpy()
-    out["body_rates"] = body_to_flu(tensor["body_rates"], "FRD").numpy()
-    if "motor_cmd" in tensor:
-        out["motor_cmd"] = arrays["motor_cmd"]
-    if "thrust_cmd" in tensor:
-        out["thrust_cmd"] = -arrays["thrust_cmd"][:, 0]  # thrust along -z of FRD
-    if "torque_cmd" in tensor:
-        out["torque_cmd"] = body_to_flu(tensor["torque_cmd"], "FRD").numpy()
-    if "hover_thrust" in tensor:
-        out["hover_thrust"] = arrays["hover_thrust"][:, 0]
-    if "rotor_speeds" in tensor:
-        out["rotor_speeds"] = np.abs(arrays["rotor_speeds"]) * RPM
-    if "wind" in tensor:
-        north, east = arrays["wind"][:, 0], arrays["wind"][:, 1]
-        out["wind"] = np.column_stack((east, north, np.zeros_like(east)))
-    return out, labels, cut
+def _resample(key: str, t: np.ndarray, values: np.ndarray, clock: np.ndarray, **common) -> np.ndarray:
+    if key == "quat":
+        return interpolate_quaternion(t, values, clock, **common)
+    if key in HELD:
+        return average_held(t, values, clock, **common)
+    return interpolate_linear(t, values, clock, **common)
+
+
+def _to_our_frames(key: str, values: np.ndarray) -> np.ndarray:
+    """A key's resampled values (M, d) from PX4's frames and units into ours (`FlightLog`'s)."""
+    tensor = torch.from_numpy(np.ascontiguousarray(values))
+    if key in ("pos", "vel"):
+        return world_to_enu(tensor, "NED").numpy()
+    if key == "quat":
+        return attitude_to_enu_flu(quaternion_to_xyzw(tensor, "wxyz"), "NED", "FRD").numpy()
+    if key in ("body_rates", "torque_cmd"):
+        return body_to_flu(tensor, "FRD").numpy()
+    if key in ("thrust_cmd", "hover_thrust"):
+        return values[:, 0]
+    if key == "rotor_speeds":
+        return np.abs(values) * RPM
+    if key == "wind":
+        north, east = values[:, 0], values[:, 1]
+        return np.column_stack((east, north, np.zeros_like(east)))
+    return values
+
+
+def _required_sources(topics: dict, path: Path) -> dict[str, Source]:
+    """The source of every required quantity and of each command logged.
+
+    Raises:
+        ValueError: a required quantity or every command without a source, naming what was looked for.
+    """
+    chosen, missing, reasons = {}, [], []
+    for quantity in REQUIRED:
+        source = choose_source(topics, quantity)
+        if source is not None:
+            chosen[quantity] = source
+            continue
+        sources = SOURCES[quantity]
+        if len(sources) == 1 and sources[0].topic in topics:
+            data = topics[sources[0].topic]
+            lacking = [f for f in sources[0].fields if f not in data]
+            raise ValueError(f"{path}: topic {sources[0].topic} lacks field(s) {lacking} (has {sorted(data)[:12]})")
+        missing.append(sources[0].topic)
+        if len(sources) > 1:
+            reasons.append(f"{quantity.replace('_', ' ')}: one of {_why_none(topics, quantity)}")
+    if missing:
+        needed = sorted({SOURCES[k][0].topic for k in REQUIRED})
+        detail = f" ({'; '.join(reasons)})" if reasons else ""
+        raise ValueError(f"{path}: missing topic(s) {sorted(set(missing))}; a flight needs {needed}{detail}")
+    for quantity in COMMANDS:
+        source = choose_source(topics, quantity)
+        if source is not None:
+            chosen[quantity] = source
+    if not any(quantity in chosen for quantity in COMMANDS):
+        names = [source.topic for quantity in COMMANDS for source in SOURCES[quantity]]
+        detail = "; ".join(_why_none(topics, quantity) for quantity in COMMANDS)
+        raise ValueError(f"{path}: missing topic: a command is needed, one of {names} ({detail})")
+    return chosen
+
+
+def read_ulog(path: str | Path, options: ULogOptions = ULogOptions()) -> tuple[dict, dict, ULogCut, tuple[str, ...]]:
+    """The flight of a ULog as log arrays on one clock, before the log checks.
+
+    Returns:
+        (arrays: key -> array as `FlightLog` holds them, labels: key -> "topic.fields" for
+        messages, the `ULogCut`, notes: which quantities came from an older firmware's topics
+        and one per optional quantity logged but left out, and why).
+
+    Raises:
+        ValueError: see the module docstring.
+    """
+    path = Path(path)
+    topics = read_topics(path)
+    # What matters most first: never armed, then never airborne, then what is missing.
+    spans = armed_spans(topics, path)
+    if not spans:
+        raise ValueError(f"{path}: never armed (vehicle_status.arming_state is never {ARMING_STATE_ARMED}, or "
+                         "actuator_armed.armed never set)")
+    position = choose_source(topics, "pos")
+    if position is None:
+        check_lands_detected_airborne(topics, spans, path)
+    else:
+        t_pos, ned = _source_array(topics, position, path)
+        (start, stop), ground = airborne_span(t_pos, -ned[:, 2], spans, options, path)
+    chosen = _required_sources(topics, path)
+
+    cut = ULogCut(
+        log_span=(float(t_pos[0]), float(t_pos[-1])),
+        armed_spans=tuple(spans),
+        ground_height=ground,
+        height_threshold=float(options.height_threshold),
+        kept=(start, stop),
+    )
+    clock = even_clock(start, stop, options.rate)
+    notes = []
+    for quantity in OPTIONAL:
+        source = choose_source(topics, quantity)
+        if source is None or (quantity == "wind" and not options.read_wind):
+            continue
+        t, values = _source_array(topics, source, path)
+        if quantity == "rotor_speeds":
+            # ESCs without telemetry report 0 rpm: no rotor speeds then, rather than stopped rotors.
+            during = (t >= start) & (t <= stop)
+            if not np.any(np.abs(values[during]) > 0):
+                continue
+        what = f"topic {source.topic} ({', '.join(source.fields)})"
+        try:
+            _resample(source.key, t, values, clock, max_gap=options.max_gap, source=str(path), what=what)
+        except ValueError as error:
+            notes.append(f"{error}: {source.topic} is optional, left out of this flight")
+            continue
+        chosen[quantity] = source
+
+    raw = {source.key: _source_array(topics, source, path) for source in chosen.values()}
+    _check_quaternion_norms(*raw["quat"], start, stop, options.max_gap, path)
+    out = {"t": clock}
+    for source in chosen.values():
+        t, values = raw[source.key]
+        what = f"topic {source.topic} ({', '.join(source.fields)})"
+        moved = _resample(source.key, t, values, clock, max_gap=options.max_gap, source=str(path), what=what)
+        out[source.key] = _to_our_frames(source.key, moved)
+    labels = {source.key: source.label for source in chosen.values()}
+    older = [f"{quantity.replace('_', ' ')} from {source.label} ({source.firmware})"
+             for quantity, source in chosen.items() if source != SOURCES[quantity][0]]
+    if older:
+        notes.insert(0, f"read from older firmware's topics: {'; '.join(older)}")
+    return out, labels, cut, tuple(notes)
 
 
 def load_ulog(
@@ -363,15 +526,16 @@ def load_ulog(
     """Read, cut, resample and check a ULog; see the module docstring.
 
     Returns:
-        the flight, ``source = str(path)``, with the cut and the clock in ``provenance``.
+        the flight, ``source = str(path)``, with the cut, the clock, the older firmware's
+        topics read and any optional topic left out in ``provenance``.
     """
     if not isinstance(options, ULogOptions):
         raise ValueError(f"options: expected a ULogOptions, got {type(options).__name__}")
     path = Path(path)
-    arrays, labels, cut = read_ulog(path, options)
+    arrays, labels, cut, notes = read_ulog(path, options)
     lines = cut.lines(path.name) + (
         f"resampled at {options.rate:g} Hz: {arrays['t'].shape[0]} samples; logged: {', '.join(sorted(labels))}",
-    )
+    ) + notes
     labels = {key: f"{label} (resampled at {options.rate:g} Hz)" for key, label in labels.items()}
     return log_from_arrays(
         arrays, str(path), provenance=lines, labels=labels, dt_tolerance=dt_tolerance, quat_tolerance=quat_tolerance
