@@ -235,11 +235,23 @@ def test_mapped_csv_with_uneven_rows_is_resampled_onto_the_clock(tmp_path):
     keep = [k for k in range(flight.t.size) if k % 7 != 3]  # rows dropped: the spacing varies
     write_ned_csv(tmp_path / "uneven.csv", flight, rows=keep)
     (tmp_path / "map.toml").write_text(MAPPING_TOML)
-    with pytest.raises(ValueError, match="row 3: irregular sampling"):
-        load_log(tmp_path / "uneven.csv", mapping=tmp_path / "map.toml")
     log = load_log(tmp_path / "uneven.csv", mapping=tmp_path / "map.toml", rate=50.0)
     # Linear interpolation across one missing 10 ms row: the error is about h^2 x'' / 8.
     np.testing.assert_allclose(log.pos.numpy(), flight.pos[::2], atol=2e-4)
+    # Without a rate, dropped rows of one clock are bridged at the rows' own (mean) rate, and counted.
+    own = load_log(tmp_path / "uneven.csv", mapping=tmp_path / "map.toml")
+    np.testing.assert_allclose(own.t.numpy(), flight.t, atol=1e-9)
+    np.testing.assert_allclose(own.pos.numpy(), flight.pos, atol=2e-4)
+    assert f"{flight.t.size - len(keep)} dropped sample(s) bridged" in " ".join(own.provenance)
+
+
+def test_a_clock_that_is_not_one_rate_is_refused_naming_the_flag_that_resamples_it(tmp_path):
+    flight = smooth_flight()
+    # Mostly 20 ms steps with a 10 ms pair in every eight rows: half a median step is no dropped row.
+    write_ned_csv(tmp_path / "uneven.csv", flight, rows=[k for k in range(flight.t.size) if k % 2 == 0 or k % 8 == 1])
+    (tmp_path / "map.toml").write_text(MAPPING_TOML)
+    with pytest.raises(ValueError, match=r"irregular sampling.*`rate = HZ` in the mapping file or --rate HZ"):
+        load_log(tmp_path / "uneven.csv", mapping=tmp_path / "map.toml")
 
 
 @pytest.mark.parametrize(

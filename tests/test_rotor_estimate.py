@@ -73,7 +73,8 @@ def test_train_on_ulogs_with_per_motor_commands_and_a_preset_trains_the_16_state
     train_cli.register(commands)
     evaluate_cli.register(commands)
     args = parser.parse_args(["train", "--logs", str(tmp_path), "--out", str(tmp_path / "model.pt"), "--rate", "100",
-                              "--vehicle", VEHICLE, "--command", "motors", "--wind-input", "--quiet"])  # fmt: skip
+                              "--vehicle", VEHICLE, "--command", "motors", "--wind-input", "--quiet",
+                              "--budget", "1"])  # fmt: skip
     assert args.run(args) == 0
     out = capsys.readouterr().out
     assert "16-state model on estimated rotor speeds" in out and "rotor speeds estimated from the motors" in out

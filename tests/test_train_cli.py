@@ -131,6 +131,61 @@ def test_the_thrust_map_of_each_command_and_form_is_recovered(command, form, tru
     assert with_mass.map.describe().endswith(f"; thrust = {MASS:g} kg * s")
 
 
+def collective_logs(form: str, truth: tuple, hover_thrust: float | None = None) -> list[FlightLog]:
+    """Two flights whose collective command gives their specific thrust through the map ``truth``,
+    with a constant logged hover throttle where given."""
+    logs = []
+    for flight in (synthetic_flight(seed) for seed in (0, 1)):
+        extra = {} if hover_thrust is None else {"hover_thrust": np.full_like(flight["t"], hover_thrust)}
+        logs.append(as_log(flight, thrust_cmd=collective_command(flight["s"], form, truth), **extra))
+    return logs
+
+
+def test_a_logged_hover_throttle_holds_the_map_to_it_unless_that_costs_more_than_the_stated_r2():
+    from torch_gtddp.training.thrust_map import HOVER_PRIOR_MARGIN
+
+    true_hover = (GRAVITY - COLLECTIVE_AFFINE[1]) / COLLECTIVE_AFFINE[0]
+    description = VehicleDescription(command="collective", thrust_map="affine")
+    agreeing = identify_thrust_map(collective_logs("affine", COLLECTIVE_AFFINE, true_hover), description)
+    assert agreeing.method == "least squares with the logged hover thrust"
+    assert agreeing.map.hover_command() == pytest.approx(true_hover, rel=1e-9)
+    np.testing.assert_allclose(agreeing.map.coefficients, COLLECTIVE_AFFINE, rtol=2e-3)
+    assert "held to the flight controller's hover throttle" in agreeing.reason
+    taken = [line for line in agreeing.lines() if line.endswith("<- taken")]
+    assert len(taken) == 1 and taken[0].lstrip().startswith("affine (hover throttle)")
+
+    # A throttle 20 % low is not what these flights hover at: holding the map to it costs more
+    # R^2 than the margin, and the free fit, the true map, is taken.
+    disagreeing = identify_thrust_map(collective_logs("affine", COLLECTIVE_AFFINE, 0.8 * true_hover), description)
+    r2 = {c.name: c.r2 for c in disagreeing.candidates}
+    assert max(r for n, r in r2.items() if n.endswith("(hover throttle)")) < r2["affine"] - HOVER_PRIOR_MARGIN
+    assert disagreeing.method == "least squares" and disagreeing.map.form == "affine"
+    np.testing.assert_allclose(disagreeing.map.coefficients, COLLECTIVE_AFFINE, rtol=2e-3)
+    assert f"costs more than {HOVER_PRIOR_MARGIN:g} of R^2" in disagreeing.reason
+
+
+def test_a_concave_quadratic_fit_gives_way_to_the_best_physical_form():
+    concave = (-4.0, 20.0, 0.5)  # s = c2 x^2 + c1 x + c0, increasing for x < 2.5
+    logs = []
+    for flight in (synthetic_flight(seed) for seed in (0, 1)):
+        c2, c1, c0 = concave
+        # The root on the increasing branch of the concave parabola.
+        x = (-c1 + np.sqrt(c1**2 - 4 * c2 * (c0 - flight["s"]))) / (2 * c2)
+        logs.append(as_log(flight, thrust_cmd=x))
+    fit = identify_thrust_map(logs, VehicleDescription(command="collective", thrust_map="quadratic"))
+    quadratic = next(c for c in fit.candidates if c.name == "quadratic")
+    # The free quadratic fit recovers the concave truth, which is not a rotor's.
+    np.testing.assert_allclose(quadratic.map.coefficients, concave, rtol=5e-3)
+    assert quadratic.why_not == "not convex"
+    assert fit.map.form == "affine" and fit.method == "least squares"
+    assert "the quadratic fit is not convex; affine has the best R^2 of the physical forms" in fit.reason
+    assert "thrust map (collective command, affine, by least squares)" in fit.lines()[0]
+    # The affine map taken is the least-squares line through the generating map over the commands flown.
+    x = np.concatenate([log.thrust_cmd.numpy()[1:-1] for log in logs])
+    line = np.polyfit(x, concave[0] * x**2 + concave[1] * x + concave[2], 1)
+    np.testing.assert_allclose(fit.map.coefficients, line, rtol=2e-2)
+
+
 # --------------------------------------------------------------- the train command
 MAPPING = """
 time = { column = "time_ms", unit = "ms" }
@@ -173,7 +228,8 @@ def csv_logs(tmp_path_factory):
 def train(csv_logs, out, *options) -> int:
     flights, mapping = csv_logs
     return main(["train", "--logs", str(flights), "--mapping", str(mapping), "--out", str(out), "--quiet",
-                 *options])
+                 *(options if {"--budget", "--family", "--hidden-sizes", "--full"} & set(options)
+                   else ("--family", "head", *options))])  # the candidate table has its own tests
 
 
 def fitted_map(checkpoint):

@@ -24,7 +24,8 @@ def trained(tmp_path):
     for seed, log in zip(SEEDS, make_synthetic_logs(SEEDS), strict=True):
         save_log(log, logs / f"flight_{seed}.npz")
     model_path = tmp_path / "model.pt"
-    assert main(["train", "--logs", str(logs), "--out", str(model_path), "--vehicle", VEHICLE, "--quiet"]) == 0
+    assert main(["train", "--logs", str(logs), "--out", str(model_path), "--vehicle", VEHICLE, "--quiet",
+                 "--family", "head"]) == 0
     return logs, model_path
 
 

@@ -23,9 +23,14 @@ the quaternion's component order:
 * Units per quantity are those of `training.units`; a field's unit defaults to ours (m, m/s,
   rad/s, normalised, us). World vectors (pos, vel, wind) follow ``frames.world``, body vectors
   (body_rates, torque_cmd) ``frames.body``; a field may override with its own ``frame``.
-* Without a ``rate`` the rows must already be evenly sampled (checked as for our own logs);
-  with one, every column is resampled (`training.resample`: states interpolated, commands
+* Without a ``rate``, rows evenly sampled (as checked for our own logs) are taken as they are;
+  rows on one clock but for jitter and dropped rows (every step within a quarter step of a
+  whole number of median steps, none longer than ``max_gap``) are resampled onto their mean
+  rate with a note; any other clock is refused, naming ``rate`` and ``--rate``. With a
+  ``rate``, every column is resampled (`training.resample`: states interpolated, commands
   averaged over each sample interval) and empty cells up to ``max_gap`` are bridged.
+* Normalised commands up to 0.5 outside their range are saturation, clipped to it and counted
+  (`training.logs.clip_saturated`); farther out is refused as a unit mistake.
 
 Every problem is a `ValueError` naming the file, the column and the row (0-based data row,
 and its line in the file): a missing column, a cell that is not a number, non-monotonic
@@ -61,20 +66,15 @@ from torch_gtddp.training.logs import (
     QUATERNION_NORM_TOLERANCE,
     REQUIRED_KEYS,
     FlightLog,
+    clip_saturated,
     log_from_arrays,
 )
-from torch_gtddp.training.resample import (
-    average_held,
-    check_increasing,
-    even_clock,
-    interpolate_linear,
-    interpolate_quaternion,
-)
+from torch_gtddp.training.resample import HELD_KEYS, check_increasing, even_clock, resample_arrays, uneven_rows_rate
 from torch_gtddp.training.units import unit_factor
 
 WORLD_FIELDS = ("pos", "vel", "wind")
 BODY_FIELDS = ("body_rates", "torque_cmd")
-HELD_FIELDS = ("rotor_speeds_cmd", "motor_cmd", "motor_pwm", "thrust_cmd", "torque_cmd", "hover_thrust")
+HELD_FIELDS = HELD_KEYS
 MAPPABLE = tuple(key for key in KEY_WIDTHS if key != "t")
 TOP_KEYS = ("time", "frames", "fields", "rate", "max_gap", "delimiter")
 FIELD_KEYS = ("columns", "column", "unit", "frame")
@@ -337,18 +337,21 @@ def load_mapped_csv(
     target = rate if rate is not None else mapping.rate
     provenance = [f"CSV {path.name} through {Path(mapping.source).name}: {t.shape[0]} rows, "
                   f"frames {mapping.world_frame}/{mapping.body_frame}, quaternion {mapping.quaternion_order}"]
+    # Saturation is counted on the rows as logged, before resampling blends neighbours.
+    converted, saturation = clip_saturated(converted, str(path), labels)
+    provenance += saturation
+    if target is None:
+        # Rows on one clock but for jitter and dropped rows are taken at their mean rate.
+        target, dropped, jitter = uneven_rows_rate(t, dt_tolerance, mapping.max_gap)
+        if target is not None:
+            provenance.append(f"{path.name}: uneven rows ({dropped} dropped sample(s) bridged, steps off by up to "
+                              f"{100 * jitter:.2g} % of a step), taken at their mean rate")
     if target is not None:
         clock = even_clock(float(t[0]), float(t[-1]), target)
-        for key, values in list(converted.items()):
-            common = dict(max_gap=mapping.max_gap, source=str(path), what=labels[key])
-            if key == "quat":
-                converted[key] = interpolate_quaternion(t, values, clock, **common)
-            elif key in HELD_FIELDS:
-                converted[key] = average_held(t, values, clock, **common)
-            else:
-                converted[key] = interpolate_linear(t, values, clock, **common)
+        converted = resample_arrays(t, converted, clock, max_gap=mapping.max_gap, source=str(path), labels=labels)
+        del converted["t"]
         t = clock
-        provenance.append(f"resampled at {target:g} Hz: {clock.shape[0]} samples")
+        provenance.append(f"resampled at {target:.6g} Hz: {clock.shape[0]} samples")
         labels = {key: f"{label} (resampled at {target:g} Hz)" for key, label in labels.items()}
 
     arrays = {"t": t}

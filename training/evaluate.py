@@ -13,6 +13,10 @@ Two measures, each for both models on the same samples:
 
 ``cut_percent = 100 (1 - learned / analytic)`` for every figure.
 
+A rollout that diverges (position error beyond `DIVERGED_ERROR`, or not finite) is counted
+per flight (``diverged``) and left out of the medians and percentiles; a figure with no
+start point left is None (JSON null), never NaN.
+
 A translational model (`training.translational`, for logs without rotor speeds) is scored
 on what such a log can check: the translational one-step error and the open-loop position
 error, against the analytic translational model with the same identified thrust map; the
@@ -40,6 +44,9 @@ from torch_gtddp.training.translational import LearnedTranslationalDynamics, ana
 from torch_gtddp.training.translational_fit import TranslationalFlight, translational_flight
 
 MODELS = ("analytic", "learned")
+# A rollout whose position is this far from the logged one [m] has diverged (the sanity limit of
+# a logged position): it is counted per flight and left out of the medians.
+DIVERGED_ERROR = 1e3
 
 
 @dataclass(frozen=True)
@@ -91,7 +98,26 @@ def open_loop_position_errors(
     """Position error after each horizon of open-loop rollout from logged states.
 
     Returns:
-        {horizon: (W,) |pos_model - pos_log| [m]} over every start point that fits.
+        {horizon: (W,) |pos_model - pos_log| [m]} over every start point that fits; a rollout
+        that diverged (`diverged_starts`) reads inf.
+    """
+    errors, _ = open_loop_errors_by_flight(derivative, flights, horizons, stride, substeps)
+    return errors
+
+
+def diverged_starts(errors: dict[float, Tensor]) -> Tensor:
+    """(W,) bool: start points whose rollout diverged: a position error not finite or beyond
+    `DIVERGED_ERROR` at any horizon."""
+    return torch.stack([~(e <= DIVERGED_ERROR) for e in errors.values()]).any(0)
+
+
+def open_loop_errors_by_flight(
+    derivative, flights: list[FlightTensors], horizons, stride: float, substeps: int
+) -> tuple[dict[float, Tensor], Tensor]:
+    """`open_loop_position_errors` and (W,) the index of each start point's flight.
+
+    A rollout that diverges (a non-finite state, or a position error beyond `DIVERGED_ERROR`)
+    reads inf at every horizon from the first where it did, so no NaN reaches a median.
     """
     dt = flights[0].dt
     steps = {h: round(h / dt) for h in horizons}
@@ -100,9 +126,10 @@ def open_loop_position_errors(
             raise ValueError(f"horizons: {h} s is not a whole number of log steps ({dt} s)")
     longest = max(steps.values())
     hop = max(1, round(stride / dt))
-    x0, u, wind, logged = [], [], [], []
-    for f in flights:
+    x0, u, wind, logged, owner = [], [], [], [], []
+    for index, f in enumerate(flights):
         for s in range(0, f.x.shape[0] - longest, hop):
+            owner.append(index)
             x0.append(f.x[s])
             u.append(f.u[s : s + longest])
             wind.append(f.wind[s : s + longest])
@@ -112,7 +139,12 @@ def open_loop_position_errors(
     with torch.no_grad():
         predicted = rollout_held_inputs(derivative, torch.stack(x0), torch.stack(u), torch.stack(wind), dt, substeps)
     logged = torch.stack(logged)
-    return {h: torch.linalg.vector_norm(predicted[:, k, 0:3] - logged[:, k], dim=-1) for h, k in steps.items()}
+    error = torch.linalg.vector_norm(predicted[..., 0:3] - logged, dim=-1)  # (W, longest + 1)
+    # Once a rollout has left the flight by more than DIVERGED_ERROR (or overflowed), later
+    # samples mean nothing: every horizon from there on reads inf.
+    gone = torch.cummax((~(error <= DIVERGED_ERROR)).to(torch.int8), dim=1).values.bool()
+    error = torch.where(gone, torch.full_like(error, math.inf), error)
+    return {h: error[:, k] for h, k in steps.items()}, torch.tensor(owner)
 
 
 def evaluate_models(
@@ -141,29 +173,41 @@ def evaluate_models(
     model = model.to(torch.float64).eval()
     flights, rollout_flights, derivatives = _scored(logs, model)
     results: dict = {}
+    diverged: dict = {}
     for name, derivative in derivatives.items():
         errors = [one_step_errors(derivative, f) for f in flights]
         translational = torch.cat([e[0] for e in errors])
         figures = {"accel_rmse": _rms_norm(translational)}
         if errors[0][1] is not None:
             figures["angular_accel_rmse"] = _rms_norm(torch.cat([e[1] for e in errors]))
-        positions = open_loop_position_errors(
+        positions, owner = open_loop_errors_by_flight(
             derivative, rollout_flights, options.horizons, options.start_stride, options.substeps
         )
+        gone = diverged_starts(positions)
         for h, error in positions.items():
-            figures[f"position_error_{h}s"] = float(error.median())
-            figures[f"position_error_{h}s_p90"] = float(torch.quantile(error, 0.9))
+            kept = error[~gone]
+            figures[f"position_error_{h}s"] = float(kept.median()) if kept.numel() else None
+            figures[f"position_error_{h}s_p90"] = float(torch.quantile(kept, 0.9)) if kept.numel() else None
         results[name] = figures
-    results["cut_percent"] = {
-        key: 100.0 * (1.0 - results["learned"][key] / results["analytic"][key]) if results["analytic"][key] > 0 else 0.0
-        for key in results["analytic"]
-    }
+        counts = torch.bincount(owner[gone], minlength=len(logs)).tolist()
+        diverged[name] = {"starts": int(gone.sum()),
+                          "per_flight": {log.source: n for log, n in zip(logs, counts) if n}}  # fmt: skip
+    analytic, learned = results["analytic"], results["learned"]
+    results["cut_percent"] = {key: _cut(analytic[key], learned[key]) for key in analytic}
+    results["diverged"] = diverged
     results["num_samples"] = sum(f.accel.shape[0] for f in flights)
     results["num_starts"] = int(positions[options.horizons[0]].numel())
     results["flights"] = [log.source for log in logs]
     results["model"] = model.config.to_dict()
     results["kind"] = getattr(model, "kind", "quadrotor")
     return results
+
+
+def _cut(analytic: float | None, learned: float | None) -> float | None:
+    """100 (1 - learned / analytic); None where either is missing, 0 where the analytic error is 0."""
+    if analytic is None or learned is None:
+        return None
+    return 100.0 * (1.0 - learned / analytic) if analytic > 0 else 0.0
 
 
 @dataclass(frozen=True)
@@ -197,14 +241,21 @@ def format_table(results: dict) -> str:
     units = {"accel_rmse": "m/s^2", "angular_accel_rmse": "rad/s^2"}
     for key in results["analytic"]:
         unit = units.get(key, "m")
-        rows.append(
-            f"{key + ' [' + unit + ']':28s} {results['analytic'][key]:10.4g} {results['learned'][key]:10.4g} "
-            f"{results['cut_percent'][key]:8.1f}"
-        )
+        rows.append(f"{key + ' [' + unit + ']':28s} {_shown(results['analytic'][key], 10, '.4g')} "
+                    f"{_shown(results['learned'][key], 10, '.4g')} {_shown(results['cut_percent'][key], 8, '.1f')}")
     rows.append(
         f"({results['num_samples']} samples, {results['num_starts']} start points, {len(results['flights'])} flights)"
     )
+    for name, count in results.get("diverged", {}).items():
+        if count["starts"]:
+            where = ", ".join(f"{Path(source).name} {n}" for source, n in count["per_flight"].items())
+            rows.append(f"{name}: {count['starts']} of {results['num_starts']} start points diverged (position "
+                        f"error over {DIVERGED_ERROR:g} m or not finite), left out of the medians: {where}")
     return "\n".join(rows)
+
+
+def _shown(value: float | None, width: int, spec: str) -> str:
+    return f"{'n/a':>{width}s}" if value is None else f"{value:{width}{spec}}"
 
 
 # ------------------------------------------------------------------------- figures
@@ -254,7 +305,7 @@ def error_histogram_figure(logs: list[FlightLog], model, options: EvaluationOpti
             derivative, rollout_flights, (horizon,), options.start_stride, options.substeps
         )[horizon])  # fmt: skip
         for ax, values in zip(axes, panels):
-            ax.hist(values.numpy(), bins=50, alpha=0.6, label=name)
+            ax.hist(values[torch.isfinite(values)].numpy(), bins=50, alpha=0.6, label=name)
     axes[0].set_xlabel("|translational accel error| [m/s^2]")
     if not translational_only:
         axes[1].set_xlabel("|angular accel error| [rad/s^2]")

@@ -131,6 +131,12 @@ class TrainingOptions:
             fastest here: the ops are small and a shared core hands work off slowly (a
             64x64 layer at batch 128 took 8 ms on 2 busy threads, 0.2 ms on one).
         progress: show a tqdm progress bar.
+        time_limit_s: wall-clock seconds the optimiser loop may take (0: no limit). After the
+            first epoch the epochs that fit in it are planned from that epoch's time, and the
+            cosine schedule is shortened to end with them, so a run cut short still ends at a
+            low learning rate; a later epoch that would overrun it is not started. An epoch
+            is never cut in two, so the loop may overrun by up to about one epoch. A limited
+            run depends on the machine's speed, an unlimited one only on the seed.
     """
 
     epochs: int = 60
@@ -159,6 +165,7 @@ class TrainingOptions:
     dtype: str = "float32"
     threads: int = 1
     progress: bool = True
+    time_limit_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("epochs", "steps_per_epoch", "rollout_batch_size", "rollout_substeps", "patience"):
@@ -169,7 +176,7 @@ class TrainingOptions:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: expected a positive number, got {value!r}")
-        for name in ("rollout_weight", "weight_decay", "gradient_clip"):
+        for name in ("rollout_weight", "weight_decay", "gradient_clip", "time_limit_s"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name}: expected a number >= 0, got {value!r}")
@@ -222,6 +229,9 @@ class TrainingReport:
         sources: each log's source, in the given order.
         rollout_scales: the analytic model's RMS rollout error per state group.
         options: the `TrainingOptions` as a dict.
+        epochs_planned: the epochs the run was to take: ``options.epochs``, or fewer where
+            ``options.time_limit_s`` allowed fewer (0 for a model with nothing to train).
+        cut_by_time_limit: whether the time limit stopped the run before ``options.epochs``.
     """
 
     train_loss: tuple[float, ...]
@@ -236,6 +246,8 @@ class TrainingReport:
     sources: tuple[str, ...]
     rollout_scales: dict
     options: dict = field(default_factory=dict)
+    epochs_planned: int = 0
+    cut_by_time_limit: bool = False
 
 
 # ------------------------------------------------------------------ normalisation
@@ -519,9 +531,11 @@ def optimise(model, data: PreparedData, terms: LossTerms, options: TrainingOptio
     # The steps that add the multi-step loss, spread evenly over the epoch.
     rollout_steps = {round(i * steps / rollout_count) for i in range(rollout_count)} if rollout_count else set()
 
-    history = {"train": [], "val": [], "val_one": [], "val_roll": []}
+    history = {"train": [], "val": [], "val_one": [], "val_roll": [], "epochs_planned": options.epochs,
+               "cut_by_time_limit": False}
     best = (math.inf, -1, None)
     stopped_early = False
+    loop_start = time.perf_counter()
     bar = tqdm(range(options.epochs), desc="train", unit="epoch", disable=not options.progress, leave=False)
     for epoch in bar:
         model.train()
@@ -560,6 +574,17 @@ def optimise(model, data: PreparedData, terms: LossTerms, options: TrainingOptio
         elif epoch - best[1] >= options.patience:
             stopped_early = True
             break
+        done = epoch + 1
+        if options.time_limit_s and done < options.epochs:
+            elapsed = time.perf_counter() - loop_start
+            if epoch == 0:
+                # Planned from the first epoch's time, so the schedule can end within the limit.
+                planned = max(1, min(options.epochs, math.floor(options.time_limit_s / elapsed)))
+                history["epochs_planned"] = planned
+                scheduler.T_max = planned
+            if done >= history["epochs_planned"] or elapsed * (done + 1) / done > options.time_limit_s:
+                history["cut_by_time_limit"] = True
+                break
     bar.close()
 
     model.load_state_dict(best[2])
@@ -581,7 +606,9 @@ def _score_only(model, data: PreparedData, terms: LossTerms, options: TrainingOp
     model.to(device="cpu", dtype=torch.float64)
     freeze(model)
     total = val_one + options.rollout_weight * val_roll
-    return {"train": [train_one], "val": [total], "val_one": [val_one], "val_roll": [val_roll]}, 0, False
+    history = {"train": [train_one], "val": [total], "val_one": [val_one], "val_roll": [val_roll],
+               "epochs_planned": 0, "cut_by_time_limit": False}
+    return history, 0, False
 
 
 def training_report(history, best_epoch, stopped_early, start_time, split, logs, scales, options) -> TrainingReport:
@@ -599,6 +626,8 @@ def training_report(history, best_epoch, stopped_early, start_time, split, logs,
         sources=tuple(log.source for log in logs),
         rollout_scales=scales,
         options=vars(options).copy(),
+        epochs_planned=history.get("epochs_planned", len(history["train"])),
+        cut_by_time_limit=history.get("cut_by_time_limit", False),
     )
 
 

@@ -2,7 +2,8 @@
 
 * `LogOptions`: a mapping file for CSVs in another layout, the clock to resample onto, and
   the ULog cut's settings; saved in the checkpoint so that `evaluate` reads new logs as
-  training read its own.
+  training read its own. Flights at different rates are put on one clock
+  (`LogOptions.load_on_one_clock`).
 * `model_kind`: the 16-state model where the logs hold rotor speeds and their commands and
   the vehicle is a known preset; the translational model otherwise.
 * `segments_for_split`: a single long log (a 10-minute ULog) cut into consecutive segments,
@@ -16,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from torch_gtddp.training.logs import FlightLog, load_logs, log_paths, split_into_segments
+from torch_gtddp.training.resample import on_common_clock
 from torch_gtddp.training.ulog import ULogOptions
 from torch_gtddp.training.vehicle_description import VehicleDescription
 
@@ -42,6 +44,17 @@ class LogOptions:
     def load(self, paths) -> list[FlightLog]:
         """Every log of these folders or files, in order (`training.logs.load_logs`)."""
         return load_logs(self.paths(paths), mapping=self.mapping, rate=self.rate, ulog=self.ulog)
+
+    def load_on_one_clock(self, paths, clock: float | None = None) -> tuple[list[FlightLog], str]:
+        """`load`, then the flights on one clock (`training.resample.on_common_clock`): ``clock``
+        [Hz] where given (a trained model's), else ``rate``, else the lowest of their mean rates.
+
+        Returns:
+            (the logs, a note saying which were resampled; empty where none was).
+        """
+        logs = self.load(paths)
+        target = clock if clock is not None else self.rate
+        return on_common_clock(logs, target, max_gap=self.ulog.max_gap)
 
     @staticmethod
     def paths(paths) -> list[Path]:

@@ -102,11 +102,17 @@ RANGES = {
     "rotor_speeds": (0.0, 1e4, "rad/s"),
     "rotor_speeds_cmd": (0.0, 1e4, "rad/s"),
     "motor_cmd": (0.0, 1.0, "(normalised)"),
-    "motor_pwm": (500.0, 2500.0, "us"),
+    "motor_pwm": (100.0, 5000.0, "us"),  # any ESC protocol's pulses; ms or ns read as us fall outside
     "thrust_cmd": (0.0, 1.0, "(normalised)"),
     "torque_cmd": (-1.0, 1.0, "(normalised)"),
     "hover_thrust": (0.0, 1.0, "(normalised)"),
 }
+
+# Normalised commands a little outside their range are saturation (a setpoint beyond what the
+# mixer can give, a torque at its limit), which the vehicle flew as the limit itself: they are
+# clipped to the range and counted. Farther out is a unit mistake (percent read as normalised).
+NORMALISED_KEYS = ("motor_cmd", "thrust_cmd", "torque_cmd", "hover_thrust")
+SATURATION_MARGIN = 0.5  # normalised units beyond the range that still count as saturation
 
 QUATERNION_NORM_TOLERANCE = 1e-3  # | |q| - 1 | allowed per sample
 DT_TOLERANCE = 1e-3  # relative spread of the sampling step allowed
@@ -299,7 +305,8 @@ def check_log_arrays(
         row = _first(irregular) + 1
         raise ValueError(
             f"{source}: row {row}: irregular sampling, step {float(steps[row - 1])!r} s against the median "
-            f"{dt!r} s (relative tolerance {dt_tolerance}); resample it (a mapping's rate, or --rate)"
+            f"{dt!r} s (relative tolerance {dt_tolerance}); resample it onto an even clock: `rate = HZ` in the "
+            f"mapping file or --rate HZ (its mean rate is {(count - 1) / float(t[-1] - t[0]):.6g} Hz)"
         )
 
     norm_error = np.abs(np.linalg.norm(arrays["quat"], axis=1) - 1.0)
@@ -328,7 +335,51 @@ def check_log_arrays(
         if bad.any():
             row = _first(bad)
             shown = arrays[key][row]
-            raise ValueError(f"{source}: row {row}: {name(key)} = {shown} outside [{low:g}, {high:g}] {unit}")
+            hint = ""
+            if key in NORMALISED_KEYS:
+                hint = (f", more than the saturation margin {SATURATION_MARGIN:g} beyond it (a unit mistake? "
+                        "a mapping's unit = \"percent\" reads percent)")
+            elif key == "motor_pwm":
+                hint = " (a unit mistake? a mapping's unit = \"ms\" reads milliseconds)"
+            raise ValueError(f"{source}: row {row}: {name(key)} = {shown} outside [{low:g}, {high:g}] {unit}{hint}")
+
+
+def clip_saturated(
+    arrays: dict[str, np.ndarray], source: str, labels: dict[str, str] | None = None
+) -> tuple[dict[str, np.ndarray], tuple[str, ...]]:
+    """Normalised commands within `SATURATION_MARGIN` outside their range, clipped to it.
+
+    Args:
+        arrays: key -> float array, as `check_log_arrays` takes them.
+        source: quoted in the notes.
+        labels: key -> how a note names it.
+
+    Returns:
+        (the arrays with those entries clipped, one note per key that had any: how many samples
+        were clipped and the extreme values). Values farther out are left for `check_log_arrays`
+        to refuse.
+    """
+    clipped, notes = dict(arrays), []
+    for key in NORMALISED_KEYS:
+        if key not in arrays:
+            continue
+        low, high, _ = RANGES[key]
+        value = arrays[key]
+        with np.errstate(invalid="ignore"):
+            # Rounding of an average of values at the limit is not saturation: clipped, not counted.
+            rounding = np.isfinite(value) & (value >= low - 1e-9) & (value <= high + 1e-9)
+            value = np.where(rounding, np.clip(value, low, high), value)
+            clipped[key] = value
+            outside = np.isfinite(value) & ((value < low) | (value > high))
+            saturated = outside & (value >= low - SATURATION_MARGIN) & (value <= high + SATURATION_MARGIN)
+        if not saturated.any():
+            continue
+        rows = int(saturated.reshape(value.shape[0], -1).any(axis=1).sum())
+        clipped[key] = np.where(saturated, np.clip(value, low, high), value)
+        label = labels[key] if labels and key in labels else f"'{key}'"
+        notes.append(f"{source}: {label}: {rows} sample(s) outside [{low:g}, {high:g}] (saturation, "
+                     f"{float(value[saturated].min()):.4g} to {float(value[saturated].max()):.4g}) clipped to it")
+    return clipped, tuple(notes)
 
 
 def _check_keys_and_shapes(arrays: dict[str, np.ndarray], source: str) -> None:
@@ -522,6 +573,9 @@ def log_from_arrays(
     if extra:
         warnings.warn(f"{source}: ignoring keys that are not flight-log keys: {extra}", stacklevel=3)
     arrays = {key: np.asarray(value, dtype=np.float64) for key, value in arrays.items() if key in ALL_KEYS}
+    _check_keys_and_shapes(arrays, source)
+    arrays, notes = clip_saturated(arrays, source, check_options.get("labels"))
+    provenance = tuple(provenance) + notes
     check_log_arrays(arrays, source, **check_options)
     tensors = {key: torch.from_numpy(np.ascontiguousarray(arrays[key])) for key in arrays}
     return FlightLog(**{key: tensors.get(key) for key in ALL_KEYS}, source=source, provenance=tuple(provenance))

@@ -159,3 +159,111 @@ def average_held(
     # A zero-width interval (a clock time at the very end) takes the sample there.
     at = vk[np.clip(np.searchsorted(tk, clock, side="right") - 1, 0, tk.shape[0] - 1)]
     return np.where(width > 0, mean, at)
+
+
+# ------------------------------------------------------------------ whole flights
+# The command keys, held by the controller between publications; every other key is a state.
+HELD_KEYS = ("rotor_speeds_cmd", "motor_cmd", "motor_pwm", "thrust_cmd", "torque_cmd", "hover_thrust")
+# Two flights whose mean steps agree to this relative difference share one clock: over a
+# 10-minute flight at 50 Hz it is 0.6 ms of drift, below any log's time-stamp resolution.
+CLOCK_TOLERANCE = 1e-6
+# A row step within this share of one median step of a whole number of median steps is clock
+# jitter (and, over several steps, dropped rows); a mapped CSV with such rows is resampled onto
+# its mean rate without being asked.
+JITTER_TOLERANCE = 0.25
+# A clock within this relative difference of a whole number of hertz is taken at that whole
+# number, so that horizons of tenths of a second are whole numbers of its steps.
+ROUND_RATE_TOLERANCE = 1e-3
+
+
+def round_rate(rate: float) -> float:
+    """``rate`` [Hz], or the whole number of hertz within `ROUND_RATE_TOLERANCE` of it."""
+    whole = float(round(rate))
+    return whole if whole > 0 and abs(rate - whole) <= ROUND_RATE_TOLERANCE * rate else float(rate)
+
+
+def resample_arrays(
+    t: np.ndarray, arrays: dict[str, np.ndarray], clock: np.ndarray, *, max_gap: float, source: str,
+    labels: dict[str, str] | None = None,
+) -> dict[str, np.ndarray]:
+    """Every log key of ``arrays`` (shapes (N,) or (N, d)) on ``clock``, by the rules of the module docstring.
+
+    Returns:
+        key -> (M,) or (M, d) values, one-dimensional keys kept one-dimensional; "t" is ``clock``.
+    """
+    out = {"t": clock}
+    for key, values in arrays.items():
+        if key == "t":
+            continue
+        common = dict(max_gap=max_gap, source=source, what=labels.get(key, f"'{key}'") if labels else f"'{key}'")
+        if key == "quat":
+            moved = interpolate_quaternion(t, values, clock, **common)
+        elif key in HELD_KEYS:
+            moved = average_held(t, values, clock, **common)
+        else:
+            moved = interpolate_linear(t, values, clock, **common)
+        out[key] = moved[:, 0] if values.ndim == 1 else moved
+    return out
+
+
+def uneven_rows_rate(t: np.ndarray, dt_tolerance: float, max_gap: float) -> tuple[float | None, int, float]:
+    """Whether rows logged at one nominal rate with jitter and dropped rows can be put on its clock.
+
+    Args:
+        t: (N,) strictly increasing row times [s].
+        dt_tolerance: relative spread of the step taken as even (`training.logs.check_log_arrays`).
+        max_gap: the longest step bridged [s].
+
+    Returns:
+        (rate, dropped, jitter): None for rate where the rows are even already or are not one
+        jittered clock (then the checks refuse them, naming the flag that resamples them);
+        otherwise the mean rate [Hz] of the nominal steps (`round_rate`), how many rows were dropped, and the
+        largest distance of a step from its whole number of median steps, in median steps.
+    """
+    steps = np.diff(t)
+    dt = float(np.median(steps))
+    if not (np.abs(steps - dt) > dt_tolerance * dt).any():
+        return None, 0, 0.0
+    multiples = np.round(steps / dt)
+    jitter = np.abs(steps - multiples * dt) / dt
+    if (multiples < 1).any() or (jitter > JITTER_TOLERANCE).any() or (steps > max(max_gap, 1.5 * dt)).any():
+        return None, 0, float(jitter.max())
+    return round_rate(float(multiples.sum() / (t[-1] - t[0]))), int((multiples - 1).sum()), float(jitter.max())
+
+
+def resample_log(log, rate: float, *, max_gap: float, note: str):
+    """A `training.logs.FlightLog` on an even clock at ``rate`` [Hz] from its first sample, ``note`` added
+    to its provenance; checked again as any log is."""
+    from torch_gtddp.training.logs import log_from_arrays
+
+    arrays = log.arrays()
+    clock = even_clock(float(log.t[0]), float(log.t[-1]), rate)
+    moved = resample_arrays(arrays["t"], arrays, clock, max_gap=max_gap, source=log.source)
+    return log_from_arrays(moved, log.source, provenance=(*log.provenance, note))
+
+
+def on_common_clock(logs: list, rate: float | None = None, *, max_gap: float = 0.2) -> tuple[list, str]:
+    """The flights on one clock, and a note saying what was resampled (empty when nothing was).
+
+    Each flight is taken at its mean rate (`FlightLog.dt`); flights whose rate differs from
+    the common one by more than `CLOCK_TOLERANCE` are resampled onto it. The common rate is
+    ``rate`` where given (a trained model's clock), else the lowest of the flights' rates (so
+    that no flight is interpolated onto samples finer than it logged), taken at the whole
+    number of hertz within `ROUND_RATE_TOLERANCE` of it where there is one.
+
+    Args:
+        logs: `training.logs.FlightLog` flights.
+        rate: the clock [Hz], or None.
+        max_gap: as `resample_log`.
+    """
+    rates = [1.0 / log.dt for log in logs]
+    target = float(rate) if rate is not None else round_rate(min(rates))
+    moved = [not math.isclose(r, target, rel_tol=CLOCK_TOLERANCE) for r in rates]
+    if not any(moved):
+        return list(logs), ""
+    note = f"resampled from its mean rate {{:.6g}} Hz onto the flights' common clock, {target:.6g} Hz"
+    out = [resample_log(log, target, max_gap=max_gap, note=note.format(r)) if m else log
+           for log, r, m in zip(logs, rates, moved)]  # fmt: skip
+    summary = (f"clock: the flights' mean rates span {min(rates):.6g}-{max(rates):.6g} Hz; {sum(moved)} of "
+               f"{len(logs)} resampled onto one {target:.6g} Hz clock (states interpolated, commands averaged)")
+    return out, summary

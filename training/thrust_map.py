@@ -11,30 +11,45 @@ What the log measures: the specific force along body z at each interior sample,
 
 which is the thrust over mass plus whatever aerodynamic force acts along b3.
 
-Two ways to a map (`identify_thrust_map`):
+The map is chosen among candidate forms fitted on the same samples (`identify_thrust_map`):
 
-* least squares over the flight, on ``s = c2 x^2 + c1 x + c0`` ("quadratic") or
-  ``s = c1 x + c0`` ("affine"), with x the normalised command; per-motor commands add their
-  motors' terms, ``s = sum_i (c2 x_i^2 + c1 x_i + c0)`` (a rotor's thrust grows with the
-  square of its speed, and an ESC's command with the speed). Two aerodynamic terms are
-  fitted beside the map and then left out of it: the rotors' induced-inflow drag along b3,
-  ``d_z w v_z`` (v_z the airspeed along b3, w a rotor-speed proxy: sum_i x_i for a quadratic
-  map, sum_i sqrt(x_i) for an affine one), and translational lift ``d_h |v_xy|^2`` (the
-  airspeed across the rotor disc). Without them the map soaks up the drag of climbs and
-  the lift of fast flight, which correlate with the command: on rotorpy's hummingbird the
-  map came out 3 % low at the top of the commands flown, and within 1 % with them. The
-  airspeed is the velocity less the logged wind, or the ground velocity without a wind log
-  (then the terms are biased by the wind, and the map with them);
-* where the quadratic fit is not convex (a rotor's thrust grows with the square of its
-  speed, so a thrust that bends down with the command is the fit's noise, as over the narrow
-  commands of a gentle flight logged at 50 Hz), the one-parameter map ``s = c2 x^2`` (through
-  the origin: no thrust at zero command) is fitted by least squares instead;
-* hover segments (level, slow, unaccelerated for at least a second) give the hover command
-  x_h, as PX4's hover-thrust estimator does: there s = g. Where the flight does not vary the
-  command enough for least squares (or its map is not increasing over the commands flown),
-  the map through the origin with s(x_h) = g is taken instead: ``s = g (x / x_h)^2``
-  (quadratic) or ``g x / x_h`` (affine); without a hover segment, the map through the origin
-  fitted by least squares (one coefficient, determined by any positive commands).
+* the candidates (`CANDIDATE_FORMS`): ``s = c2 x^2 + c1 x + c0`` ("quadratic"),
+  ``s = c1 x + c0`` ("affine"), and the one-parameter forms through the origin (no thrust
+  at zero command) ``s = c2 x^2`` and ``s = c1 x``, with x the normalised command (PWM over
+  the given range, or over the range logged where none is given and the logs leave the
+  standard 1000-2000 us); per-motor commands add their motors' terms,
+  ``s = sum_i (c2 x_i^2 + c1 x_i + c0)`` (a rotor's thrust grows with the square of its
+  speed, and an ESC's command with the speed). Each is fitted by least squares with two
+  aerodynamic terms beside it that are then left out of the map: the rotors' induced-inflow
+  drag along b3, ``d_z w v_z`` (v_z the airspeed along b3, w a rotor-speed proxy: sum_i x_i
+  for the quadratic forms, sum_i sqrt(x_i) for the others), and translational lift
+  ``d_h |v_xy|^2`` (the airspeed across the rotor disc). Without them the map soaks up the
+  drag of climbs and the lift of fast flight, which correlate with the command: on rotorpy's
+  hummingbird the map came out 3 % low at the top of the commands flown, and within 1 % with
+  them. The airspeed is the velocity less the logged wind, or the ground velocity without a
+  wind log (then the terms are biased by the wind, and the map with them);
+* with a collective command and the flight controller's hover throttle x_h in the log
+  (PX4's ``hover_thrust_estimate``), each form is fitted a second time held to s(x_h) = g
+  (least squares under that one linear constraint);
+* a candidate is physical where its thrust increases over the commands flown (their 1st to
+  99th percentile) and, for the quadratic, where it is convex (c2 > 0): a thrust that bends
+  down with the command is the fit's noise, as over the narrow commands of a gentle flight
+  logged at 50 Hz, or a command that is not the rotors' (a normalised setpoint the flight
+  controller maps on);
+* the choice, among the physical candidates: those held to the hover throttle where their
+  best R^2 is within `HOVER_PRIOR_MARGIN` of the best free fit's (the throttle agrees with
+  the flights), else the free fits, with a note that the throttle disagrees; of those, the
+  form asked for (the description's, default quadratic) where its R^2 is within
+  `PREFERENCE_MARGIN` of the best (the forms nest, so the larger never fits worse), else
+  the one with the best R^2. The printout says which was taken and why;
+* where no candidate is physical, or the commands vary too little for least squares (std
+  below `MIN_COMMAND_SPREAD`): hover segments (level, slow, unaccelerated for at least a
+  second) give the hover command x_h, as PX4's hover-thrust estimator does, and the map
+  through the origin with s(x_h) = g is taken, ``s = g (x / x_h)^2`` (quadratic) or
+  ``g x / x_h`` (affine); without a hover segment, the map through the origin fitted by
+  least squares (one coefficient, determined by any positive commands);
+* a map whose R^2 is below `R2_FLOOR`, whichever way it was found, is taken with the reason
+  saying so and naming the fields (and flights) that would make it better.
 
 The fit is reported (`ThrustMapFit`): coefficients, RMS residual and R^2 over the samples,
 the range of commands flown, the hover command from hover segments and the one the map
@@ -64,6 +79,20 @@ HOVER_RATES = 0.2  # rad/s
 HOVER_DURATION = 1.0  # s
 # Least squares needs the commands to vary: at least this standard deviation of x (normalised).
 MIN_COMMAND_SPREAD = 0.01
+# The candidate forms, fitted on the same samples. Through the origin: no thrust at zero command.
+ORIGIN = "through the origin"
+CANDIDATE_FORMS = ("quadratic", "affine", f"quadratic {ORIGIN}", f"linear {ORIGIN}")
+HOVER_CONSTRAINED = " (hover throttle)"
+# A map that explains less than this share of the measured thrust's variance is reported as
+# such, with the fields that would make it better.
+R2_FLOOR = 0.5
+# The form asked for (the description's, default quadratic) is taken when physical and within
+# this R^2 of the best physical candidate: forms nest, so the larger one never has a lower R^2.
+PREFERENCE_MARGIN = 0.02
+# The flight controller's hover throttle is a measurement of s(x_h) = g: the maps held to it are
+# taken unless they cost more than this R^2 against the free fits.
+HOVER_PRIOR_MARGIN = 0.05
+DEFAULT_PWM_RANGE = (1000.0, 2000.0)
 
 
 @dataclass(frozen=True)
@@ -164,6 +193,38 @@ class ThrustMap:
 
 
 @dataclass(frozen=True)
+class ThrustMapCandidate:
+    """One candidate form, fitted on the same samples as the others.
+
+    Attributes:
+        name: "quadratic", "affine", "quadratic through the origin" or "linear through the
+            origin", with " (hover throttle)" where held to s(x_h) = g at the logged hover throttle.
+        map: the fitted map.
+        r2, rmse: over the samples, with the aerodynamic terms fitted beside it.
+        aero: those terms.
+        why_not: empty for a physical map, else why it is not ("not convex", ...).
+        hover_constrained: held to the logged hover throttle.
+    """
+
+    name: str
+    map: ThrustMap
+    r2: float
+    rmse: float
+    aero: dict
+    why_not: str
+    hover_constrained: bool
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "map": self.map.to_dict(), "r2": self.r2, "rmse": self.rmse,
+                "aero": dict(self.aero), "why_not": self.why_not, "hover_constrained": self.hover_constrained,
+                "hover_command": _finite_or_none(self.map.hover_command())}  # fmt: skip
+
+
+def _finite_or_none(value: float) -> float | None:
+    return value if math.isfinite(value) else None
+
+
+@dataclass(frozen=True)
 class ThrustMapFit:
     """How a thrust map was identified.
 
@@ -183,6 +244,8 @@ class ThrustMapFit:
         airspeed: where the airspeed came from ("velocity - logged wind" or "ground velocity").
         logged_hover_thrust: the median of the flight controller's own hover-thrust estimate
             (PX4 ``hover_thrust_estimate``, in its normalised collective thrust), or None.
+        candidates: every candidate form's fit (`ThrustMapCandidate`), on the same samples.
+        notes: how the PWM range was found, and PWM samples outside a given range per flight.
     """
 
     map: ThrustMap
@@ -198,6 +261,19 @@ class ThrustMapFit:
     aero: dict
     airspeed: str
     logged_hover_thrust: float | None = None
+    candidates: tuple[ThrustMapCandidate, ...] = ()
+    notes: tuple[str, ...] = ()
+
+    def candidate_lines(self) -> tuple[str, ...]:
+        """The candidate table: form, R^2, RMS residual, hover command, whether physical, which was taken."""
+        if not self.candidates:
+            return ()
+        rows = [f"  {'candidate':38s} {'R^2':>8s} {'RMS':>8s} {'x_hover':>8s}  physical"]
+        for c in self.candidates:
+            taken = " <- taken" if c.map == self.map and self.method.startswith("least squares") else ""
+            hover = c.map.hover_command()
+            rows.append(f"  {c.name:38s} {c.r2:8.4f} {c.rmse:8.3f} {hover:8.4f}  {c.why_not or 'yes'}{taken}")
+        return tuple(rows)
 
     def lines(self) -> tuple[str, ...]:
         """The report `train` prints and saves."""
@@ -214,6 +290,7 @@ class ThrustMapFit:
         if self.logged_hover_thrust is not None:
             lines += (f"  the flight controller's hover-thrust estimate (normalised collective thrust): "
                       f"{self.logged_hover_thrust:.4f}",)  # fmt: skip
+        lines += tuple(f"  {note}" for note in self.notes) + self.candidate_lines()
         return lines + ((f"  {self.reason}",) if self.reason else ())
 
     def to_dict(self) -> dict:
@@ -222,7 +299,8 @@ class ThrustMapFit:
                 "hover_command": self.hover_command, "hover_samples": self.hover_samples,
                 "map_hover_command": self.map_hover_command if math.isfinite(self.map_hover_command) else None,
                 "aero": dict(self.aero), "airspeed": self.airspeed,
-                "logged_hover_thrust": self.logged_hover_thrust}  # fmt: skip
+                "logged_hover_thrust": self.logged_hover_thrust,
+                "candidates": [c.to_dict() for c in self.candidates], "notes": list(self.notes)}  # fmt: skip
 
 
 def _body_axes(quat: Tensor) -> Tensor:
@@ -283,15 +361,147 @@ def _regressors(x: Tensor, form: str) -> Tensor:
     return torch.stack((x.sum(-1), ones), dim=-1)
 
 
+def _form_columns(x: Tensor, name: str) -> Tensor:
+    """The map's regressors of one candidate form (sums over motors), (S, k)."""
+    full = _regressors(x, "quadratic" if name.startswith("quadratic") else "affine")
+    return full[:, :1] if name.endswith(ORIGIN) else full
+
+
+def _candidate_map(name: str, solution: list[float], command: str, description, pwm_range) -> ThrustMap:
+    form = "quadratic" if name.startswith("quadratic") else "affine"
+    count = 3 if form == "quadratic" else 2
+    coefficients = tuple(solution) + (0.0,) * (count - len(solution))
+    return ThrustMap(command, form, coefficients, pwm_range=pwm_range, mass=description.mass)
+
+
+def _constrained_lstsq(a: Tensor, b: Tensor, h: Tensor, g: float) -> Tensor:
+    """argmin |a c - b|^2 subject to h . c = g, by the KKT system."""
+    n = a.shape[1]
+    kkt = torch.zeros(n + 1, n + 1, dtype=a.dtype)
+    kkt[:n, :n] = 2.0 * a.T @ a
+    kkt[:n, n], kkt[n, :n] = h, h
+    rhs = torch.cat((2.0 * a.T @ b, torch.tensor([g], dtype=a.dtype)))
+    return torch.linalg.lstsq(kkt, rhs.unsqueeze(-1)).solution.squeeze(-1)[:n]
+
+
+def _why_not_physical(candidate_map: ThrustMap, x_grid: Tensor) -> str:
+    """Empty where the map is physical over the commands flown, else why not."""
+    if candidate_map.form == "quadratic" and candidate_map.coefficients[0] <= 0:
+        return "not convex"
+    thrust = candidate_map.specific_thrust(x_grid)
+    if not bool((thrust.diff() > 0).all()):
+        return "not increasing over the commands flown"
+    return ""
+
+
+def _fit_candidates(x, s, aero_of, command, description, pwm_range, x_grid, hover_throttle):
+    """Every candidate form by least squares on the same samples, free and (with a logged hover
+    throttle) constrained to s(x_h) = g."""
+    variance = float(((s - s.mean()) ** 2).mean())
+    candidates = []
+    constraints = [None] + ([hover_throttle] if hover_throttle is not None else [])
+    for name in CANDIDATE_FORMS:
+        map_columns = _form_columns(x, name)
+        aero_columns = aero_of("quadratic" if name.startswith("quadratic") else "affine")
+        regressors = torch.cat((map_columns, aero_columns), dim=-1)
+        for x_h in constraints:
+            if x_h is None:
+                solution = torch.linalg.lstsq(regressors, s.unsqueeze(-1)).solution.squeeze(-1)
+            else:
+                at_hover = _form_columns(torch.full((1, x.shape[-1]), x_h, dtype=x.dtype), name)[0]
+                h = torch.cat((at_hover, torch.zeros(aero_columns.shape[-1], dtype=x.dtype)))
+                solution = _constrained_lstsq(regressors, s, h, GRAVITY)
+            k = map_columns.shape[-1]
+            fitted = _candidate_map(name, solution[:k].tolist(), command, description, pwm_range)
+            residual = s - regressors @ solution
+            candidates.append(ThrustMapCandidate(
+                name=name + ("" if x_h is None else HOVER_CONSTRAINED), map=fitted,
+                r2=1.0 - float(residual.pow(2).mean()) / variance if variance > 0 else 0.0,
+                rmse=float(residual.pow(2).mean().sqrt()),
+                aero={"d_z": float(solution[k]), "d_h": float(solution[k + 1])},
+                why_not=_why_not_physical(fitted, x_grid), hover_constrained=x_h is not None,
+            ))  # fmt: skip
+    return tuple(candidates)
+
+
+def _choose(candidates, preferred: str) -> tuple["ThrustMapCandidate | None", str]:
+    """The candidate taken and why; None where no candidate is physical."""
+    physical = [c for c in candidates if not c.why_not]
+    if not physical:
+        return None, "no candidate form is physical over the commands flown (" + "; ".join(
+            f"{c.name}: {c.why_not}" for c in candidates) + ")"
+    pool, prior = [c for c in physical if not c.hover_constrained], ""
+    constrained = [c for c in physical if c.hover_constrained]
+    if constrained:
+        best_free = max(c.r2 for c in pool) if pool else -math.inf
+        if max(c.r2 for c in constrained) >= best_free - HOVER_PRIOR_MARGIN:
+            pool, prior = constrained, "held to the flight controller's hover throttle (s(x_h) = g)"
+        else:
+            prior = (f"the flight controller's hover throttle costs more than {HOVER_PRIOR_MARGIN:g} of R^2: "
+                     "it disagrees with the flights, and the free fit is taken")
+    best = max(pool, key=lambda c: c.r2)
+    own = [c for c in pool if c.name.split(" (")[0] == preferred]
+    if own and own[0].r2 >= best.r2 - PREFERENCE_MARGIN:
+        chosen, why = own[0], f"the {preferred} form asked for, within {PREFERENCE_MARGIN:g} of the best R^2"
+    else:
+        chosen = best
+        unphysical = [c for c in candidates if c.name.split(" (")[0] == preferred and c.why_not]
+        if unphysical:
+            why = f"the {preferred} fit is {unphysical[0].why_not}; {best.name} has the best R^2 of the physical forms"
+        else:
+            why = f"{best.name} has the best R^2 of the physical forms"
+    return chosen, why + ("; " + prior if prior else "")
+
+
+def _advice(logs: list[FlightLog], command: str, spread: float) -> str:
+    """The fields (and flights) that would make a thrust map fit better than these logs allow."""
+    wants = []
+    if command == "collective" and not all(log.motor_pwm is not None or log.motor_cmd is not None for log in logs):
+        wants.append("per-motor commands (fields.motor_cmd or fields.motor_pwm)")
+    if not all(log.hover_thrust is not None for log in logs):
+        wants.append("the flight controller's hover thrust (fields.hover_thrust)")
+    if not all(log.wind is not None for log in logs):
+        wants.append("the wind (fields.wind), for the airspeed of the aerodynamic terms")
+    if not all(log.has_rotor_speeds for log in logs):
+        wants.append("rotor speeds and their commands (fields.rotor_speeds, rotor_speeds_cmd) with --vehicle")
+    if spread < 5 * MIN_COMMAND_SPREAD:
+        wants.append("flights that vary the thrust more (climbs and descents)")
+    return "; ".join(wants) or "more flights over a wider range of commands"
+
+
+def _pwm_range(logs: list[FlightLog], description: VehicleDescription, command: str) -> tuple[tuple, tuple[str, ...]]:
+    """The PWM range the map normalises by, and notes: identified from the logs where none is
+    given, else the given one with the samples outside it counted per flight."""
+    given = tuple(description.pwm_range)
+    if command != "pwm":
+        return given, ()
+    lows = [float(log.motor_pwm.min()) for log in logs]
+    highs = [float(log.motor_pwm.max()) for log in logs]
+    if given == DEFAULT_PWM_RANGE:
+        identified = (min(lows), max(highs))
+        if given[0] <= identified[0] and identified[1] <= given[1]:
+            return given, ()
+        return identified, (f"PWM range identified from the logs: {identified[0]:g}-{identified[1]:g} us, the PWM "
+                            f"logged, which leaves the standard {given[0]:g}-{given[1]:g} us; --pwm-range ZERO FULL "
+                            "sets it",)
+    notes = []
+    for log in logs:
+        outside = ((log.motor_pwm < given[0]) | (log.motor_pwm > given[1])).any(-1)
+        if outside.any():
+            notes.append(f"{log.source}: {int(outside.sum())} sample(s) with PWM outside the given range "
+                         f"{given[0]:g}-{given[1]:g} us, kept (the map extends beyond x in [0, 1])")
+    return given, tuple(notes)
+
+
 def identify_thrust_map(logs: list[FlightLog], description: VehicleDescription) -> ThrustMapFit:
     """Identify the command -> specific thrust map from these flights; see the module docstring.
 
     Args:
         logs: the training flights.
-        description: which command to read, the map's form, the PWM range and the mass.
+        description: which command to read, the preferred form, the PWM range and the mass.
 
     Returns:
-        the `ThrustMapFit`.
+        the `ThrustMapFit`, with every candidate form's R^2.
 
     Raises:
         ValueError: the logs lack the command.
@@ -301,8 +511,9 @@ def identify_thrust_map(logs: list[FlightLog], description: VehicleDescription) 
     available = tuple(sorted(set.intersection(*(set(log.commands) for log in logs))))
     command = description.command_for(available)
     form = description.thrust_map
+    pwm_range, notes = _pwm_range(logs, description, command)
     probe = ThrustMap(command, form, (1.0, 0.0, 0.0) if form == "quadratic" else (1.0, 0.0),
-                      pwm_range=description.pwm_range, mass=description.mass)  # fmt: skip
+                      pwm_range=pwm_range, mass=description.mass)  # fmt: skip
     xs, ss, hovers, airs = [], [], [], []
     for log in logs:
         if log.num_samples < 3:
@@ -318,69 +529,71 @@ def identify_thrust_map(logs: list[FlightLog], description: VehicleDescription) 
     equivalent = (x * x).mean(-1).sqrt() if form == "quadratic" else x.mean(-1)
     low, high = (float(v) for v in torch.quantile(equivalent, torch.tensor([0.01, 0.99], dtype=x.dtype)))
     hover_command = float(equivalent[hover].median()) if hover.any() else None
+    logged_hover = _logged_hover_thrust(logs)
+    spread = float(equivalent.std())
 
-    reason, least_squares = "", "least squares"
-    proxy = x.sum(-1) if form == "quadratic" else x.clamp_min(0.0).sqrt().sum(-1)
-    aero_columns = torch.stack((air[:, 2] * proxy, (air[:, :2] ** 2).sum(-1)), dim=-1)
-    regressors = torch.cat((_regressors(x, form), aero_columns), dim=-1)
-    solution = torch.linalg.lstsq(regressors, s.unsqueeze(-1)).solution.squeeze(-1)
-    count = 3 if form == "quadratic" else 2
-    coefficients = solution[:count].tolist()
-    aero = {"d_z": float(solution[count]), "d_h": float(solution[count + 1])}
-    if form == "quadratic" and coefficients[0] <= 0:
-        # Concave: fit s = c2 x^2 (the squares' sum) with the aerodynamic terms, through the origin.
-        through_origin = torch.cat((_regressors(x, form)[:, :1], aero_columns), dim=-1)
-        solution = torch.linalg.lstsq(through_origin, s.unsqueeze(-1)).solution.squeeze(-1)
-        coefficients = [float(solution[0]), 0.0, 0.0]
-        aero = {"d_z": float(solution[1]), "d_h": float(solution[2])}
-        regressors, solution = through_origin, solution
-        reason = "the three-term quadratic fit was not convex; the map through the origin, s = c2 x^2, is taken"
-        least_squares = "least squares through the origin"
-    fitted = ThrustMap(command, form, tuple(coefficients), pwm_range=description.pwm_range, mass=description.mass)
-    fallback = ""
-    if float(equivalent.std()) < MIN_COMMAND_SPREAD:
-        fallback = f"the commands flown vary too little for least squares (std {float(equivalent.std()):.4g})"
+    def aero_of(candidate_form: str) -> Tensor:
+        proxy = x.sum(-1) if candidate_form == "quadratic" else x.clamp_min(0.0).sqrt().sum(-1)
+        return torch.stack((air[:, 2] * proxy, (air[:, :2] ** 2).sum(-1)), dim=-1)
+
+    grid = torch.linspace(low, high, 50, dtype=x.dtype).unsqueeze(-1).expand(50, motors)
+    hover_throttle = logged_hover if command == "collective" else None
+    candidates = _fit_candidates(x, s, aero_of, command, description, pwm_range, grid, hover_throttle)
+
+    reason, chosen = "", None
+    if spread >= MIN_COMMAND_SPREAD:
+        chosen, reason = _choose(candidates, form)
+        fallback = "" if chosen is not None else reason
     else:
-        grid = torch.linspace(low, high, 50, dtype=x.dtype).unsqueeze(-1).expand(50, motors)
-        if not bool((fitted.specific_thrust(grid).diff() > 0).all()):
-            fallback = "the least-squares map does not increase over the commands flown"
-    if fallback and hover_command is not None:
+        fallback = f"the commands flown vary too little for least squares (std {spread:.4g})"
+    aero_columns = aero_of(form)
+    if chosen is not None:
+        taken, aero = chosen.map, dict(chosen.aero)
+        method = ("least squares with the logged hover thrust" if chosen.hover_constrained else
+                  "least squares through the origin" if chosen.name.endswith(ORIGIN) else "least squares")
+        rmse, r2 = chosen.rmse, chosen.r2
+    elif hover_command is not None:
         per = GRAVITY / motors
         coefficients = (per / hover_command**2, 0.0, 0.0) if form == "quadratic" else (per / hover_command, 0.0)
-        chosen = ThrustMap(command, form, coefficients, pwm_range=description.pwm_range, mass=description.mass)
+        taken = ThrustMap(command, form, coefficients, pwm_range=pwm_range, mass=description.mass)
         method, reason = "hover", fallback + "; the hover map through the origin is taken"
-        residual = s - chosen.specific_thrust(x)
+        residual = s - taken.specific_thrust(x)
         aero = {}
-    elif fallback:
+    else:
         # No hover to anchor a map: the one-parameter map through the origin is determined by any
         # positive commands, however little they vary.
-        column = _regressors(x, form)[:, :1]
-        regressors = torch.cat((column, aero_columns), dim=-1)
+        regressors = torch.cat((_regressors(x, form)[:, :1], aero_columns), dim=-1)
         solution = torch.linalg.lstsq(regressors, s.unsqueeze(-1)).solution.squeeze(-1)
         coefficients = (float(solution[0]), 0.0, 0.0) if form == "quadratic" else (float(solution[0]), 0.0)
-        chosen = ThrustMap(command, form, coefficients, pwm_range=description.pwm_range, mass=description.mass)
+        taken = ThrustMap(command, form, coefficients, pwm_range=pwm_range, mass=description.mass)
         aero = {"d_z": float(solution[1]), "d_h": float(solution[2])}
         method = "least squares through the origin"
         reason = fallback + " and no hover segment anchors a map: the map through the origin is fitted"
         residual = s - regressors @ solution
-    else:
-        chosen, method = fitted, least_squares
-        residual = s - regressors @ solution
-    variance = float(((s - s.mean()) ** 2).mean())
+    if chosen is None:
+        variance = float(((s - s.mean()) ** 2).mean())
+        rmse = float(residual.pow(2).mean().sqrt())
+        r2 = 1.0 - float(residual.pow(2).mean()) / variance if variance > 0 else 0.0
+    if r2 < R2_FLOOR:
+        reason += (f"; R^2 {r2:.3g} is below the floor {R2_FLOOR:g}: the map explains little of the measured "
+                   f"thrust, and the learned model must correct the rest; these would make it better: "
+                   f"{_advice(logs, command, spread)}")
     return ThrustMapFit(
-        map=chosen,
+        map=taken,
         method=method,
-        reason=reason,
-        rmse=float(residual.pow(2).mean().sqrt()),
-        r2=1.0 - float(residual.pow(2).mean()) / variance if variance > 0 else 0.0,
+        reason=reason.lstrip("; "),
+        rmse=rmse,
+        r2=r2,
         num_samples=int(s.numel()),
         command_range=(low, high),
         hover_command=hover_command,
         hover_samples=int(hover.sum()),
-        map_hover_command=chosen.hover_command(),
+        map_hover_command=taken.hover_command(),
         aero=aero,
         airspeed=airspeed,
-        logged_hover_thrust=_logged_hover_thrust(logs),
+        logged_hover_thrust=logged_hover,
+        candidates=candidates,
+        notes=notes,
     )
 
 

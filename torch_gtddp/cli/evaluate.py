@@ -1,18 +1,20 @@
 """``python -m torch_gtddp evaluate``: analytic against learned model on held-out flight logs.
 
 The logs may be of any format ``train`` reads; they are read with the options the model was
-trained with (its checkpoint keeps them), each overridden by the flags given here.
+trained with (its checkpoint keeps them), each overridden by the flags given here, and put on
+the clock the model trained on. The JSON written is strict: a figure no rollout could give (all
+diverged) is null, and the diverged start points are counted per flight.
 """
 
 from __future__ import annotations
 
 import argparse
 import hashlib
-import json
 import sys
 from pathlib import Path
 
 from torch_gtddp.cli.train import add_log_arguments, log_options
+from torch_gtddp.reports import write_json
 
 FIGURES = ("accelerations.png", "error_histograms.png")
 
@@ -49,9 +51,13 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         model, metadata = load_checkpoint(args.model)
-        reading = log_options(args, metadata.get("training", {}).get("log_options"))
+        training = metadata.get("training", {})
+        reading = log_options(args, training.get("log_options"))
         files = reading.paths(args.logs)
-        logs = reading.load(files)
+        # On the clock the model trained on, so that every horizon is a whole number of steps of every flight.
+        logs, clock_note = reading.load_on_one_clock(files, args.rate or training.get("clock_rate_hz"))
+        for line in [line for log in logs for line in log.provenance] + ([clock_note] if clock_note else []):
+            print(line)
         estimate = metadata.get("training", {}).get("rotor_estimate")
         if estimate is not None:
             # The model trained on rotor speeds estimated from the commands: estimate them here too.
@@ -76,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     results["trained_on_overlap"] = len(overlap)
     print(format_table(results))
     if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2, sort_keys=True))
+        write_json(args.json, results, indent=2, sort_keys=True)
     if args.out:
         Path(args.out).mkdir(parents=True, exist_ok=True)
         acceleration_figure(logs[0], model).savefig(Path(args.out) / FIGURES[0], dpi=110)
