@@ -186,3 +186,36 @@ def test_an_offline_policy_flies_without_solving_at_the_given_Rv(tmp_path, flown
     assert float((flown[0].command - flown[1].command).abs().max()) > 1e-6
     for data, flight in zip((default, weak), flown):
         assert data["rmse_m"][0] == pytest.approx(_rmse(flight), rel=1e-12)
+
+
+def test_a_flights_report_gives_its_deadline_misses(tmp_path, flown, capsys):
+    # A 1 ns deadline, enforced, no step meets; without one the steps are timed against the
+    # 10 ms control period and every plan is flown. Two threads: not the step's own choice at B = 1.
+    argv = ["hover", "--truth", "model", "--no-adversary", "--estimator", "off", "--duration", "0.03",
+            "--horizon", "0.02", "--threads", "2"]
+    late = fly(tmp_path, argv + ["--deadline-ms", "1e-6"])
+    printed = capsys.readouterr().out
+    timed = fly(tmp_path, argv)
+    steps = 3  # 0.03 s at 0.01 s
+    for data, flight in zip((late, timed), flown):
+        deadline = data["deadline"]
+        assert deadline["steps"] == steps == len(flight.stats["step_ms"])
+        assert deadline["slowest_step_ms"] == pytest.approx(max(flight.stats["step_ms"]), rel=1e-12)
+        assert data["case"]["threads"] == 2 and data["step_threads"] == 2
+    assert late["deadline"]["enforced"] and late["deadline"]["deadline_ms"] == 1e-6 and late["deadline"]["missed"] == 3
+    assert late["deadline"]["worst_miss_ms"] == pytest.approx(late["deadline"]["slowest_step_ms"] - 1e-6, rel=1e-12)
+    assert "deadline 1e-06 ms (enforced): 3 of 3 steps missed it, the worst by" in printed
+    assert not timed["deadline"]["enforced"] and timed["deadline"]["deadline_ms"] == pytest.approx(10.0)
+    assert timed["deadline"]["missed"] == sum(s > 10.0 for s in flown[1].stats["step_ms"])
+    # Both fly the first plan at step 0; at step 1 the late flight flies that plan on, the other the new one.
+    assert torch.equal(flown[0].command[:, 0], flown[1].command[:, 0])
+    assert float((flown[0].command[:, 1] - flown[1].command[:, 1]).abs().max()) > 1e-6
+
+
+@pytest.mark.parametrize(("flag", "value", "named"), [
+    ("--threads", "0", "--threads: expected an integer >= 1, got 0"),
+    ("--deadline-ms", "-1", "--deadline-ms: expected a finite number"),
+])
+def test_bad_threads_and_deadlines_are_refused_by_name(capsys, flag, value, named):
+    assert main(["fly", "hover", flag, value]) == 2
+    assert named in capsys.readouterr().err

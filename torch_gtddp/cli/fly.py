@@ -20,6 +20,7 @@ from torch_gtddp.flight.cases import (
     fly_case,
     reference_positions,
 )
+from torch_gtddp.flight.runner import deadline_summary
 from torch_gtddp.flight.wind_figures import (
     plot_wind_estimate,
     plot_worst_case_wind,
@@ -76,6 +77,13 @@ def register(commands: argparse._SubParsersAction) -> None:
                    help="GT-DDP in the control channel with the maximiser in a box: F N of thrust and M N m of "
                         "each moment (--controller mpc or policy)")
     f.add_argument("--model", default=None, help="plan on a learned model (a train checkpoint)")
+    f.add_argument("--threads", type=int, default=None,
+                   help="the MPC step's torch (and numba) threads, the process's own restored after each step "
+                        "(default: the step's choice, 1 below 16 runs)")
+    f.add_argument("--deadline-ms", type=float, default=None, metavar="MS",
+                   help="enforce an MPC step deadline of MS ms: a solve that ends later is not flown at that step, "
+                        "which flies the last plan's feedback law (the flight then depends on the machine's speed); "
+                        "default: steps timed against the control period, every plan flown")
     f.add_argument("--compile", action="store_true",
                    help="the MPC's derivatives through torch.compile (a one-off compile, then faster steps)")
     f.add_argument("--truth", default="rotorpy-batched", help=f"one of {', '.join(TRUTHS)} (default rotorpy-batched)")
@@ -154,14 +162,15 @@ def build_case(args: argparse.Namespace) -> FlightCase:
                           control_budget=None if args.control_budget is None else tuple(args.control_budget),
                           compile=args.compile, model=args.model,
                           truth=args.truth, wind=wind, mass_scale=args.mass_scale, sling=args.sling, runs=args.runs,
-                          seed=args.seed, start_error=args.start_error, duration=args.duration, dt=args.dt)
+                          seed=args.seed, start_error=args.start_error, duration=args.duration, dt=args.dt,
+                          threads=args.threads, deadline_ms=args.deadline_ms)
     except ValueError as error:  # FlightCase names its field; say which flag that is
         raise ValueError(f"--{str(error).split(':')[0].replace('_', '-')}: {str(error).split(':', 1)[1].strip()}"
                          if ":" in str(error) else str(error)) from error
 
 
 def flight_report(flight, case: FlightCase) -> dict:
-    """The JSON figures of a flight: per-run RMSE, its mean and 95 % CI, crashes, latency."""
+    """The JSON figures of a flight: per-run RMSE, its mean and 95 % CI, crashes, latency, deadline misses."""
     rmse = flight.rmse
     finite = rmse[~flight.crashed]
     report = {
@@ -185,6 +194,11 @@ def flight_report(flight, case: FlightCase) -> dict:
         report["latency_ms"] = {"p50": float(np.percentile(values, 50)), "p99": float(np.percentile(values, 99)),
                                 "max": float(values.max()), "solves": int(values.size),
                                 "per_run_p50": float(np.percentile(values, 50)) / flight.runs}
+    deadline = deadline_summary(flight.stats)
+    if deadline is not None:
+        report["deadline"] = deadline
+    if "threads" in flight.stats:
+        report["step_threads"] = flight.stats["threads"]
     if "failures" in flight.stats:
         report["solve_failures"] = flight.stats["failures"]
     if "fallbacks" in flight.stats:  # solves that flew the DDP step: the horizon game had no saddle point
@@ -247,7 +261,14 @@ def run(args: argparse.Namespace) -> int:
           + ("" if ci is None else f" [{ci[0]:.4f}, {ci[1]:.4f}] (95 % CI)"))
     if "latency_ms" in report:
         lat = report["latency_ms"]
-        print(f"solve step: median {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms for {flight.runs} runs")
+        print(f"solve step: median {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms, max {lat['max']:.2f} ms for "
+              f"{flight.runs} runs" + (f" on {report['step_threads']} threads" if "step_threads" in report else ""))
+    if "deadline" in report:
+        late = report["deadline"]
+        print(f"deadline {late['deadline_ms']:g} ms ({'enforced' if late['enforced'] else 'timed'}): "
+              f"{late['missed']} of {late['steps']} steps missed it"
+              + (f", the worst by {late['worst_miss_ms']:.2f} ms" if late["missed"] else "")
+              + f"; slowest step {late['slowest_step_ms']:.2f} ms")
     if "fallbacks" in report:
         fallbacks, failures = report["fallbacks"], report.get("solve_failures", [])
         print(f"solves: {sum(fallbacks)} flew the DDP step where the game had no saddle point "

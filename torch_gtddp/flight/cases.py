@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torch_gtddp.core.checks import require_int, require_positive
 from torch_gtddp.core.result import SolveResult
 from torch_gtddp.feedback_policy import FeedbackPolicy
 from torch_gtddp.flight.controllers import MotorCommands, SE3Controller, quadrotor_policy_controller
@@ -88,6 +89,10 @@ class FlightCase:
         duration: flight time [s]; None: one period of the path.
         dt: the control step [s] (the rate is 1 / dt).
         max_iter: the offline policy's iterations; None: the registry's for the path (30).
+        threads: the MPC step's torch (and numba) threads (`MPCOptions.threads`); None: its own
+            choice from the runs (one below 16).
+        deadline_ms: the MPC step's deadline, enforced (`MPCOptions.deadline_ms`); None: timed
+            against the control period only.
     """
 
     path: str | Path = "figure8"
@@ -118,6 +123,8 @@ class FlightCase:
     duration: float | None = None
     dt: float = 0.01
     max_iter: int | None = None
+    threads: int | None = None
+    deadline_ms: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.path, Path) and self.path not in PATHS:
@@ -170,6 +177,10 @@ class FlightCase:
             raise ValueError(f"horizon: expected a whole multiple of dt = {self.dt!r} s, got {self.horizon!r} s")
         if self.duration is not None and not (math.isfinite(self.duration) and self.duration >= self.dt):
             raise ValueError(f"duration: expected at least one step of {self.dt} s, got {self.duration!r}")
+        if self.threads is not None:
+            require_int("threads", self.threads, 1)
+        if self.deadline_ms is not None:
+            require_positive("deadline_ms", self.deadline_ms)
 
     @property
     def flight_time(self) -> float:
@@ -331,7 +342,7 @@ def build_controller(cases: list[FlightCase], winds: Tensor | None = None):
                   "known-wind": WindEstimatorOptions(), "off": None}
     base = MPCOptions()
     options = MPCOptions(horizon=case.horizon, resolve_every=case.resolve_every, iterations=case.iterations,
-                         estimator=estimators[case.estimator],
+                         estimator=estimators[case.estimator], threads=case.threads, deadline_ms=case.deadline_ms,
                          solver=dataclasses.replace(base.solver, integrator=integrator, compile=case.compile))
     known = None
     if case.estimator == "known-wind":

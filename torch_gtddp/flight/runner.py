@@ -45,7 +45,10 @@ class Flight:
             step's wall time; ``feedback_ms``; ``failures`` and ``fallbacks`` (solves that
             flew the DDP step where the horizon game had no saddle point) per run;
             ``fallback_steps`` (R, T-1) bool, which control steps started such a solution;
-            ``estimates`` and ``planned_v``, (R, T-1, k) per run and control step) and the settings.
+            ``estimates`` and ``planned_v``, (R, T-1, k) per run and control step; the deadline's
+            ``step_ms`` and ``deadline_missed`` per control step, ``deadline_ms`` and
+            ``deadline_enforced``, summed up by `deadline_summary`; ``threads``, the step's) and
+            the settings.
     """
 
     t: Tensor
@@ -74,8 +77,9 @@ def concatenate(flights: Sequence[Flight]) -> Flight:
     cat = {name: torch.cat([getattr(f, name) for f in flights]) for name in ("x", "command", "exogenous", "crashed",
                                                                              "rmse")}
     stats = dict(first.stats)
-    if all("latency_ms" in f.stats for f in flights):
-        stats["latency_ms"] = [v for f in flights for v in f.stats["latency_ms"]]
+    for name in ("latency_ms", "step_ms", "deadline_missed"):  # per step of each call, the calls' steps joined
+        if all(name in f.stats for f in flights):
+            stats[name] = [v for f in flights for v in f.stats[name]]
     for name in ("failures", "fallbacks", "fallback_steps", "estimates", "planned_v"):
         if name in stats:
             parts = [f.stats.get(name) for f in flights]
@@ -85,6 +89,21 @@ def concatenate(flights: Sequence[Flight]) -> Flight:
                 stats[name] = torch.cat(parts) if isinstance(parts[0], Tensor) else [v for part in parts for v in part]
     return Flight(t=first.t, truth=first.truth, controller=first.controller,
                   wall_time_s=sum(f.wall_time_s for f in flights), stats=stats, **cat)
+
+
+def deadline_summary(stats: dict) -> dict | None:
+    """A flight's deadline figures from its ``stats``: the deadline [ms], whether it was enforced,
+    the control steps, how many missed it, the slowest step [ms] and the worst miss (the most a
+    step overran the deadline by [ms], 0 where none did); None for a controller that keeps no
+    step times."""
+    steps, missed = stats.get("step_ms"), stats.get("deadline_missed")
+    if not steps or missed is None or "deadline_ms" not in stats:
+        return None
+    deadline = float(stats["deadline_ms"])
+    slowest = max(steps)
+    return {"deadline_ms": deadline, "enforced": bool(stats.get("deadline_enforced", False)), "steps": len(steps),
+            "missed": int(sum(bool(m) for m in missed)), "slowest_step_ms": float(slowest),
+            "worst_miss_ms": float(max(0.0, max((s - deadline for s, m in zip(steps, missed) if m), default=0.0)))}
 
 
 def tracking_rmse(x: Tensor, target: Tensor, rows: slice = slice(0, 3)) -> Tensor:
@@ -157,9 +176,12 @@ def fly(
         target = torch.as_tensor(np.asarray(reference(times)), dtype=torch.float64)
         rmse = tracking_rmse(x, target, tracked)
     stats = {"rate": rate, "duration": duration}
-    for name in ("latency_ms", "feedback_ms"):
+    for name in ("latency_ms", "feedback_ms", "step_ms", "deadline_missed"):
         if hasattr(controller, name):
             stats[name] = list(getattr(controller, name))
+    for name in ("deadline_ms", "deadline_enforced", "threads"):
+        if hasattr(controller, name):
+            stats[name] = getattr(controller, name)
     for name in ("failures", "fallbacks"):
         if hasattr(controller, name):
             stats[name] = getattr(controller, name).tolist()

@@ -20,6 +20,15 @@ the maximiser removed (v held at 0, `torch_gtddp.mpc.rti.ddp_iteration`), and is
 no saddle point or diverged is solved again as DDP. Only a run whose DDP step fails as well
 keeps flying its last policy, shifted, and is counted in ``failures``. The fallbacks are
 computed for those runs alone, so the other runs are unaffected.
+
+Each step runs with threads of its own (`torch_gtddp.mpc.threads`: one below
+`torch_gtddp.mpc.threads.PARALLEL_FROM` runs, or ``options.threads``), the caller's torch (and
+numba) setting restored after it. Each step is timed against a deadline from its measurement
+(the control period, or ``options.deadline_ms``) and its miss recorded. Where
+``options.deadline_ms`` is given it is enforced: a solve that ends after it is not flown at that
+step; the command is the last plan's feedback law u_plan(t) + K (x - x_plan(t)), as a real-time
+loop that sends the prepared law when the new plan is late would, and the late plan is flown
+from the next step on. Without it every plan is flown, so that a run depends on its start only.
 """
 
 from __future__ import annotations
@@ -39,6 +48,7 @@ from torch_gtddp.mpc.options import MPCOptions
 from torch_gtddp.mpc.rti import MultipleShooting, advance, ddp_iteration, uses_numba
 from torch_gtddp.mpc.target import SteadyTarget
 from torch_gtddp.mpc.task import Task, horizon_problem
+from torch_gtddp.mpc.threads import PARALLEL_FROM, held_threads, step_threads
 from torch_gtddp.mpc.wind_estimator import WindEstimator
 from torch_gtddp.solver.damping import backward_with_saddle, relax_after_step
 from torch_gtddp.solver.solve import solve
@@ -75,6 +85,17 @@ class MPCController:
             started to fly (solved at it; for the first step, at `reset`) is such a DDP step.
         failures: (R,) solves that kept the last policy (the game's and the DDP step's pass
             not finite, or their states beyond max_state).
+        threads: the torch intra-op (and numba) threads every step runs with
+            (`torch_gtddp.mpc.threads.step_threads` of the runs and ``options.threads``).
+        deadline_ms: each step's deadline from its measurement [ms] (``options.deadline_ms``,
+            enforced, or the control period, timed only).
+        deadline_enforced: whether a late solve step flies the last plan's law
+            (``options.deadline_ms`` given).
+        step_ms: per control step, the time from the measurement to the plan it flies being
+            ready: the estimate's update and, at a solve step, the shift and the iterations.
+        deadline_missed: per control step, whether ``step_ms`` exceeded ``deadline_ms``; with
+            ``options.deadline_ms`` a solve step that did flew the last plan's feedback law (the
+            plan before this solve, shifted to the step) instead of the new plan.
         latency_ms: the wall time of each solve step (shift, iterations, first control).
         feedback_ms: the time from a measurement to its control at the solve steps when the
             solution is already there (the feedback law alone): the floor of the latency
@@ -98,6 +119,9 @@ class MPCController:
         if not isinstance(runs, int) or isinstance(runs, bool) or runs < 1:
             raise ValueError(f"runs: expected an integer >= 1, got {runs!r}")
         self.task, self.options, self.steps = task, options, int(round(steps))
+        self.threads = step_threads(runs, options.threads)
+        self.deadline_ms = 1e3 * task.dt if options.deadline_ms is None else float(options.deadline_ms)
+        self.deadline_enforced = options.deadline_ms is not None
         factory = dict(dtype=dtype, device=device)
         x_start = (torch.zeros(runs, task.n, **factory) if task.reference is None
                    else task.reference(torch.zeros(1, **factory))[0].to(**factory).expand(runs, task.n))
@@ -119,6 +143,9 @@ class MPCController:
         self.continuous = options.solver.method == "continuous"
         self._numba = not self.continuous and uses_numba(options.kernel, self.horizon.problem, options.solver)
         self._method = MultipleShooting(self._numba)
+        # Only where the parallel kernels run does the step change numba's count (and has it to
+        # restore): asking numba for its count starts its pool.
+        self._numba_pool = self._numba and runs >= PARALLEL_FROM and self.threads >= 2
         if self._estimator is not None and task.tracked_rows:
             self._target = SteadyTarget(task, runs, enters=enters, **factory)
         self.runs = runs
@@ -131,6 +158,8 @@ class MPCController:
         self._fell_back: Tensor | None = None
         self.latency_ms: list[float] = []
         self.feedback_ms: list[float] = []
+        self.step_ms: list[float] = []
+        self.deadline_missed: list[bool] = []
         self.estimates: list[Tensor] = []
         self.planned_v: list[Tensor] = []
         self._mu = (torch.zeros(runs, **factory), torch.zeros(runs, **factory))
@@ -144,11 +173,27 @@ class MPCController:
         """Start the runs at time ``t0`` from measured states ``x`` (R, n): the first solve,
         from the task's reference, with ``options.first_iterations``."""
         x = self._states(x)
+        with held_threads(self.threads, self._numba_pool):
+            self._reset(t0, x)
+
+    def control(self, t: float, x: Tensor) -> Tensor:
+        """The controls u (R, m_u) at time ``t`` for the measured states ``x`` (R, n)."""
+        if self.nominal is None:
+            raise RuntimeError("control: call reset(t0, x0) first")
+        x = self._states(x)
+        started = time.perf_counter()
+        with held_threads(self.threads, self._numba_pool):
+            return self._control(t, x, started)
+
+    # ------------------------------------------------------- the loop, on the step's threads
+    def _reset(self, t0: float, x: Tensor) -> None:
         self.failures.zero_()
         self.fallbacks.zero_()
         self.fallback_steps.clear()
         self.latency_ms.clear()
         self.feedback_ms.clear()
+        self.step_ms.clear()
+        self.deadline_missed.clear()
         self.estimates.clear()
         self.planned_v.clear()
         for mu in self._mu:
@@ -163,12 +208,8 @@ class MPCController:
         self._solved_at, self._last, self._result = t0, None, None
         self._solve(t0, x, self.options.first_iterations, first=True)
 
-    def control(self, t: float, x: Tensor) -> Tensor:
-        """The controls u (R, m_u) at time ``t`` for the measured states ``x`` (R, n)."""
-        if self.nominal is None:
-            raise RuntimeError("control: call reset(t0, x0) first")
-        x = self._states(x)
-        started = time.perf_counter()
+    def _control(self, t: float, x: Tensor, started: float) -> Tensor:
+        """`control` on the step's threads, from the measurement's time ``started``."""
         if self._last is not None and self._estimator is not None:
             t_before, x_before, u_before = self._last
             if abs((t - t_before) - self.task.dt) > 1e-6 * self.task.dt:
@@ -181,17 +222,23 @@ class MPCController:
         solved = index >= self.options.resolve_every
         if solved:
             self._shift(index)
+            prepared = (self.nominal, self.gains)  # the last plan's law at this step, ready before the solve
             self._solve(t, x, self.options.iterations)
             index = 0
         tic = time.perf_counter()
-        u = self._feedback(index, x)
+        step_ms = 1e3 * (tic - started)
+        missed = step_ms > self.deadline_ms
+        flown = prepared if solved and missed and self.deadline_enforced else (self.nominal, self.gains)
+        u = self._feedback(index, x, *flown)
         done = time.perf_counter()
+        self.step_ms.append(step_ms)
+        self.deadline_missed.append(missed)
         if solved:
             self.latency_ms.append(1e3 * (done - started))
             self.feedback_ms.append(1e3 * (done - tic))
         if self._estimator is not None:
             self.estimates.append(self.estimate.clone())
-        self.planned_v.append(self.nominal.v[:, index].clone())
+        self.planned_v.append(flown[0].v[:, index].clone())
         fell_back, self._fell_back = self._fell_back, None
         self.fallback_steps.append(torch.zeros(self.runs, dtype=torch.bool) if fell_back is None else fell_back)
         self._last = (t, x, u)
@@ -206,10 +253,11 @@ class MPCController:
                              f"got {tuple(x.shape)}")
         return x
 
-    def _feedback(self, index: int, x: Tensor) -> Tensor:
+    def _feedback(self, index: int, x: Tensor, nominal: Trajectory, gains: Tensor) -> Tensor:
+        """The plan's law u*_k + K_u,k (x - x*_k) at its sample ``index`` for the states ``x`` (R, n)."""
         m_u = self.task.m_u
-        dx = self.task.difference(x, self.nominal.x[:, index])
-        return self.nominal.u[:, index] + (self.gains[:, index, :m_u] @ dx.unsqueeze(-1)).squeeze(-1)
+        dx = self.task.difference(x, nominal.x[:, index])
+        return nominal.u[:, index] + (gains[:, index, :m_u] @ dx.unsqueeze(-1)).squeeze(-1)
 
     def _reference(self, times: Tensor, like: Tensor) -> tuple[Tensor, Tensor] | None:
         """The task's x_ref (R, T, n) and u_ref (R, T, m_u) at ``times`` (T,), or None without one."""

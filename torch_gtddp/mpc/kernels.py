@@ -25,14 +25,13 @@ import numpy as np
 import torch
 from numba import njit, prange
 
+from torch_gtddp.mpc.threads import PARALLEL_FROM  # below it the serial compilation runs
+
 # Numba's own thread pool rather than OpenMP's: OpenMP's workers spin after each parallel
 # region and starve the PyTorch work between the kernels (a figure-eight step at B = 1 took
 # 142 ms with them spinning, 50 ms without, on 2 shared cores).
 if "NUMBA_THREADING_LAYER" not in os.environ:
     numba.config.THREADING_LAYER = "workqueue"
-# Below this many members a thread pool costs more than it saves (3.5 ms against 0.18 ms for
-# a pendulum pass at B = 2 on 2 busy cores): the serial compilation runs them.
-PARALLEL_FROM = 16
 # error_model="numpy": a division by zero (a singular Theta) gives inf or NaN, which the finite
 # flag reports for that member alone, where numba's default would raise for the whole batch.
 JIT = {"cache": True, "error_model": "numpy"}
@@ -279,7 +278,8 @@ _PARALLEL = (njit(**JIT, parallel=True)(_backward_members), njit(**JIT, parallel
 
 
 def _compiled(members: int) -> tuple:
-    """The serial compilations for small batches; the parallel ones, on torch's thread count, from
+    """The serial compilations for small batches; the parallel ones, on torch's thread count (which
+    `torch_gtddp.mpc.MPCController` sets for its step, `torch_gtddp.mpc.threads`), from
     `PARALLEL_FROM` members."""
     threads = min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)
     if members < PARALLEL_FROM or threads < 2:

@@ -40,6 +40,16 @@ class MPCOptions:
             `torch_gtddp.mpc.rti` (the step is ``gamma`` of the feed-forward, no line
             search); the continuous method always by ``solve`` with the shifted solution as
             ``warm_start``, about a hundred times slower a step.
+        threads: the torch intra-op (and numba) threads each step runs with, the caller's
+            restored after it; None: the controller's own choice from the batch size
+            (`torch_gtddp.mpc.threads.step_threads`: 1 below
+            `torch_gtddp.mpc.threads.PARALLEL_FROM` runs, the process's cores from there).
+        deadline_ms: a deadline [ms] from each measurement to its plan, enforced: a solve that
+            ends later is not flown at that step, whose command is the last plan's feedback law
+            u_plan(t) + K (x - x_plan(t)) (what a real-time loop sends when the new plan is
+            late; the flight then depends on the machine's speed). None: the steps are timed
+            against the control period (1000 dt) and the misses counted, but the new plan is
+            flown even when late, so that a flight depends on its seed and start only.
     """
 
     horizon: float = 1.0
@@ -51,6 +61,8 @@ class MPCOptions:
     estimator: EstimatorOptions | WindEstimatorOptions | None = EstimatorOptions()
     solver: SolverOptions = SolverOptions(gamma=1.0, step_rule="backtracking", tol_expected=1e-10, integrator="rk4",
                                           regularization="adaptive", max_iter=30)
+    threads: int | None = None
+    deadline_ms: float | None = None
 
     def __post_init__(self) -> None:
         require_positive("horizon", self.horizon)
@@ -63,5 +75,9 @@ class MPCOptions:
         if self.estimator is not None and not isinstance(self.estimator, (EstimatorOptions, WindEstimatorOptions)):
             raise ValueError(f"estimator: expected EstimatorOptions, WindEstimatorOptions or None, "
                              f"got {type(self.estimator).__name__}")
+        if self.threads is not None:
+            require_int("threads", self.threads, 1)
+        if self.deadline_ms is not None:
+            require_positive("deadline_ms", self.deadline_ms)
         if not isinstance(self.solver, SolverOptions):
             raise ValueError(f"solver: expected SolverOptions, got {type(self.solver).__name__}")

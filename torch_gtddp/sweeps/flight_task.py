@@ -3,6 +3,7 @@
 A point's settings are the case's fields (path, controller, truth, wind, ...); a group is one
 case, and its draws are the case's runs, flown in chunks of runs by the batched truth. Run
 ``i`` of a case has the same start error and gusts whatever the chunking (``first_run``).
+An MPC case's step runs on the spec's ``threads`` (`FlightCase.threads`), the chunk's own.
 """
 
 from __future__ import annotations
@@ -27,12 +28,15 @@ METRICS = {"rmse": "float64", "crashed": "bool", "final_error": "float64", "max_
            "worst_wind_on_box": "float64", "model_accel_rmse": "float64", "model_position_error_1s": "float64",
            "latency_p50_ms": "float64"}
 WIND_ESTIMATE_AFTER = 1.0  # s: the wind estimate's error is measured after this much flight
-CASE_FIELDS = tuple(f.name for f in dataclasses.fields(FlightCase) if f.name not in ("runs", "seed", "first_run"))
+# The spec's own fields: the draws are the runs, and the MPC's threads are the spec's `threads`.
+CASE_FIELDS = tuple(f.name for f in dataclasses.fields(FlightCase)
+                    if f.name not in ("runs", "seed", "first_run", "threads"))
 POSITIONS_EVERY = 5  # samples between the kept positions of the "positions" metric
 
 
-def case_of(settings: dict, runs: int = 1, seed: int = 0, first_run: int = 0) -> FlightCase:
-    """The flight case of a group's settings (a wind given as a table of `Wind` fields)."""
+def case_of(settings: dict, runs: int = 1, seed: int = 0, first_run: int = 0, threads: int | None = None) -> FlightCase:
+    """The flight case of a group's settings (a wind given as a table of `Wind` fields), its MPC
+    step on ``threads`` (None: the step's own choice)."""
     settings = dict(settings)
     wind = settings.get("wind")
     if isinstance(wind, dict):
@@ -41,7 +45,7 @@ def case_of(settings: dict, runs: int = 1, seed: int = 0, first_run: int = 0) ->
             raise ValueError(f"wind.{unknown[0]}: not a Wind field; expected kind, vector, intensity, frequency, "
                              f"altitude, pre_run_s")
         settings["wind"] = Wind(**{k: tuple(v) if isinstance(v, list) else v for k, v in wind.items()})
-    return FlightCase(**settings, runs=runs, seed=seed, first_run=first_run)
+    return FlightCase(**settings, runs=runs, seed=seed, first_run=first_run, threads=threads)
 
 
 class FlightTask:
@@ -90,7 +94,7 @@ class FlightTask:
     def run(self, spec, parts: list[tuple[dict, dict, np.ndarray]]) -> list[dict]:
         """Fly one chunk as one batched flight: per part (settings, members, draws) the case's
         runs draws[0]..draws[-1] (consecutive); metric columns (P,) per part."""
-        cases = [case_of(settings, runs=len(draws), seed=spec.seed, first_run=int(draws[0]))
+        cases = [case_of(settings, runs=len(draws), seed=spec.seed, first_run=int(draws[0]), threads=spec.threads)
                  for settings, _, draws in parts]
         return [self._columns(spec, case, flight) for case, flight in zip(cases, fly_cases(cases))]
 
