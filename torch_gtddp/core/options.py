@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 from torch_gtddp.core.checks import require_choice, require_int, require_positive
 
-STEP_RULES = ("fixed", "backtracking")
+STEP_RULES = ("fixed", "backtracking", "armijo")
 FORWARD_PASSES = ("nonlinear", "linearized")
 INTEGRATORS = ("euler", "rk4")
 REGULARIZATIONS = ("remark2", "adaptive")
@@ -21,19 +21,26 @@ class SolverOptions:
     Attributes:
         method: "discrete" (Sec. III, eqs. 25-37) or "continuous" (Sec. II, eqs. 8-19).
         max_iter: most iterations (backward pass + forward pass) per batch member.
-        gamma: step multiplier on the feed-forward terms, in (0, 1]; under "backtracking" the
-            first multiplier tried (default 1: the full step). The paper uses a fixed 0.8
+        gamma: step multiplier on the feed-forward terms, in (0, 1]; under "armijo" and
+            "backtracking" the first multiplier tried (default 1: the full step). The paper uses a fixed 0.8
             (`SolverOptions.paper`).
-        step_rule: "backtracking" (the default) halves gamma, up to ``backtracks`` times,
-            until the actual cost change agrees with the local model's prediction (see
-            `torch_gtddp.solver.step`); from gamma = 1 that is a full step wherever the model
-            agrees, and with ``tol_expected`` the pendulum reaches the paper rule's optimum
-            (to 1e-8) in 4-5 iterations where the paper's fixed gamma = 0.8 takes 14, and
+        step_rule: "armijo" (the default) halves gamma, up to ``backtracks`` times, until the
+            step is acceptable (see `torch_gtddp.solver.step`): for DDP (m_v = 0) until J fell
+            by at least ``armijo`` times the decrease the local model predicts, so that the
+            cost never rises; for a game (m_v > 0), whose maximiser's step may raise J, until
+            the actual change agrees with the model's prediction, as under "backtracking".
+            "backtracking" asks that agreement of DDP too, which accepts a predicted rise of
+            J (on the cart-pole swing-up of benchmarks/cartpole_swingup.py, 328 rises over
+            its 16 members, by up to 690). From gamma = 1 either takes the full step where the model is
+            good, and with ``tol_expected`` the pendulum reaches the paper rule's optimum (to
+            1e-8) in 4-5 iterations where the paper's fixed gamma = 0.8 takes 14, and
             mpc.pytorch 9. "fixed" takes gamma every iteration (the paper's rule).
-        backtracks: most halvings of gamma per iteration under "backtracking".
+        backtracks: most halvings of gamma per iteration under "armijo" and "backtracking".
         model_agreement: accepted |actual - predicted change| relative to the size of the
-            predicted terms, under "backtracking"; a change that agrees to J's own accuracy
-            (the continuous method's: rtol |J|) is accepted too.
+            predicted terms, under "backtracking" and for a game under "armijo"; a change that
+            agrees to J's own accuracy (the continuous method's: rtol |J|) is accepted too.
+        armijo: the fraction, in (0, 1), of the predicted decrease a DDP step must achieve
+            under "armijo" (0.1, crocoddyl's acceptance threshold).
         forward_pass: "nonlinear" rolls the true dynamics out under
             u = u_bar + gamma*l_u + K_u dx; "linearized" is Algorithm 1: propagate the
             linearised dx under du = l_u + K_u dx, then u_bar += gamma*du.
@@ -61,7 +68,7 @@ class SolverOptions:
             state-space, `backward.knot_step`; continuous: L_uu + mu_u I and L_vv - mu_v I
             in the value ODEs, `continuous.value_odes.damped`): mu_v is raised (x10, from
             ``mu_min``) and the backward pass redone while Theta_vv is not negative definite;
-            mu_u is raised when no step is accepted (needs ``step_rule="backtracking"`` to
+            mu_u is raised when no step is accepted (needs a step rule other than "fixed" to
             detect), and the step retried. mu_v is halved after an accepted step, mu_u after
             a full one (gamma as given); either drops to 0 below ``mu_min``. A member whose
             mu_u passes ``mu_max`` is stalled. See `torch_gtddp.solver.damping`.
@@ -88,9 +95,10 @@ class SolverOptions:
     method: str = "discrete"
     max_iter: int = 100
     gamma: float = 1.0
-    step_rule: str = "backtracking"
+    step_rule: str = "armijo"
     backtracks: int = 10
     model_agreement: float = 0.5
+    armijo: float = 0.1
     forward_pass: str = "nonlinear"
     integrator: str = "euler"
     tol_cost: float = 1e-10
@@ -133,6 +141,8 @@ class SolverOptions:
         for name in ("tol_cost", "tol_control", "xi_u", "xi_v", "max_state", "rtol", "atol", "model_agreement",
                      "mu_min", "mu_max"):
             require_positive(name, getattr(self, name))
+        if not (isinstance(self.armijo, (int, float)) and 0 < self.armijo < 1):
+            raise ValueError(f"armijo: expected a number in (0, 1), got {self.armijo!r}")
         if not (isinstance(self.tol_expected, (int, float)) and 0 <= self.tol_expected < 1):
             raise ValueError(f"tol_expected: expected a number in [0, 1) (0: off), got {self.tol_expected!r}")
         if self.mu_max < self.mu_min:

@@ -1,22 +1,40 @@
 """The step rule: which multiplier gamma of the feed-forward terms each member takes.
 
-"fixed" is the paper's: gamma as given (the paper's 0.8). "backtracking" suits a game, where a plain
-cost-decrease test is wrong (the maximiser's step raises the cost): it halves gamma until
-the rollout is sane and the actual change of J agrees with the local model's prediction
-gamma*(2 - gamma)*E (eq. 34's terms, E = `Policy.expected_change`; its linear and quadratic
-parts are 2*gamma*E and -gamma^2*E) to within ``options.model_agreement`` of the size of
-those parts, or to the accuracy of J (`Method.cost_accuracy`: rounding for the discrete
-method, the integration tolerance rtol for the continuous one).
-As gamma shrinks the model error falls like gamma^2 while the terms fall like gamma, so a
-smooth problem accepts some step; a member that accepts none keeps its nominal and is
-reported stalled: the local model no longer predicts its game (with
-``regularization="adaptive"`` it first retries under a larger mu_u, `torch_gtddp.solver.damping`).
+"fixed" is the paper's: gamma as given (the paper's 0.8). The other two halve gamma, up to
+``options.backtracks`` times, until a step is acceptable; they differ in what that means.
 
-From ``gamma = 1`` it takes the full step wherever the model agrees, and near the optimum
-it always does: the iteration then converges quadratically, as Newton's method does,
-where the fixed gamma = 0.8 leaves 20 % of the correction each time (linear convergence).
-With ``tol_expected`` (`SolverOptions`) the pendulum reaches the fixed rule's optimum to
-1e-8 in 4-5 iterations instead of 14 (tests/test_step_and_stop.py).
+The local model predicts that a step gamma changes J by gamma*g'l + gamma^2 l'Hl/2 summed
+over the knots; E = `Policy.expected_change` is its value at gamma = 1, and where no control
+bound is active H l = -g, so the prediction is gamma*(2 - gamma)*E (eq. 34's terms).
+
+"armijo" (the default), for DDP (m_v = 0): sufficient decrease. J must fall by at least
+``options.armijo`` of the predicted decrease (`sufficient_decrease`), so no accepted step
+raises the cost. E < 0 for a minimiser (H > 0 after Remark 2), and as gamma shrinks the
+actual change approaches the prediction, so a smooth problem accepts some step. A member
+whose E is at J's rounding has reached its optimum: it keeps its nominal (a null step, which
+converges) rather than take a rise of rounding size or be reported stalled.
+
+For a game (m_v > 0) a decrease test is wrong: the maximiser's step raises J, the
+minimiser's lowers it, and the saddle point is where neither can gain, not where J is
+least. There "armijo" keeps "backtracking"'s test: the actual change of J must agree with
+the prediction gamma*(2 - gamma)*E (linear and quadratic parts 2*gamma*E and -gamma^2*E)
+to within ``options.model_agreement`` of the size of those parts, or to the accuracy of J
+(`Method.cost_accuracy`: rounding for the discrete method, the integration tolerance rtol
+for the continuous one) (`model_agrees`). As gamma shrinks the model error falls like
+gamma^2 while the terms fall like gamma, so a smooth game accepts some step: one on which
+the local game predicts both players' parts. "backtracking" asks that agreement of DDP too,
+which accepts a rise of J wherever the model predicted it.
+
+A member that accepts no gamma keeps its nominal and is reported stalled: the local model
+no longer predicts its problem (with ``regularization="adaptive"`` it first retries under a
+larger mu_u, `torch_gtddp.solver.damping`).
+
+From ``gamma = 1`` it takes the full step wherever the test passes, and near the optimum it
+always does: the iteration then converges at the rate of the backward pass's own model
+(quadratically where it is exact), where the fixed gamma = 0.8 leaves 20 % of the
+correction each time. With
+``tol_expected`` (`SolverOptions`) the pendulum reaches the fixed rule's optimum to 1e-8 in
+4-5 iterations instead of 14 (tests/test_step_and_stop.py).
 """
 
 from __future__ import annotations
@@ -54,6 +72,8 @@ def take_step(
     # Agreement to rounding, or to the integration error of a continuous J: below it the
     # actual change is noise, and asking for more would stall a member at that noise.
     floor = max(100 * torch.finfo(cost.dtype).eps, method.cost_accuracy(options))
+    descent = options.step_rule == "armijo" and problem.m_v == 0
+    boxed = policy.active_u if policy.active_u is not None else torch.zeros_like(cost, dtype=torch.long)
     for attempt in range(options.backtracks + 1):
         gamma = options.gamma * 0.5**attempt
         # The first try is for every member: no copies of the nominal and the policy.
@@ -62,11 +82,12 @@ def take_step(
             problem, nominal if everyone else nominal.select(pending), policy if everyone else policy.select(pending),
             params if everyone or params is None else params[pending], dataclasses.replace(options, gamma=gamma),
         )
-        predicted = gamma * (2 - gamma) * E[pending]
-        size = gamma * (2 + gamma) * E[pending].abs()
-        error = (trial_cost - cost[pending] - predicted).abs()
         sane = trial.is_sane(options.max_state) & torch.isfinite(trial_cost)
-        accept = sane & (error <= options.model_agreement * size + floor * cost[pending].abs())
+        change = trial_cost - cost[pending]
+        if descent:
+            accept = sane & sufficient_decrease(change, E[pending], gamma, boxed[pending] > 0, options.armijo)
+        else:
+            accept = sane & model_agrees(change, E[pending], gamma, cost[pending], floor, options.model_agreement)
         if everyone and bool(accept.all()):  # the usual case near the optimum: the full step for all
             return trial, trial_cost, torch.full_like(cost, gamma)
         chosen = pending[accept]
@@ -76,4 +97,33 @@ def take_step(
         pending = pending[~accept]
         if pending.numel() == 0:
             break
+    if descent and pending.numel():
+        # A member whose model predicts no change beyond J's rounding has reached its optimum:
+        # its trials differ from the nominal by noise, so it keeps the nominal (a null step,
+        # which converges) rather than take a rise or be reported stalled.
+        settled = pending[E[pending].abs() <= floor * cost[pending].abs()]
+        taken[settled] = options.gamma
     return new, new_cost, taken
+
+
+def model_agrees(change: Tensor, expected: Tensor, gamma: float, cost: Tensor, floor: float,
+                 agreement: float) -> Tensor:
+    """(B,) True where the actual change of J agrees with the local model's gamma*(2 - gamma)*E
+    to within ``agreement`` of the size of its terms, or to ``floor`` |J| (J's accuracy)."""
+    predicted = gamma * (2 - gamma) * expected
+    size = gamma * (2 + gamma) * expected.abs()
+    return (change - predicted).abs() <= agreement * size + floor * cost.abs()
+
+
+def sufficient_decrease(change: Tensor, expected: Tensor, gamma: float, boxed: Tensor, fraction: float) -> Tensor:
+    """(B,) True where J fell by at least ``fraction`` of the decrease the local model predicts.
+
+    The model's change for a step gamma is gamma*g'l + gamma^2 l'Hl/2 summed over the knots
+    (E its value at gamma = 1). Where no bound is active H l = -g, so it is gamma*(2 - gamma)*E.
+    Where the box clamps some control (``boxed``) the two terms are not E's fixed parts:
+    as l minimises the convex box model with 0 feasible, 0 <= l'Hl/2 <= -E, and the change
+    lies between gamma*(2 - gamma)*E and gamma*E; the test asks for the smaller decrease,
+    gamma*E. A model that predicts no decrease (E >= 0) accepts no step.
+    """
+    predicted = torch.where(boxed, gamma * expected, gamma * (2 - gamma) * expected)
+    return (predicted < 0) & (change <= fraction * predicted)
