@@ -7,6 +7,11 @@ theta, psi] (`torch_gtddp.models.translational`). The model is the analytic tran
 one, or a learned translational model trained on logs without rotor speeds
 (`torch_gtddp.training.translational`); a 16-state model is refused by name.
 
+`translational_tracking_task` is the same game as a receding-horizon task
+(`torch_gtddp.mpc.Task`), for the MPC that flies the model in closed loop
+(`torch_gtddp.flight.cases`): its offset-free estimate acts on the accelerations (rows 3-5)
+and holds the position (rows 0-2) on the path.
+
 The target is exact on the analytic model: with yaw 0, ``f = r_ddot + g e3`` gives the
 specific thrust |f| and the attitude whose body z axis is f / |f|. The cost is
 `torch_gtddp.models.figure8`'s, quadratic in the deviation from the target state and input.
@@ -27,12 +32,22 @@ from torch_gtddp.models.figure8 import (
     PATHS,
     TABLE_SUBDIVISIONS,
     ReferenceTable,
+    ReferenceTerminalCost,
     TrackingRunningCost,
     TrackingTerminalCost,
     registered_path,
+    resolve_path,
     start_errors_on_a_line,
 )
+from torch_gtddp.models.paths import Path
 from torch_gtddp.models.translational import CONTROL_DIM, GRAVITY, KIND, STATE_DIM, TranslationalDynamics
+from torch_gtddp.mpc.task import Task
+
+# The game's weight in units of R_u: at 20 and 100 the game on 2 s of the eight has a knot
+# without a saddle point; at 500 it converges.
+DEFAULT_R_V = 500.0
+POSITION_ROWS = (0, 1, 2)
+VELOCITY_ROWS = (3, 4, 5)
 
 
 def translational_reference(position_fn, times: Tensor, gravity: float = GRAVITY) -> tuple[Tensor, Tensor]:
@@ -77,7 +92,7 @@ def translational_tracking_problem(
     dt: float = 0.02,
     t_f: float | None = None,
     R_u: float = 1.0,
-    R_v: float = 500.0,
+    R_v: float = DEFAULT_R_V,
     adversary: bool = True,
     batch: int = 1,
     spread: float = 0.2,
@@ -114,21 +129,14 @@ def translational_tracking_problem(
     require_positive("R_u", R_u)
     require_positive("R_v", R_v)
     require_choice("path", path, PATHS)
-    if model is None:
-        model = TranslationalDynamics()
-    elif getattr(model, "kind", None) != KIND or getattr(model, "state_dim", None) != STATE_DIM:
-        raise ValueError(
-            f"model: translational_tracking_problem needs a translational model (state_dim 6: pos, vel; inputs "
-            f"specific thrust, roll, pitch, yaw), got {type(model).__name__} with state_dim "
-            f"{getattr(model, 'state_dim', '?')}; a 16-state model flies figure8_problem"
-        )
+    model = translational_model(model, "translational_tracking_problem")
     reference_path = registered_path(path, omega)
     if t_f is None:
         t_f = dt * math.floor(reference_path.period / dt + 1e-9)
     require_positive("t_f", t_f)
     factory = dict(dtype=dtype, device=device)
     model = model.to(**factory) if isinstance(model, nn.Module) else model
-    gravity = float(getattr(getattr(model, "config", None), "gravity", getattr(model, "gravity", GRAVITY)))
+    gravity = model_gravity(model)
 
     if start_errors is None:
         start_errors = start_errors_on_a_line(batch, spread, **factory)
@@ -171,4 +179,85 @@ def translational_tracking_problem(
         x0=x0,
         u_init=u_init,
         batched=bool(getattr(model, "batched", False)),
+    )
+
+
+def translational_model(model: nn.Module | None, caller: str) -> nn.Module:
+    """``model``, checked to be a translational one, or the analytic model for None.
+
+    Raises:
+        ValueError: a model that is not translational (a 16-state model), by name.
+    """
+    if model is None:
+        return TranslationalDynamics()
+    if getattr(model, "kind", None) != KIND or getattr(model, "state_dim", None) != STATE_DIM:
+        raise ValueError(
+            f"model: {caller} needs a translational model (state_dim 6: pos, vel; inputs "
+            f"specific thrust, roll, pitch, yaw), got {type(model).__name__} with state_dim "
+            f"{getattr(model, 'state_dim', '?')}; a 16-state model flies figure8_problem"
+        )
+    return model
+
+
+def model_gravity(model: nn.Module) -> float:
+    """g [m/s^2] of a translational model: a learned one's config, the analytic one's own."""
+    return float(getattr(getattr(model, "config", None), "gravity", getattr(model, "gravity", GRAVITY)))
+
+
+def translational_tracking_task(
+    *,
+    duration: float,
+    dt: float = 0.01,
+    R_u: float = 1.0,
+    R_v: float = DEFAULT_R_V,
+    adversary: bool = True,
+    path: str | Path = "figure8",
+    omega: float | None = None,
+    dtype: torch.dtype = torch.float64,
+    device: str | torch.device = "cpu",
+    model: nn.Module | None = None,
+) -> Task:
+    """The tracking game of `translational_tracking_problem` as a receding-horizon task.
+
+    The same model, weights and target (exact on the analytic model), tabulated over
+    [0, duration] at dt / 4: a flight of length T under a horizon H needs duration >= T + H
+    (beyond it the target holds its last value). The terminal cost of a horizon ending at t is
+    1/2 (x - x_ref(t))' Q_f (x - x_ref(t)), Q_f = 10 Q. The generic disturbance estimate acts
+    on the accelerations (rows 3-5, where drag and a thrust map's error act), and its target
+    holds the position (rows 0-2) on the path. ``path`` and ``omega`` are as in
+    `torch_gtddp.models.figure8.figure8_task`: a registered name at a rate, or a user's `Path`.
+
+    Raises:
+        ValueError: a model that is not translational, by name; a bad number, by its name.
+    """
+    require_positive("duration", duration)
+    require_positive("dt", dt)
+    require_positive("R_u", R_u)
+    require_positive("R_v", R_v)
+    model = translational_model(model, "translational_tracking_task")
+    factory = dict(dtype=dtype, device=device)
+    model = model.to(**factory) if isinstance(model, nn.Module) else model
+    reference_path = resolve_path(path, omega)
+    spacing = dt / TABLE_SUBDIVISIONS
+    count = int(math.ceil(duration / spacing - 1e-9)) + 1
+    table_times = spacing * torch.arange(count, dtype=torch.float64)
+    x_table, u_table = translational_reference(reference_path.position_fn, table_times, model_gravity(model))
+    reference = ReferenceTable(x_table.to(**factory), u_table.to(**factory), spacing)
+
+    q, r = tracking_weights(**factory)
+    R_u_matrix = R_u * torch.diag(r)
+    m_v_model = model_m_v(model)
+    m_v = m_v_model if adversary else 0
+    return Task(
+        dynamics=model if adversary else WithoutAdversary(model, m_v_model),
+        running_cost=TrackingRunningCost(reference, torch.diag(q), R_u_matrix, (R_v * R_u_matrix)[:m_v, :m_v]),
+        terminal_cost=ReferenceTerminalCost(reference, 10.0 * torch.diag(q)),
+        n=STATE_DIM,
+        m_u=CONTROL_DIM,
+        m_v=m_v,
+        dt=dt,
+        reference=reference,
+        batched=bool(getattr(model, "batched", False)),
+        disturbance_rows=VELOCITY_ROWS,
+        tracked_rows=POSITION_ROWS,
     )

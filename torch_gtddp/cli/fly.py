@@ -76,7 +76,10 @@ def register(commands: argparse._SubParsersAction) -> None:
     f.add_argument("--control-budget", type=float, nargs=2, default=None, metavar=("F", "M"),
                    help="GT-DDP in the control channel with the maximiser in a box: F N of thrust and M N m of "
                         "each moment (--controller mpc or policy)")
-    f.add_argument("--model", default=None, help="plan on a learned model (a train checkpoint)")
+    f.add_argument("--model", default=None,
+                   help="plan on a learned model (a train checkpoint): a 16-state one, or a translational one "
+                        "(trained on logs without rotor speeds), which flies with --controller mpc and the generic "
+                        "estimate, sending rotorpy collective thrust and attitude commands (cmd_ctatt)")
     f.add_argument("--threads", type=int, default=None,
                    help="the MPC step's torch (and numba) threads, the process's own restored after each step "
                         "(default: the step's choice, 1 below 16 runs)")

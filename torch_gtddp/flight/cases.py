@@ -4,6 +4,11 @@ The command line's ``fly``, the robustness study and the MPC examples all descri
 flights as `FlightCase` values and fly them with `fly_case`, so that a case means the same
 everywhere and its outcome depends on its fields only (its seed draws the start errors and
 the gusts of every run; the same seed gives every controller the same runs).
+
+A learned translational model (state [pos, vel], input [s - g, phi, theta, psi], trained on
+logs without rotor speeds) is flown by the MPC on `translational_tracking_task`, its commands
+sent to rotorpy's vehicle as the collective thrust and attitude (``cmd_ctatt``,
+`torch_gtddp.flight.controllers.AttitudeThrustCommands`), which rotorpy's attitude loop flies.
 """
 
 from __future__ import annotations
@@ -20,9 +25,15 @@ from torch import Tensor
 from torch_gtddp.core.checks import require_int, require_positive
 from torch_gtddp.core.result import SolveResult
 from torch_gtddp.feedback_policy import FeedbackPolicy
-from torch_gtddp.flight.controllers import MotorCommands, SE3Controller, quadrotor_policy_controller
+from torch_gtddp.flight.controllers import (
+    AttitudeThrustCommands,
+    CollectiveThrust,
+    MotorCommands,
+    SE3Controller,
+    quadrotor_policy_controller,
+)
 from torch_gtddp.flight.runner import Flight, fly
-from torch_gtddp.flight.truths import BatchedRotorpyTruth, RotorpyTruth, quadrotor_model_truth
+from torch_gtddp.flight.truths import CTATT, MOTOR_SPEEDS, BatchedRotorpyTruth, RotorpyTruth, quadrotor_model_truth
 from torch_gtddp.models.adversary import quadrotor_dynamics
 from torch_gtddp.models.aero_quadrotor import AeroModelConfig, AeroQuadrotorDynamics
 from torch_gtddp.models.figure8 import PATHS, figure8_problem, figure8_task, flat_reference, resolve_path
@@ -30,6 +41,8 @@ from torch_gtddp.models.paths import Path
 from torch_gtddp.models.payload import SlingLoad
 from torch_gtddp.models.quadrotor import QuadrotorDynamics
 from torch_gtddp.models.registry import PROBLEMS
+from torch_gtddp.models.translational import KIND as TRANSLATIONAL
+from torch_gtddp.models.translational_tracking import DEFAULT_R_V, model_gravity, translational_tracking_task
 from torch_gtddp.models.vehicles import vehicle_params
 from torch_gtddp.mpc import EstimatorOptions, KnownWind, MPCController, MPCOptions, WindEstimatorOptions
 from torch_gtddp.simulator.wind import Wind, wind_series
@@ -289,11 +302,43 @@ def check_planning_model(case: FlightCase) -> None:
     if case.model is None or case.controller == "se3":
         return
     model = _planning_model(case.model)
+    if getattr(model, "kind", None) == TRANSLATIONAL:
+        if case.controller != "mpc":
+            raise ValueError(f"model: flying {case.path} on a model needs the 16-state quadrotor model with "
+                             f"controller={case.controller!r}; {case.model} is a translational model (pos, vel; "
+                             f"inputs specific thrust and attitude), which flies with controller='mpc' "
+                             f"(--controller mpc)")
+        check_translational_case(case)
+        return
     quadrotor_dynamics(model, VEHICLE, "control", task=f"flying {case.path} on a model")
     if case.controller == "mpc" and case.estimator in ("wind", "known-wind") and \
             not getattr(getattr(model, "config", None), "wind_input", False):
         raise ValueError(f"model: {case.model} was trained without wind input; estimator={case.estimator!r} "
                          f"needs a model that takes the wind (train --wind-input)")
+
+
+def plans_on_translational(case: FlightCase) -> bool:
+    """Whether the case's controller plans on a translational model (its ``model`` is one)."""
+    return case.model is not None and case.controller != "se3" and \
+        getattr(_planning_model(case.model), "kind", None) == TRANSLATIONAL
+
+
+def check_translational_case(case: FlightCase) -> None:
+    """A case on a translational model flies the MPC with the generic estimate (or none) in
+    rotorpy through ``cmd_ctatt``; a ValueError names the field that asks for anything else."""
+    name = f"model: {case.model} is a translational model (pos, vel; inputs specific thrust and attitude)"
+    if case.controller != "mpc":
+        raise ValueError(f"{name}; it flies with controller='mpc' (--controller mpc), got {case.controller!r}")
+    if case.estimator not in ("generic", "off"):
+        raise ValueError(f"{name}; its MPC estimates a disturbance on the accelerations (estimator 'generic' or "
+                         f"'off'), got estimator={case.estimator!r}")
+    if case.wind_budget is not None or case.control_budget is not None:
+        raise ValueError(f"{name}; its MPC plays the unbounded control-channel game: leave out wind_budget and "
+                         f"control_budget")
+    if case.truth == "model" or case.sling:
+        raise ValueError(f"{name}; it is sent rotorpy's collective thrust and attitude commands: truth "
+                         f"'rotorpy' or 'rotorpy-batched', without sling, got truth={case.truth!r}"
+                         + (" with sling" if case.sling else ""))
 
 
 def sample_times(case: FlightCase) -> Tensor:
@@ -331,6 +376,8 @@ def build_controller(cases: list[FlightCase], winds: Tensor | None = None):
         rows = torch.cat([torch.full((c.runs,), i, dtype=torch.long) for i, c in enumerate(cases)])
         name = " + ".join(sorted({c.label for c in cases}))
         return quadrotor_policy_controller(FeedbackPolicy.concatenate(policies).take(rows), mixer, name=name)
+    if plans_on_translational(case):
+        return translational_controller(case, runs)
     integrator = vehicle_params(VEHICLE).stable_integrator(case.dt)
     task = figure8_task(path=case.path, duration=case.flight_time + case.horizon + 4 * case.dt, dt=case.dt,
                         adversary=case.adversary, R_v=game_weight(case), vehicle=VEHICLE,
@@ -354,18 +401,46 @@ def build_controller(cases: list[FlightCase], winds: Tensor | None = None):
     return MotorCommands(controller, mixer)
 
 
+def translational_controller(case: FlightCase, runs: int) -> AttitudeThrustCommands:
+    """The MPC on the case's translational model (`translational_tracking_task`, R_v 500 in units
+    of R_u unless the case gives one), its input sent as rotorpy's ``cmd_ctatt`` command: the
+    thrust back through the model's thrust map (`CollectiveThrust`)."""
+    check_translational_case(case)
+    model = _planning_model(case.model)
+    task = translational_tracking_task(path=case.path, duration=case.flight_time + case.horizon + 4 * case.dt,
+                                       dt=case.dt, adversary=case.adversary,
+                                       R_v=DEFAULT_R_V if case.R_v is None else case.R_v, model=model)
+    estimator = None if case.estimator == "off" else EstimatorOptions(bandwidth=case.bandwidth)
+    base = MPCOptions()
+    options = MPCOptions(horizon=case.horizon, resolve_every=case.resolve_every, iterations=case.iterations,
+                         estimator=estimator, threads=case.threads, deadline_ms=case.deadline_ms,
+                         solver=dataclasses.replace(base.solver, compile=case.compile))
+    controller = MPCController(task, options, runs=runs)
+    controller.name = case.label
+    params = vehicle_params(VEHICLE)
+    thrust = CollectiveThrust(params.mass, params.thrust_coefficient, getattr(model, "thrust_map", None))
+    return AttitudeThrustCommands(controller, thrust, model_gravity(model))
+
+
 def build_truth(cases: list[FlightCase]):
     """One truth simulator for the runs of cases that share a `batch_key` (rotorpy's batched
-    vehicle with each run's mass)."""
+    vehicle with each run's mass); for a translational model's MPC, rotorpy's vehicle under
+    its ``cmd_ctatt`` abstraction."""
     case = cases[0]
+    if plans_on_translational(case):
+        check_translational_case(case)
+        abstraction = CTATT
+    else:
+        abstraction = MOTOR_SPEEDS
     if case.sling:
         return quadrotor_model_truth(SlingLoad(QuadrotorDynamics(vehicle_params(VEHICLE)), case.sling_ratio,
                                                case.sling_length), substeps=5)
     if case.truth == "model":
         return quadrotor_model_truth(QuadrotorDynamics(vehicle_params(VEHICLE)), substeps=4)
     if case.truth == "rotorpy":
-        return RotorpyTruth(VEHICLE, mass_scale=case.mass_scale)
-    return BatchedRotorpyTruth(VEHICLE, mass_scale=[c.mass_scale for c in cases for _ in range(c.runs)])
+        return RotorpyTruth(VEHICLE, mass_scale=case.mass_scale, abstraction=abstraction)
+    return BatchedRotorpyTruth(VEHICLE, mass_scale=[c.mass_scale for c in cases for _ in range(c.runs)],
+                               abstraction=abstraction)
 
 
 def fly_case(case: FlightCase, *, progress: bool = False) -> Flight:

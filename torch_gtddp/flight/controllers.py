@@ -5,7 +5,11 @@ states, then ``control(t, x)`` once per control step, returning the command the 
 (R, m). For a quadrotor truth that is rotor-speed commands [rad/s]; controllers that plan in
 our models' input (the wrench deviation, eq. 44) are wrapped by `MotorCommands`, which maps
 it through the vehicle's linearised mixer, w_cmd = w_h + A^-1 u / (2 w_h), the same map the
-analytic model uses (the truth clips it to the rotor limits).
+analytic model uses (the truth clips it to the rotor limits). A controller that plans on the
+translational model (input [s - g, phi, theta, psi], `torch_gtddp.models.translational`) is
+wrapped by `AttitudeThrustCommands` instead: it sees the measured position and velocity and
+sends rotorpy's ``cmd_ctatt`` command, the collective thrust [N] and attitude quaternion
+(`CollectiveThrust` takes the planned specific thrust back to newtons).
 
 - `PolicyController`: an offline solve's u*(t) + K_u(t) (x - x*(t)) (`FeedbackPolicy`);
 - `torch_gtddp.mpc.MPCController`: re-solves from the measured state (it has the protocol's
@@ -16,6 +20,8 @@ analytic model uses (the truth clips it to the rotor limits).
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from typing import Callable, Protocol
 
 import numpy as np
@@ -27,7 +33,12 @@ from torch_gtddp.feedback_policy import FeedbackPolicy
 from torch_gtddp.flight.rotorpy_states import rotorpy_state
 from torch_gtddp.models.paths import Path
 from torch_gtddp.models.quadrotor import QuadrotorDynamics, wrapped_difference
+from torch_gtddp.quaternions import quaternion_from_euler_zxy
 from torch_gtddp.simulator.vehicle import rotorpy_modules, rotorpy_quad_params
+from torch_gtddp.training.thrust_map import ThrustMap
+
+# The translational state [pos, vel] in the 16-state measurement [pos, euler, vel, rates, rotors].
+TRANSLATIONAL_ROWS = (0, 1, 2, 6, 7, 8)
 
 
 class Controller(Protocol):
@@ -163,3 +174,85 @@ class SE3Controller:
             state = {key: value[r].numpy() for key, value in states.items()}
             commands[r] = self._controller.update(t, state, flat)["cmd_motor_speeds"]
         return torch.from_numpy(commands)
+
+
+@dataclass(frozen=True)
+class CollectiveThrust:
+    """The collective thrust [N] a vehicle is sent for a planned specific thrust s [m/s^2].
+
+    A model trained on rotor-speed commands knows the thrust through its map s(w) (every motor
+    alike: s = 4 (c2 w^2 + c1 w + c0)): the plan's s is taken back through the map to the
+    rotor speed w that the model believes gives it, and the vehicle is sent the thrust its
+    rotors make at that speed, 4 k_eta w^2, so that an error of the map reaches the flight as
+    it would on the vehicle. Without a map, or with a map on a command rotorpy has no
+    counterpart of (a normalised or PWM command), the thrust is m s.
+
+    Attributes:
+        mass: the vehicle's mass [kg]; k_eta: its rotors' thrust coefficient [N / (rad/s)^2].
+        thrust_map: the model's map, or None.
+    """
+
+    mass: float
+    k_eta: float
+    thrust_map: ThrustMap | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("mass", "k_eta"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: expected a positive number, got {value!r}")
+        if self.thrust_map is not None and not isinstance(self.thrust_map, ThrustMap):
+            raise ValueError(f"thrust_map: expected a ThrustMap or None, got {type(self.thrust_map).__name__}")
+
+    @property
+    def through_rotor_speeds(self) -> bool:
+        return self.thrust_map is not None and self.thrust_map.command == "rotor_speeds"
+
+    def rotor_speed(self, s: Tensor) -> Tensor:
+        """The rotor speed w >= 0 (...) at which the model's map gives s (...), on its increasing
+        branch (0 where the map is above s at every speed)."""
+        c = self.thrust_map.coefficients
+        per_motor = s / 4.0
+        if self.thrust_map.form == "affine":
+            return ((per_motor - c[1]) / c[0]).clamp_min(0.0)
+        a, b, k = c[0], c[1], c[2] - per_motor
+        if abs(a) < 1e-12 * max(abs(b), 1.0):
+            return (-k / b).clamp_min(0.0)
+        root = torch.sqrt((b * b - 4.0 * a * k).clamp_min(0.0))
+        return ((-b + root) / (2.0 * a)).clamp_min(0.0)  # where the slope 2 a w + b = +root
+
+    def newtons(self, s: Tensor) -> Tensor:
+        """The thrust [N] (...) sent for s (...), never negative."""
+        if self.through_rotor_speeds:
+            return 4.0 * self.k_eta * self.rotor_speed(s) ** 2
+        return self.mass * s.clamp_min(0.0)
+
+
+def ctatt_command(u: Tensor, thrust: CollectiveThrust, gravity: float) -> Tensor:
+    """rotorpy's ``cmd_ctatt`` command (..., 5) = [thrust [N], quaternion (x, y, z, w)] of a
+    translational model's input u (..., 4) = [s - g, phi, theta, psi]."""
+    return torch.cat((thrust.newtons(u[..., :1] + gravity), quaternion_from_euler_zxy(u[..., 1:4])), dim=-1)
+
+
+class AttitudeThrustCommands:
+    """A controller that plans on the translational model, flown through ``cmd_ctatt``: it is
+    given the measurement's position and velocity (`TRANSLATIONAL_ROWS`) and its input
+    [s - g, phi, theta, psi] is sent as the collective thrust and attitude (`ctatt_command`)."""
+
+    def __init__(self, inner, thrust: CollectiveThrust, gravity: float):
+        self.inner, self.thrust, self.gravity = inner, thrust, float(gravity)
+        self.name = getattr(inner, "name", type(inner).__name__)
+
+    @staticmethod
+    def measurement(x: Tensor) -> Tensor:
+        """The translational state (R, 6) of a 16-state measurement (R, 16)."""
+        return x[..., list(TRANSLATIONAL_ROWS)]
+
+    def reset(self, t0: float, x: Tensor) -> None:
+        self.inner.reset(t0, self.measurement(x))
+
+    def control(self, t: float, x: Tensor) -> Tensor:
+        return ctatt_command(self.inner.control(t, self.measurement(x)), self.thrust, self.gravity)
+
+    def __getattr__(self, name):  # the inner controller's figures (latency, failures, estimate)
+        return getattr(self.__dict__["inner"], name)

@@ -67,13 +67,18 @@ def plot_flight(flight: Flight, target: np.ndarray, out_dir: Path, title: str = 
     fig.savefig(paths[-1], dpi=120)
 
     command = flight.command.numpy()
+    # Thrust and attitude commands (cmd_ctatt, 5 columns) leave the rotors to rotorpy's attitude
+    # loop: their speeds are the measured ones.
+    ctatt = command.shape[-1] == 5
+    speeds = x[0, :, 12:16] if ctatt else command[0]
     fig = Figure(figsize=(8, 4))
     ax = fig.subplots()
-    for i in range(command.shape[-1]):
-        ax.plot(t[:-1], command[0, :, i], lw=0.9, label=f"rotor {i + 1}, run 0")
+    for i in range(speeds.shape[-1]):
+        ax.plot(t if ctatt else t[:-1], speeds[:, i], lw=0.9, label=f"rotor {i + 1}, run 0")
     ax.set_xlabel("t [s]")
-    ax.set_ylabel("rotor-speed command [rad/s]")
-    ax.set_title("rotor-speed commands (before the vehicle's limits)")
+    ax.set_ylabel("rotor speed [rad/s]" if ctatt else "rotor-speed command [rad/s]")
+    ax.set_title("rotor speeds under thrust and attitude commands" if ctatt else
+                 "rotor-speed commands (before the vehicle's limits)")
     ax.legend(fontsize=7)
     paths.append(out_dir / "rotor_speeds.png")
     fig.savefig(paths[-1], dpi=120)

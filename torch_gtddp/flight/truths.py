@@ -1,9 +1,11 @@
 """The truth simulators a closed-loop flight runs in: rotorpy run by run or batched, and models written in torch.
 
 A truth takes the controller's command (for a quadrotor: rotor-speed commands [rad/s], which
-the vehicle clips to its limits) and an exogenous input held over each step (the wind
-[m/s, world], or a disturbance), and returns what the controller measures. `Truth` is the
-protocol; every implementation steps all R runs of a flight together.
+the vehicle clips to its limits, or with rotorpy's ``cmd_ctatt`` abstraction the collective
+thrust [N] and attitude quaternion, `CTATT`, which rotorpy's own attitude loop flies) and an
+exogenous input held over each step (the wind [m/s, world], or a disturbance), and returns
+what the controller measures. `Truth` is the protocol; every implementation steps all R runs
+of a flight together.
 
 - `RotorpyTruth`: rotorpy's ``Multirotor`` (aero on by default), one run after another, its
   own RK45 over each step, as rotorpy's ``Environment`` steps it;
@@ -31,6 +33,10 @@ from torch_gtddp.simulator.vehicle import rotorpy_modules, rotorpy_quad_params
 
 SPEED_LIMIT = 20.0  # m/s per axis, rotorpy's safety_exit
 SPIN_LIMIT = 100.0  # rad/s per axis, rotorpy's safety_exit
+MOTOR_SPEEDS = "cmd_motor_speeds"
+# A command (R, 5) = [collective thrust [N], attitude quaternion (x, y, z, w), body to world].
+CTATT = "cmd_ctatt"
+ABSTRACTIONS = (MOTOR_SPEEDS, CTATT)
 
 
 class Truth(Protocol):
@@ -51,6 +57,14 @@ class Truth(Protocol):
         """(R,) False where a measured state means the run crashed."""
 
 
+def rotorpy_control(command, abstraction: str) -> dict:
+    """rotorpy's control dict of one run's command (m,) or a batch's (R, m) under ``abstraction``
+    (the batched vehicle takes its thrust as a column, the scalar one as a number)."""
+    if abstraction == CTATT:
+        return {"cmd_thrust": command[..., 0:1] if command.ndim == 2 else command[0], "cmd_q": command[..., 1:5]}
+    return {MOTOR_SPEEDS: command}
+
+
 def quadrotor_sane(x: Tensor) -> Tensor:
     """(R,) finite and within rotorpy's safety limits (|v| <= 20 m/s, |omega| <= 100 rad/s per axis)."""
     return (torch.isfinite(x).all(-1) & (x[..., 6:9].abs() <= SPEED_LIMIT).all(-1)
@@ -65,16 +79,20 @@ class RotorpyTruth:
         aero: rotorpy's aerodynamics (drag, rotor drag, inflow, translational lift).
         mass_scale: the flown vehicle's mass over the vehicle's (1.21: a 21 % payload).
         integrator_kwargs: for ``scipy.integrate.solve_ivp`` (None: rotorpy's RK45 default).
+        abstraction: the command the vehicle takes: "cmd_motor_speeds" (R, 4) or "cmd_ctatt"
+            (R, 5), `CTATT`.
     """
 
     def __init__(self, vehicle: str = "rotorpy-hummingbird", *, aero: bool = True, mass_scale: float = 1.0,
-                 integrator_kwargs: dict | None = None):
+                 integrator_kwargs: dict | None = None, abstraction: str = MOTOR_SPEEDS):
+        require_choice("abstraction", abstraction, ABSTRACTIONS)
         Multirotor, _, _ = rotorpy_modules()
-        self.vehicle, self.aero = vehicle, bool(aero)
+        self.vehicle, self.aero, self.abstraction = vehicle, bool(aero), abstraction
         self.quad_params = rotorpy_quad_params(vehicle, mass_scale)
         payload = "" if mass_scale == 1.0 else f", mass x{mass_scale:g}"
-        self.name = f"rotorpy({vehicle}, aero={'on' if aero else 'off'}{payload})"
-        self._multirotor = Multirotor(self.quad_params, aero=self.aero, control_abstraction="cmd_motor_speeds",
+        command = "" if abstraction == MOTOR_SPEEDS else f", {abstraction}"
+        self.name = f"rotorpy({vehicle}, aero={'on' if aero else 'off'}{payload}{command})"
+        self._multirotor = Multirotor(self.quad_params, aero=self.aero, control_abstraction=abstraction,
                                       integrator_kwargs=integrator_kwargs)
 
     def start(self, x0: Tensor) -> list[dict]:
@@ -96,7 +114,7 @@ class RotorpyTruth:
                     out.append(s)
                     continue
                 s = dict(s, wind=np.asarray(wind[r], dtype=float))
-                out.append(self._multirotor.step(s, {"cmd_motor_speeds": command[r]}, dt))
+                out.append(self._multirotor.step(s, rotorpy_control(command[r], self.abstraction), dt))
         finally:
             np.random.set_state(saved)
         return out
@@ -113,11 +131,18 @@ class BatchedRotorpyTruth:
         mass_scale: the flown vehicle's mass over the vehicle's, one for every run or one per
             run (R,): runs of several payloads share one batched flight.
         integrator: "dopri5" (adaptive, shared by the batch) or "rk4" (one fixed step).
+        abstraction: as for `RotorpyTruth`. rotorpy's batched ``cmd_ctatt`` reads the body
+            rates of the stepped runs by their indices twice, right only when every run is
+            stepped: under it a crashed run is stepped too, from its start and at hover, its
+            samples NaN as every crashed run's.
     """
 
     def __init__(self, vehicle: str = "rotorpy-hummingbird", *, aero: bool = True,
-                 mass_scale: float | Sequence[float] = 1.0, integrator: str = "dopri5"):
+                 mass_scale: float | Sequence[float] = 1.0, integrator: str = "dopri5",
+                 abstraction: str = MOTOR_SPEEDS):
         require_choice("integrator", integrator, ("dopri5", "rk4"))
+        require_choice("abstraction", abstraction, ABSTRACTIONS)
+        self.abstraction = abstraction
         try:
             import roma  # noqa: F401
             from rotorpy.vehicles.multirotor import BatchedMultirotor, BatchedMultirotorParams  # noqa: F401
@@ -128,8 +153,9 @@ class BatchedRotorpyTruth:
         self.mass_scales = scales
         kinds = sorted(set(scales))
         payload = "" if kinds == [1.0] else ", mass x" + "/".join(f"{m:g}" for m in kinds)
-        self.name = f"rotorpy-batched({vehicle}, aero={'on' if aero else 'off'}{payload}, {integrator})"
-        self._model = None
+        command = "" if abstraction == MOTOR_SPEEDS else f", {abstraction}"
+        self.name = f"rotorpy-batched({vehicle}, aero={'on' if aero else 'off'}{payload}, {integrator}{command})"
+        self._model, self._start = None, None
 
     def start(self, x0: Tensor) -> dict:
         from rotorpy.vehicles.multirotor import BatchedMultirotor, BatchedMultirotorParams
@@ -145,8 +171,10 @@ class BatchedRotorpyTruth:
             by_scale = {m: rotorpy_quad_params(self.vehicle, m) for m in set(scales)}
             params = BatchedMultirotorParams([by_scale[m] for m in scales], R, device)
             state = {key: value.clone() for key, value in rotorpy_state(x0.detach().to(torch.float64)).items()}
-            self._model = BatchedMultirotor(params, R, state, device, control_abstraction="cmd_motor_speeds",
+            self._model = BatchedMultirotor(params, R, state, device, control_abstraction=self.abstraction,
                                             aero=self.aero, integrator=self.integrator)
+            self._start = {key: value.clone() for key, value in state.items()}
+            self._hover = torch.tensor([float(by_scale[m]["mass"]) * 9.81 for m in scales], dtype=torch.float64)
         finally:
             torch.set_default_dtype(previous)
         return state
@@ -161,8 +189,19 @@ class BatchedRotorpyTruth:
             return state
         state = {key: value.clone() for key, value in state.items()}
         state["wind"] = exogenous.to(torch.float64).clone()
+        if self.abstraction == CTATT:
+            return self._step_every_run(state, command, running, dt)
         safe = torch.where(running[:, None], command, torch.zeros_like(command)).to(torch.float64)
         return self._model.step(state, {"cmd_motor_speeds": safe}, dt, idxs=idxs)
+
+    def _step_every_run(self, state: dict, command: Tensor, running: Tensor, dt: float) -> dict:
+        for key, value in self._start.items():
+            if key != "wind":
+                state[key] = torch.where(running.view(-1, *([1] * (value.ndim - 1))), state[key], value)
+        level = torch.tensor((0.0, 0.0, 0.0, 1.0), dtype=torch.float64).expand(len(running), 4)
+        hover = torch.cat((self._hover[:, None], level), dim=-1)
+        safe = torch.where(running[:, None], command, hover).to(torch.float64)
+        return self._model.step(state, rotorpy_control(safe, CTATT), dt, idxs=list(range(len(running))))
 
     def sane(self, x: Tensor) -> Tensor:
         return quadrotor_sane(x)
