@@ -7,12 +7,13 @@ The local model predicts that a step gamma changes J by gamma*g'l + gamma^2 l'Hl
 over the knots; E = `Policy.expected_change` is its value at gamma = 1, and where no control
 bound is active H l = -g, so the prediction is gamma*(2 - gamma)*E (eq. 34's terms).
 
-"armijo" (the default), for DDP (m_v = 0): sufficient decrease. J must fall by at least
-``options.armijo`` of the predicted decrease (`sufficient_decrease`), so no accepted step
-raises the cost. E < 0 for a minimiser (H > 0 after Remark 2), and as gamma shrinks the
-actual change approaches the prediction, so a smooth problem accepts some step. A member
-whose E is at J's rounding has reached its optimum: it keeps its nominal (a null step, which
-converges) rather than take a rise of rounding size or be reported stalled.
+"armijo" (the default), for DDP (m_v = 0, or a maximiser boxed to one point): sufficient
+decrease. J must fall by at least ``options.armijo`` of the predicted decrease
+(`sufficient_decrease`), so no accepted step raises the cost. E < 0 for a minimiser (H > 0
+after Remark 2), and as gamma shrinks the actual change approaches the prediction, so a
+smooth problem accepts some step. A member whose E is at J's rounding has reached its
+optimum: it keeps its nominal (a null step, which converges) rather than take a rise of
+rounding size or be reported stalled.
 
 For a game (m_v > 0) a decrease test is wrong: the maximiser's step raises J, the
 minimiser's lowers it, and the saddle point is where neither can gain, not where J is
@@ -72,7 +73,7 @@ def take_step(
     # Agreement to rounding, or to the integration error of a continuous J: below it the
     # actual change is noise, and asking for more would stall a member at that noise.
     floor = max(100 * torch.finfo(cost.dtype).eps, method.cost_accuracy(options))
-    descent = options.step_rule == "armijo" and problem.m_v == 0
+    descent = minimiser_only(problem, nominal) & (options.step_rule == "armijo")  # (B,)
     boxed = policy.active_u if policy.active_u is not None else torch.zeros_like(cost, dtype=torch.long)
     for attempt in range(options.backtracks + 1):
         gamma = options.gamma * 0.5**attempt
@@ -84,10 +85,9 @@ def take_step(
         )
         sane = trial.is_sane(options.max_state) & torch.isfinite(trial_cost)
         change = trial_cost - cost[pending]
-        if descent:
-            accept = sane & sufficient_decrease(change, E[pending], gamma, boxed[pending] > 0, options.armijo)
-        else:
-            accept = sane & model_agrees(change, E[pending], gamma, cost[pending], floor, options.model_agreement)
+        accept = sane & torch.where(
+            descent[pending], sufficient_decrease(change, E[pending], gamma, boxed[pending] > 0, options.armijo),
+            model_agrees(change, E[pending], gamma, cost[pending], floor, options.model_agreement))
         if everyone and bool(accept.all()):  # the usual case near the optimum: the full step for all
             return trial, trial_cost, torch.full_like(cost, gamma)
         chosen = pending[accept]
@@ -97,13 +97,25 @@ def take_step(
         pending = pending[~accept]
         if pending.numel() == 0:
             break
-    if descent and pending.numel():
+    if pending.numel():
         # A member whose model predicts no change beyond J's rounding has reached its optimum:
         # its trials differ from the nominal by noise, so it keeps the nominal (a null step,
         # which converges) rather than take a rise or be reported stalled.
-        settled = pending[E[pending].abs() <= floor * cost[pending].abs()]
+        settled = pending[descent[pending] & (E[pending].abs() <= floor * cost[pending].abs())]
         taken[settled] = options.gamma
     return new, new_cost, taken
+
+
+def minimiser_only(problem: Problem, nominal: Trajectory) -> Tensor:
+    """(B,) True for each member of ``nominal`` with no maximiser that can move: m_v = 0, or a
+    maximiser held by a box of zero width on every axis (a budget of zero), whose steps are DDP's."""
+    B = nominal.x.shape[0]
+    if problem.m_v == 0:
+        return torch.ones(B, dtype=torch.bool, device=nominal.x.device)
+    if nominal.bounds is None:
+        return torch.zeros(B, dtype=torch.bool, device=nominal.x.device)
+    lower, upper = (side[:, problem.m_u:] for side in nominal.bounds)
+    return (upper - lower == 0).all(dim=-1)
 
 
 def model_agrees(change: Tensor, expected: Tensor, gamma: float, cost: Tensor, floor: float,
