@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from torch_gtddp.cli import fly as fly_cli
 from torch_gtddp.flight.cases import (
+    TRANSLATIONAL_BANDWIDTH,
     FlightCase,
     build_controller,
     build_truth,
@@ -180,3 +181,14 @@ def test_fly_cli_flies_a_translational_checkpoint_end_to_end(checkpoint, tmp_pat
                                      "--duration", "0.1", "--quiet"])
     assert args.run(args) == 2
     assert "estimator='wind'" in capsys.readouterr().err
+
+
+def test_the_estimate_corner_defaults_by_the_planning_models_kind(checkpoint):
+    """1 rad/s on a translational model (4 rad/s lets its attitude lag loop through the estimate),
+    the estimator's own 4 rad/s on the 16-state models, the case's own where it gives one."""
+    translational = FlightCase(path="figure8", model=str(checkpoint), truth="rotorpy", **SHORT)
+    assert build_controller([translational]).inner.options.estimator.bandwidth == TRANSLATIONAL_BANDWIDTH == 1.0
+    analytic = FlightCase(path="figure8", truth="rotorpy", horizon=0.5, dt=0.01, duration=0.6)
+    assert build_controller([analytic]).options.estimator.bandwidth == 4.0
+    given = FlightCase(path="figure8", model=str(checkpoint), truth="rotorpy", bandwidth=2.5, **SHORT)
+    assert build_controller([given]).inner.options.estimator.bandwidth == 2.5

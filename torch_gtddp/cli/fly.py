@@ -63,8 +63,8 @@ def register(commands: argparse._SubParsersAction) -> None:
                    help="the MPC's disturbance estimate: generic (on: on the accelerations), wind (the wind through "
                         "the planning model's wind input: the --model's, or without --model the analytic model with "
                         "rotorpy's drag), known-wind (the truth's wind, a reference) or off")
-    f.add_argument("--bandwidth", type=float, default=FlightCase.bandwidth,
-                   help="the generic estimate's corner [rad/s]")
+    f.add_argument("--bandwidth", type=float, default=None,
+                   help="the generic estimate's corner [rad/s] (default 4; 1 on a translational model)")
     f.add_argument("--wind-process-noise", type=float, default=FlightCase.wind_process_noise,
                    help="the wind estimate's random walk [m/s per sqrt(s)]")
     f.add_argument("--wind-measurement-noise", type=float, default=FlightCase.wind_measurement_noise,

@@ -73,7 +73,7 @@ class FlightCase:
             default, 20); on the wind [(m/s)^-2] in the budgeted wind game (None: 1).
         horizon, resolve_every, iterations: the MPC's (`MPCOptions`).
         estimator: the MPC's disturbance estimate (with its steady target): "generic" (on the
-            accelerations, corner ``bandwidth`` [rad/s]; True means it), "wind" (the wind
+            accelerations, corner ``bandwidth`` [rad/s], None: `estimate_bandwidth`; True means it), "wind" (the wind
             through the planning model's wind input, `WindEstimatorOptions` with
             ``wind_process_noise`` and ``wind_measurement_noise``), "known-wind" (the truth's
             wind fed as the estimate: what a perfect wind estimate gives) or "off" (False).
@@ -116,7 +116,7 @@ class FlightCase:
     resolve_every: int = 1
     iterations: int | None = 1
     estimator: str | bool = "generic"
-    bandwidth: float = EstimatorOptions().bandwidth
+    bandwidth: float | None = None
     wind_process_noise: float = WindEstimatorOptions().process_noise
     wind_measurement_noise: float = WindEstimatorOptions().measurement_noise
     wind_budget: float | None = None
@@ -183,6 +183,8 @@ class FlightCase:
         for name in ("start_error", "mass_scale", "dt", "horizon", "bandwidth", "wind_process_noise",
                      "wind_measurement_noise"):
             value = getattr(self, name)
+            if name == "bandwidth" and value is None:
+                continue
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
         steps = self.horizon / self.dt
@@ -383,7 +385,7 @@ def build_controller(cases: list[FlightCase], winds: Tensor | None = None):
                         adversary=case.adversary, R_v=game_weight(case), vehicle=VEHICLE,
                         model=planning_dynamics(case), adversary_kind="control" if case.wind_budget is None else "wind",
                         v_bounds=case.v_bounds)
-    estimators = {"generic": EstimatorOptions(bandwidth=case.bandwidth),
+    estimators = {"generic": EstimatorOptions(bandwidth=estimate_bandwidth(case)),
                   "wind": WindEstimatorOptions(process_noise=case.wind_process_noise,
                                                measurement_noise=case.wind_measurement_noise),
                   "known-wind": WindEstimatorOptions(), "off": None}
@@ -401,6 +403,21 @@ def build_controller(cases: list[FlightCase], winds: Tensor | None = None):
     return MotorCommands(controller, mixer)
 
 
+# The translational model's plan takes the commanded attitude as reached at once; rotorpy's
+# attitude loop lags it, and at 4 rad/s the estimate feeds that lag back as a disturbance: in
+# the 4.4 m/s wind the figure-eight's roll command swings at ~2.5 Hz and grows until the
+# vehicle is lost (2.3 s), where at 1 rad/s it tracks to 0.76 cm (docs/results.md).
+TRANSLATIONAL_BANDWIDTH = 1.0
+
+
+def estimate_bandwidth(case: FlightCase) -> float:
+    """The generic estimate's corner [rad/s]: the case's, or by default 4 (`EstimatorOptions`)
+    and `TRANSLATIONAL_BANDWIDTH` on a translational model."""
+    if case.bandwidth is not None:
+        return case.bandwidth
+    return TRANSLATIONAL_BANDWIDTH if plans_on_translational(case) else EstimatorOptions().bandwidth
+
+
 def translational_controller(case: FlightCase, runs: int) -> AttitudeThrustCommands:
     """The MPC on the case's translational model (`translational_tracking_task`, R_v 500 in units
     of R_u unless the case gives one), its input sent as rotorpy's ``cmd_ctatt`` command: the
@@ -410,7 +427,7 @@ def translational_controller(case: FlightCase, runs: int) -> AttitudeThrustComma
     task = translational_tracking_task(path=case.path, duration=case.flight_time + case.horizon + 4 * case.dt,
                                        dt=case.dt, adversary=case.adversary,
                                        R_v=DEFAULT_R_V if case.R_v is None else case.R_v, model=model)
-    estimator = None if case.estimator == "off" else EstimatorOptions(bandwidth=case.bandwidth)
+    estimator = None if case.estimator == "off" else EstimatorOptions(bandwidth=estimate_bandwidth(case))
     base = MPCOptions()
     options = MPCOptions(horizon=case.horizon, resolve_every=case.resolve_every, iterations=case.iterations,
                          estimator=estimator, threads=case.threads, deadline_ms=case.deadline_ms,
