@@ -73,7 +73,7 @@ def take_step(
     # Agreement to rounding, or to the integration error of a continuous J: below it the
     # actual change is noise, and asking for more would stall a member at that noise.
     floor = max(100 * torch.finfo(cost.dtype).eps, method.cost_accuracy(options))
-    descent = minimiser_only(problem, nominal) & (options.step_rule == "armijo")  # (B,)
+    descent = minimiser_only(nominal) & (options.step_rule == "armijo")  # (B,)
     boxed = policy.active_u if policy.active_u is not None else torch.zeros_like(cost, dtype=torch.long)
     for attempt in range(options.backtracks + 1):
         gamma = options.gamma * 0.5**attempt
@@ -106,15 +106,15 @@ def take_step(
     return new, new_cost, taken
 
 
-def minimiser_only(problem: Problem, nominal: Trajectory) -> Tensor:
+def minimiser_only(nominal: Trajectory) -> Tensor:
     """(B,) True for each member of ``nominal`` with no maximiser that can move: m_v = 0, or a
     maximiser held by a box of zero width on every axis (a budget of zero), whose steps are DDP's."""
-    B = nominal.x.shape[0]
-    if problem.m_v == 0:
+    B, m_u, m_v = nominal.x.shape[0], nominal.u.shape[-1], nominal.v.shape[-1]
+    if m_v == 0:
         return torch.ones(B, dtype=torch.bool, device=nominal.x.device)
     if nominal.bounds is None:
         return torch.zeros(B, dtype=torch.bool, device=nominal.x.device)
-    lower, upper = (side[:, problem.m_u:] for side in nominal.bounds)
+    lower, upper = (side[:, m_u:] for side in nominal.bounds)
     return (upper - lower == 0).all(dim=-1)
 
 
