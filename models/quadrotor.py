@@ -508,7 +508,12 @@ class QuadrotorDynamics(torch.nn.Module):
             # A normal tensor even if first asked for under inference_mode, so that later
             # autograd / torch.func calls may save it for backward.
             with torch.inference_mode(False):
-                self._constant_cache[key] = torch.tensor(self._constant_values[name], dtype=dtype, device=device)
+                constant = torch.tensor(self._constant_values[name], dtype=dtype, device=device)
+            # Made inside a torch.func transform (grad, jacrev, hessian) it is that level's
+            # wrapper, dead once the transform returns: used there, never kept.
+            if torch._C._functorch.is_functorch_wrapped_tensor(constant):
+                return constant
+            self._constant_cache[key] = constant
         return self._constant_cache[key]
 
     def input_from_motor_command(self, motor_command: Tensor) -> Tensor:
