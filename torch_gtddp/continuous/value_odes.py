@@ -6,19 +6,25 @@ less L, the expected change) alongside: state [E, V_hat] flattened (B, 1+(n+1)^2
 evaluation solves the local game (10a-i), (12)-(16) in three small products
 (`value_rates`); what depends on t only (F_x, F_u, F_v, L's derivatives at the interpolated
 nominal, Q_cc^{-1}) a `stages.StageCache` evaluates, for the whole batch, at many stage times
-per vmapped call (`value_coefficients`). The integration is `integration._integrate`'s.
+per vmapped call (`value_coefficients`). The integration is `integration._integrate`'s, or
+under ``ode_solver="exponential"`` `exponential.integrate_value_riccati`'s: since H does not
+depend on V, the same coefficients make (17a-c) a Riccati equation solved interval by
+interval by matrix exponentials.
 
 The backward pass gives ``policy.stats`` its ``nfe_backward``, the function evaluations of the
-value ODEs, and ``derivative_calls_backward``, the vmapped derivative calls behind them.
+value ODEs (for "exponential": the coefficient samples), and ``derivative_calls_backward``, the
+vmapped derivative calls behind them; "exponential" adds ``backward_error_estimate`` and
+``backward_intervals`` (`exponential.ExponentialValues`).
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import torch
 from torch import Tensor
 
+from torch_gtddp.continuous.exponential import integrate_value_riccati
 from torch_gtddp.continuous.integration import _Field, _integrate
 from torch_gtddp.continuous.interpolation import NominalPath, nominal_path
 from torch_gtddp.continuous.lyapunov import LyapunovJacobian
@@ -96,11 +102,28 @@ def value_path(
     # to the member's terminal value, since a stiff cost (the quadrotor's Q_f = 1e7) starts
     # with |V| far above any state bound.
     limit = options.max_state * y0.abs().amax(dim=-1, keepdim=True).clamp_min(1.0)
+    if options.ode_solver == "exponential":
+        return _exponential_value_path(game_at, times, augmented(V, V_x, V_xx), limit[:, 0], options)
     field = _Field(rates, y0, limit, cache=coefficients, jacobian=rates_and_jacobian)
     y = _integrate(field, times, options, reverse=True).transpose(0, 1)  # (B, N+1, D), t_0..t_N
     stats = {"nfe_backward": field.nfe, "derivative_calls_backward": coefficients.calls}
     V_hat = y[..., 1:].reshape(B, -1, n + 1, n + 1)
     return ValuePath(V_hat[..., 0, 0] / 2, V_hat[..., 1:, 0], V_hat[..., 1:, 1:], y[:, 0, 0], field.failed(y), stats)
+
+
+def _exponential_value_path(
+    game_at: Callable[[Tensor], tuple[Tensor, Tensor, Tensor]], times: Tensor, V_hat_final: Tensor, limit: Tensor,
+    options: SolverOptions,
+) -> ValuePath:
+    """`value_path` by interval exponentials (`exponential.integrate_value_riccati`): the
+    coefficients sampled three times per interval in one call per refinement round, which
+    ``nfe_backward`` and ``derivative_calls_backward`` count."""
+    solution = integrate_value_riccati(game_at, times, V_hat_final, options.rtol, options.atol, limit)
+    stats = {"nfe_backward": solution.samples, "derivative_calls_backward": solution.calls,
+             "backward_error_estimate": solution.error_estimate, "backward_intervals": solution.intervals}
+    V_hat = solution.V_hat
+    return ValuePath(V_hat[..., 0, 0] / 2, V_hat[..., 1:, 0], V_hat[..., 1:, 1:], solution.expected, solution.failed,
+                     stats)
 
 
 def damped(L_zz: Tensor, damping: tuple[Tensor, Tensor] | None, n: int, m_u: int) -> Tensor:

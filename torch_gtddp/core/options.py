@@ -10,7 +10,7 @@ STEP_RULES = ("fixed", "backtracking", "armijo")
 FORWARD_PASSES = ("nonlinear", "linearized")
 INTEGRATORS = ("euler", "rk4")
 REGULARIZATIONS = ("remark2", "adaptive")
-ODE_SOLVERS = ("dopri5", "rosenbrock23")
+ODE_SOLVERS = ("dopri5", "rosenbrock23", "exponential")
 # The formulations `solver.methods.METHODS` registers, by name (tests/test_structure.py checks they agree).
 METHOD_NAMES = ("discrete", "continuous")
 
@@ -80,7 +80,10 @@ class SolverOptions:
         max_state: a rollout with any |x| above this, or non-finite, marks the member diverged.
         ode_solver: the continuous method's integrator: "dopri5" (torchdiffeq, explicit) or
             "rosenbrock23" (`torch_gtddp.continuous.rosenbrock`, linearly implicit, for stiff problems
-            such as the quadrotor flip, whose value ODEs hold dopri5 to 2e-4 s steps).
+            such as the quadrotor flip, whose value ODEs hold dopri5 to 2e-4 s steps), or
+            "exponential" for the backward pass (`torch_gtddp.continuous.exponential`: the value
+            Riccati equation by fourth-order Magnus interval exponentials, bisected where the
+            midpoint estimate exceeds rtol / atol; the forward passes stay dopri5).
         rtol, atol: tolerances of the continuous method's integrations.
         compile: run the discrete method's derivative evaluations, knot recursion and
             rollout knots through torch.compile (`torch_gtddp.discrete.compiled`); same values to
