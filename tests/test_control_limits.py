@@ -174,8 +174,8 @@ def test_bounds_are_validated_and_initial_controls_clipped(tmp_path):
     with pytest.warns(UserWarning, match="u_init: members \\[0, 1\\] start outside u_bounds"):
         clipped = dataclasses.replace(base, u_init=torch.full_like(base.u_init, 5.0), u_bounds=(-1.0, 1.0))
     assert clipped.u_init.max() == 1.0
-    with pytest.raises(ValueError, match="u_bounds: .*continuous"):
-        solve(clipped, options=SolverOptions(method="continuous", max_iter=1))
+    with pytest.raises(ValueError, match="u_bounds: .*continuous"):  # a box of no width: nothing to squash
+        solve(dataclasses.replace(clipped, u_bounds=(1.0, 1.0)), options=SolverOptions(method="continuous", max_iter=1))
     with pytest.raises(ValueError, match="compile: .*u_bounds"):
         solve(clipped, options=SolverOptions(compile=True, max_iter=1))
     result = solve(clipped, options=SolverOptions(max_iter=3))

@@ -20,6 +20,7 @@ import torch
 from torch import Tensor
 
 from torch_gtddp.continuous.forward import flown_nominal, forward, rollout
+from torch_gtddp.continuous.squashing import squashed_problem
 from torch_gtddp.continuous.value_odes import backward, maximiser_at_least
 from torch_gtddp.core.checks import require_definite
 from torch_gtddp.core.derivatives import cost_expansion
@@ -29,19 +30,20 @@ from torch_gtddp.core.trajectory import Policy, Trajectory
 
 
 def _refuse_bounds(problem: Problem) -> None:
-    """Control bounds are the discrete method's only.
+    """These passes take unbounded problems only: `solve` gives them a bounded one squashed.
 
-    Here the local game is solved at every evaluation of the value ODEs' right-hand side;
-    on a box its active sets switch inside an integration step, so the right-hand side
-    jumps there and the adaptive step control of dopri5 / rosenbrock23 (which assumes a
-    smooth field) would have to locate every switch, per member, to keep its order.
+    A box's active sets would switch inside an integration step, so the value ODEs'
+    right-hand side would jump there and the adaptive step control of dopri5 / rosenbrock23
+    (which assumes a smooth field) would have to locate every switch, per member. Instead
+    `solve` flies each bounded input through a smooth squash into its box and solves for the
+    unconstrained input (`squashing.squashed_problem`).
     """
     for name in ("u_bounds", "v_bounds"):
         if getattr(problem, name) is not None:
             raise ValueError(
-                f"{name}: control bounds are not available with method='continuous' (the box game's "
-                "active sets switch inside ODE steps, a non-smooth value-ODE right-hand side the "
-                "adaptive integrators cannot step over); use method='discrete'"
+                f"{name}: method='continuous' takes control bounds through solve(), which squashes each "
+                "bounded input smoothly into its box (torch_gtddp.continuous.squashing.squashed_problem); "
+                "its passes take the squashed, unbounded problem"
             )
 
 
@@ -109,6 +111,8 @@ class ContinuousMethod:
 
     initial = staticmethod(initial)
     initial_from = staticmethod(initial_from)
+    # u_bounds / v_bounds as a smooth squash into the box: `solve` solves the squashed problem.
+    squashed = staticmethod(squashed_problem)
     forward = staticmethod(forward)
 
     @staticmethod

@@ -21,6 +21,10 @@ class Method(Protocol):
         name: the ``SolverOptions.method`` that selects it.
         fixed_settings: `SolverOptions` fields this formulation does not take, with the
             only value it runs with (`require_supported` refuses any other).
+        squashed (optional): for a formulation that takes control bounds as a smooth change
+            of inputs, a function of a bounded problem returning an object with ``problem``
+            (the unbounded problem it solves), ``warm_start(result)`` and ``result(inner)``
+            (results mapped in and out of those inputs); `solve` then solves that problem.
     """
 
     name: str

@@ -63,6 +63,14 @@ def solve(
         return attach_gradients(problem, result, options, on_unconverged)
     method = method_named(options.method)
     require_supported(method, options)  # before any work: a refused setting costs nothing
+    squash = getattr(method, "squashed", None)
+    if squash is not None and problem.control_bounds() is not None:
+        # A method that takes bounds as a smooth change of inputs (the continuous one's squash
+        # into the box) solves the unbounded problem in those inputs; its result is mapped back.
+        squashed = squash(problem)
+        inner = solve(squashed.problem, options=options, progress=progress,
+                      warm_start=None if warm_start is None else squashed.warm_start(warm_start))
+        return squashed.result(inner)
     if options.compile and problem.control_bounds() is not None:
         # Before any compilation starts: the refusal should not cost a compile.
         raise ValueError(
