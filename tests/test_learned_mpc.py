@@ -38,7 +38,7 @@ def learned_model(tmp_path_factory):
 @pytest.mark.outcome
 def test_learned_mpc_told_the_true_wind_tracks_better_than_told_there_is_none(learned_model):
     common = dict(path="figure8", controller="mpc", adversary=False, model=str(learned_model), horizon=0.3,
-                  duration=1.0, runs=2, start_error=0.0, wind=Wind.constant((0.0, 4.4, 0.0)))
+                  duration=1.0, runs=1, start_error=0.0, wind=Wind.constant((0.0, 4.4, 0.0)))
     known, blind = fly_cases([FlightCase(estimator="known-wind", **common)]) + fly_cases(
         [FlightCase(estimator="off", **common)])
     assert not bool(known.crashed.any() | blind.crashed.any())

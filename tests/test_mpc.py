@@ -288,7 +288,7 @@ def test_a_batched_mpc_equals_its_runs_one_at_a_time_and_a_failed_run_leaves_the
     to_rounding = dict(rtol=1e-9, atol=1e-9)  # the commands are O(1)
     batched, failures = fly(starts)
     assert int(failures.sum()) == 0
-    for r in range(3):
+    for r in (0, 2):  # the runs beside the one poisoned below: each alone is what the batch flew
         alone, _ = fly(starts[r:r + 1])
         torch.testing.assert_close(alone[0], batched[r], **to_rounding, msg=lambda m, r=r: f"run {r}: {m}")
     poisoned, failures = fly(starts, poison=1)

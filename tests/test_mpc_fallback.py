@@ -101,6 +101,7 @@ def test_steps_whose_horizon_game_has_no_saddle_point_fly_the_ddp_step(how):
     # measured state: the game's saddle-point policy while every knot of the horizon has a
     # saddle point, the LQR of the same horizon with the maximiser removed once some knot
     # has none. Which horizons those are follows from the knot times alone.
+    # Three seconds: the steps from 0.5 s to 2.5 s meet the weak knots, those before and after do not.
     task = _task(lambda t, x: (t >= WEAK_FROM) & (t < WEAK_UNTIL))
     solver = dataclasses.replace(SOLVER, regularization="remark2")
     if how == "solve":
@@ -108,7 +109,7 @@ def test_steps_whose_horizon_game_has_no_saddle_point_fly_the_ddp_step(how):
     else:
         options = MPCOptions(horizon=N * DT, estimator=None, solver=solver, kernel=how, first_iterations=1)
     x0 = torch.tensor([[1.0, -0.5], [-0.3, 0.2]], dtype=F64)
-    flight = fly(MPCController(task, options, runs=2), _plant(), x0, duration=4.0, rate=1 / DT)
+    flight = fly(MPCController(task, options, runs=2), _plant(), x0, duration=3.0, rate=1 / DT)
 
     steps = flight.command.shape[1]
     windows = [_game_window([1e-5 if WEAK_FROM <= (s + k) * DT < WEAK_UNTIL else 3.0 for k in range(N)])

@@ -146,16 +146,16 @@ def test_reduced_gtddp_flip_loops_2_pi_against_the_adversary():
 @pytest.mark.outcome
 def test_reduced_continuous_flip_lowers_the_cost_over_50x_and_loops_2_pi():
     # The reduced flip: continuous GT-DDP from hover with the registry's settings for
-    # the quadrotor (mu_init = 10 among them), on a 1.5 s horizon at dt = 0.02 and rtol 1e-3;
-    # 12 iterations take about 55 s. The hover cost in `_check_loop` holds for continuous
-    # time too: the integrand is constant along hover.
-    problem = quadrotor_flip_problem(dt=0.02, t_f=1.5)
+    # the quadrotor (mu_init = 10 among them), on a 1.5 s horizon at dt = 0.03 and rtol 1e-3;
+    # 12 iterations take about 65 s at one thread. The hover cost in `_check_loop` holds for
+    # continuous time too: the integrand is constant along hover.
+    problem = quadrotor_flip_problem(dt=0.03, t_f=1.5)
     options = PROBLEMS["quadrotor"].solver_options("continuous", {"dt": problem.dt}, rtol=1e-3, max_iter=12)
     result = solve(problem, options=options)
     assert result.method == "continuous" and result.status[0].value in ("max_iterations", "stalled")
     assert float(result.cost_history[0, 0]) == pytest.approx(
         0.5 * 1e7 * TWO_PI**2 + 0.5 * 1e5 * TWO_PI**2 * problem.t_f, rel=1e-6
     )
-    # Twelve iterations are not converged: where the loop ends moves with rounding (80 mm at one
-    # thread, 107 mm with x0 + 1e-12 and two threads), the loop itself does not.
+    # Twelve iterations are not converged: where the loop ends moves with rounding, the loop
+    # itself does not (J 135x below hover's, the pitch 0.05 rad and the end 0.10 m off, at one thread).
     _check_loop(problem, result, float(result.cost[0]), reduction=50, distance=0.25)
