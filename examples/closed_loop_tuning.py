@@ -400,7 +400,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--lr: expected a positive number, got {args.lr}")
     summary_path, plot_path = args.out / "closed_loop_tuning.json", args.out / "closed_loop_tuning.png"
     if (summary_path.exists() or plot_path.exists()) and not args.overwrite:
-        print(f"output: {summary_path} exists; pass --overwrite to replace it", file=sys.stderr)
+        print(f"--out: {summary_path} exists; pass --overwrite to replace it", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(args.seed)
@@ -452,7 +452,7 @@ def main(argv: list[str] | None = None) -> int:
                    "dt": DT, "horizon_knots": HORIZON_KNOTS, "truth_substeps": TRUTH_SUBSTEPS,
                    "attitude_bandwidth": ATTITUDE_BANDWIDTH, "attitude_damping": ATTITUDE_DAMPING,
                    "R_v_scale": R_V_SCALE, "input_weight": INPUT_WEIGHT,
-                   "terminal_factor": TERMINAL_FACTOR, **{k: v for k, v in vars(args).items() if k != "output"}},
+                   "terminal_factor": TERMINAL_FACTOR, **{k: v for k, v in vars(args).items() if k != "out"}},
                "seconds": {"data": seconds_data, "one_step_fit": seconds_fit, "closed_loop_tuning": seconds_tune}}
     summary["settings"]["overwrite"] = bool(args.overwrite)
     summary_path.write_text(json.dumps(summary, indent=1))
