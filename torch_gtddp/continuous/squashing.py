@@ -95,11 +95,7 @@ def _first_order_squash(w: Tensor, centre: Tensor, half_width: Tensor) -> Tensor
     """s(w) in value and first derivative, with no second derivative: autodiff through it gives
     the Gauss-Newton L_ww = s' L_uu s' (the module's docstring says why)."""
     fixed = w.detach()
-    bounded, y = _position(fixed, centre, half_width)
-    tanh = torch.tanh(y)
-    value = torch.where(bounded, centre + half_width * tanh, fixed)
-    slope = torch.where(bounded, 1 - tanh * tanh, 1.0)
-    return value + slope * (w - fixed)
+    return squash(fixed, centre, half_width) + squash_slope(fixed, centre, half_width) * (w - fixed)
 
 
 def wall(w: Tensor, centre: Tensor, half_width: Tensor, stiffness: Tensor) -> Tensor:
@@ -159,6 +155,14 @@ class _Layout:
         return Box(*parts[:3]), Box(*parts[3:]), rest
 
 
+def _flown(w: Tensor, z: Tensor, split: tuple[Box, Box, tuple[Tensor, ...]]) -> tuple:
+    """(u, v, box_u, box_v, user params): the inputs flown at (w, z), through `_first_order_squash`."""
+    box_u, box_v, rest = split
+    u = _first_order_squash(w, box_u.centre, box_u.half_width)
+    v = _first_order_squash(z, box_v.centre, box_v.half_width)
+    return u, v, box_u, box_v, rest
+
+
 class _SquashedDynamics:
     """F(x, s(w), s(z), t[, p]); with the user's closed-form ``jacobians``, theirs by the chain rule."""
 
@@ -169,9 +173,7 @@ class _SquashedDynamics:
             self.jacobians = self._jacobians_from(own)
 
     def __call__(self, x: Tensor, w: Tensor, z: Tensor, t: Tensor, p: Tensor) -> Tensor:
-        box_u, box_v, rest = self.layout.split(p)
-        u = _first_order_squash(w, box_u.centre, box_u.half_width)
-        v = _first_order_squash(z, box_v.centre, box_v.half_width)
+        u, v, _, _, rest = _flown(w, z, self.layout.split(p))
         return self.dynamics(x, u, v, t, *rest)
 
     def _jacobians_from(self, own: Callable) -> Callable:
@@ -196,9 +198,7 @@ class _SquashedRunningCost:
             self.expansion = self._expansion_from(own)
 
     def __call__(self, x: Tensor, w: Tensor, z: Tensor, t: Tensor, p: Tensor) -> Tensor:
-        box_u, box_v, rest = self.layout.split(p)
-        u = _first_order_squash(w, box_u.centre, box_u.half_width)
-        v = _first_order_squash(z, box_v.centre, box_v.half_width)
+        u, v, box_u, box_v, rest = _flown(w, z, self.layout.split(p))
         walls = _wall_model(w, box_u) - _wall_model(z, box_v)
         return self.running_cost(x, u, v, t, *rest) + walls
 
