@@ -608,6 +608,15 @@ class QuadrotorDynamics(torch.nn.Module):
             (velocity, euler_rates(euler, body_rates), acceleration, angular_acceleration, motor_rates), dim=-1
         )
 
+    def linearized_step(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor | None = None, **step) -> tuple | None:
+        """The step map ``step["integrator"]`` of length ``step["dt"]`` and its Jacobians at the knots
+        x (M, 16), in one numba kernel, or None where the torch path must run
+        (`torch_gtddp.models.quadrotor_step.linearized_step`, imported at the first call: numba's
+        own import takes about half a second, which a user who never linearises need not pay)."""
+        from torch_gtddp.models.quadrotor_step import linearized_step
+
+        return linearized_step(self, x, u, v, t, **step)
+
     def forward(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor | float | None = None) -> Tensor:
         """dx/dt = f(x) + G (u + v), eq. (44); time-invariant, ``t`` is ignored.
 

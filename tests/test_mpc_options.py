@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 import pytest
 import scipy.optimize
@@ -64,7 +65,7 @@ def test_the_parallel_kernels_equal_the_pytorch_recursions_member_by_member(monk
     # From PARALLEL_FROM members on, with threads to spare, the parallel compilation is the one called.
     monkeypatch.setattr(torch, "get_num_threads", lambda: 2)
     parallel_chosen = kernels._compiled(B) is kernels._PARALLEL
-    assert parallel_chosen == (kernels.numba.config.NUMBA_NUM_THREADS >= 2)
+    assert parallel_chosen == (numba.config.NUMBA_NUM_THREADS >= 2)
     assert kernels._compiled(B - 1) is kernels._SERIAL
     backward, forward = kernels._PARALLEL
     l, K, flags = backward(*arrays[:6], *arrays[6:], m_u, xi, xi, run)

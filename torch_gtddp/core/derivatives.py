@@ -124,6 +124,9 @@ def step_jacobians(
     A (M, n, n), B_u (M, n, m_u), B_v (M, n, m_v) of x_{k+1} = step(x_k, u_k, v_k, t_k);
     with ``with_value`` to (x_{k+1} (M, n), A, B_u, B_v): the stages the chain rule needs
     are most of the step's own (a multiple-shooting nominal's defects come with them).
+    Dynamics with a ``linearized_step(x, u, v, t, *p, integrator=, dt=)`` that returns
+    (x_{k+1}, A, B_u, B_v) have the whole chain computed by it instead, where it does not
+    return None (`QuadrotorDynamics`' numba kernel).
     ``batched``: ``dynamics`` broadcasts over leading dims (`Problem.batched`); with a
     ``time_invariant`` attribute that is True (t ignored) the stage values of all the knots
     are then one direct call instead of a vmapped one.
@@ -133,8 +136,13 @@ def step_jacobians(
         return None
     nodes, weights = _STAGES[integrator]
     rate = dynamics if batched and getattr(dynamics, "time_invariant", False) else vmap(dynamics)
+    whole_step = supplied(dynamics, "linearized_step")
 
     def jacobians(x: Tensor, u: Tensor, v: Tensor, t: Tensor, *p: Tensor) -> tuple[Tensor, ...]:
+        if whole_step is not None:  # the model's own kernel for the whole chain, where it applies
+            done = whole_step(x, u, v, t, *p, integrator=integrator, dt=dt)
+            if done is not None:
+                return done if with_value else done[1:]
         # With every knot of a batch at once the tensors are large (B N n n): each stage is one
         # fused product d k_i = F_x,i (I + c_i dt d k_{i-1}) = F_x,i + c_i dt F_x,i d k_{i-1}
         # and the sum is accumulated in place, where separate sums and scalings were each a

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -57,7 +58,8 @@ def plot_flight(flight: Flight, target: np.ndarray, out_dir: Path, title: str = 
     ax = fig.subplots()
     for r in runs:
         ax.plot(t, error[r], lw=0.8, alpha=0.6, label=f"run {r}")
-    with np.errstate(all="ignore"):
+    with warnings.catch_warnings():  # where every run has crashed the mean is NaN, not an error
+        warnings.simplefilter("ignore", RuntimeWarning)
         ax.plot(t, np.nanmean(error, axis=0), "k", lw=2, label=f"mean over {x.shape[0]} runs")
     ax.set_xlabel("t [s]")
     ax.set_ylabel("position error |p - p_target| [m]")

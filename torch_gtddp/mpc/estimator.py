@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 from torch_gtddp.core.checks import require_positive
-from torch_gtddp.core.derivatives import over_members
+from torch_gtddp.core.derivatives import over_members, supplied
 from torch_gtddp.discrete.discretization import rk4_step
 from torch_gtddp.mpc.task import Task
 
@@ -71,6 +71,7 @@ class DisturbanceEstimator:
         self.alpha = 1.0 - math.exp(-self.interval * options.bandwidth)
         self.estimate = torch.zeros(runs, len(task.disturbance_rows), dtype=dtype, device=device)
         self._disturbed = task.disturbed_dynamics("rates")
+        self._whole_step = supplied(self._disturbed, "linearized_step")
 
     def reset(self, t0: float = 0.0) -> None:
         self.estimate.zero_()
@@ -78,6 +79,11 @@ class DisturbanceEstimator:
     def predict(self, x: Tensor, u: Tensor, t: float) -> Tensor:
         """The model's state (R, n) one interval after x (R, n) under u (R, m_u), v = 0 and the estimate."""
         v = torch.zeros(x.shape[0], self.task.m_v, dtype=x.dtype, device=x.device)
+        if self._whole_step is not None:  # the model's own kernel, where it applies
+            t_knots = torch.full((x.shape[0],), float(t), dtype=x.dtype, device=x.device)
+            done = self._whole_step(x, u, v, t_knots, self.estimate, integrator="rk4", dt=self.interval)
+            if done is not None:
+                return done[0]
         step = over_members(rk4_step(self._disturbed, self.interval), self.estimate, self.task.batched)
         return step(x, u, v, torch.as_tensor(t, dtype=x.dtype, device=x.device))
 

@@ -18,23 +18,11 @@ the others or on the batch size. The tests compare both kernels with the PyTorch
 
 from __future__ import annotations
 
-import os
-
-import numba
 import numpy as np
-import torch
 from numba import njit, prange
 
+from torch_gtddp.core.numba_jit import JIT, compilation, serial_and_parallel
 from torch_gtddp.mpc.threads import PARALLEL_FROM  # below it the serial compilation runs
-
-# Numba's own thread pool rather than OpenMP's: OpenMP's workers spin after each parallel
-# region and starve the PyTorch work between the kernels (a figure-eight step at B = 1 took
-# 142 ms with them spinning, 50 ms without, on 2 shared cores).
-if "NUMBA_THREADING_LAYER" not in os.environ:
-    numba.config.THREADING_LAYER = "workqueue"
-# error_model="numpy": a division by zero (a singular Theta) gives inf or NaN, which the finite
-# flag reports for that member alone, where numba's default would raise for the whole batch.
-JIT = {"cache": True, "error_model": "numpy"}
 
 
 @njit(**JIT)
@@ -273,19 +261,12 @@ def _linear_forward_members(F, d, l, K, dx0, gamma):
     return dx, dc
 
 
-_SERIAL = (njit(**JIT)(_backward_members), njit(**JIT)(_linear_forward_members))
-_PARALLEL = (njit(**JIT, parallel=True)(_backward_members), njit(**JIT, parallel=True)(_linear_forward_members))
+_SERIAL, _PARALLEL = zip(serial_and_parallel(_backward_members), serial_and_parallel(_linear_forward_members))
 
 
 def _compiled(members: int) -> tuple:
-    """The serial compilations for small batches; the parallel ones, on torch's thread count (which
-    `torch_gtddp.mpc.MPCController` sets for its step, `torch_gtddp.mpc.threads`), from
-    `PARALLEL_FROM` members."""
-    threads = min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)
-    if members < PARALLEL_FROM or threads < 2:
-        return _SERIAL
-    numba.set_num_threads(threads)
-    return _PARALLEL
+    """The serial compilations for small batches; the parallel ones from `PARALLEL_FROM` members."""
+    return compilation(_SERIAL, _PARALLEL, members >= PARALLEL_FROM)
 
 
 def backward_pass(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, run):

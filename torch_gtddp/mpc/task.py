@@ -125,7 +125,7 @@ class Task:
 class RateDisturbance(nn.Module):
     """``F(x, u, v, t) + d E``: the dynamics F with a disturbance d (..., n_d) added to the state
     rows ``rows`` as rates. Its Jacobians are F's (d is a known input): F's own are passed on
-    when it has them."""
+    when it has them, and F's ``linearized_step`` with d E as its rate offset."""
 
     def __init__(self, fn: Callable, rows: tuple[int, ...], n: int):
         super().__init__()
@@ -134,7 +134,15 @@ class RateDisturbance(nn.Module):
         own = supplied(fn, "jacobians")
         if own is not None:
             self.jacobians = lambda x, u, v, t, d: own(x, u, v, t)
+        own_step = supplied(fn, "linearized_step")
+        if own_step is not None:  # d moves the stages of a step, as a rate added to F
+            self.linearized_step = lambda x, u, v, t, d, **step: own_step(x, u, v, t, rate_offset=self._rates(d),
+                                                                          **step)
         self.time_invariant = bool(getattr(fn, "time_invariant", False))
+
+    def _rates(self, d: Tensor) -> Tensor:
+        """d E (..., n): the disturbance as rates on the state."""
+        return d @ self.selection.to(dtype=d.dtype, device=d.device)
 
     def forward(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor, d: Tensor) -> Tensor:
         out = self.fn(x, u, v, t)
@@ -183,7 +191,8 @@ class _Dynamics(nn.Module):
     """The task's dynamics on a horizon that starts at ``clock``: ``F(x, u, v, t + clock)``, or with
     the member's disturbance d (its params at ``layout.disturbance``) ``D(x, u, v, t + clock, d)``,
     D the task's `Task.disturbed_dynamics` (F + E d, or the model with its wind input). The
-    Jacobians of F or D are passed on where they have their own, shifted alike."""
+    Jacobians of F or D, and their ``linearized_step``, are passed on where they have their own,
+    shifted alike."""
 
     def __init__(self, fn: Callable, clock: Tensor, layout: _Layout | None, disturbed: Callable | None):
         super().__init__()
@@ -192,10 +201,17 @@ class _Dynamics(nn.Module):
             own = supplied(fn, "jacobians")
             if own is not None:
                 self.jacobians = lambda x, u, v, t, *p: own(x, u, v, t + self.clock)
+            own_step = supplied(fn, "linearized_step")
+            if own_step is not None:
+                self.linearized_step = lambda x, u, v, t, *p, **step: own_step(x, u, v, t + self.clock, **step)
         else:
             own = supplied(disturbed, "jacobians")
             if own is not None:
                 self.jacobians = lambda x, u, v, t, *p: own(x, u, v, t + self.clock, self._disturbance(p))
+            own_step = supplied(disturbed, "linearized_step")
+            if own_step is not None:
+                self.linearized_step = lambda x, u, v, t, *p, **step: own_step(x, u, v, t + self.clock,
+                                                                               self._disturbance(p), **step)
         self.time_invariant = bool(getattr(fn, "time_invariant", False))
 
     def _disturbance(self, p: tuple) -> Tensor:
