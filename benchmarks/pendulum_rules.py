@@ -32,14 +32,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the models' own derivatives), fast (backtracking from gamma = 1 with the "
                              "expected-change stop, the models' own derivatives); default before,fast")
     parser.add_argument("--tol-expected", type=float, default=1e-10, help="the fast rule's tol_expected")
+    parser.add_argument("--kernel", choices=("auto", "numba", "torch"), default="auto",
+                        help="our backward recursion (SolverOptions.kernel): auto (the numba kernel on the CPU), "
+                             "numba or torch")
 
 
 def rule_options(rule: str, args) -> dict:
     """`SolverOptions` fields of a step rule of ``--rules``."""
     if rule in ("before", "paper"):  # the paper's fixed gamma, stopping on tol_cost and tol_control
-        return dict(step_rule="fixed", gamma=args.gamma, tol_expected=0.0)
+        return dict(step_rule="fixed", gamma=args.gamma, tol_expected=0.0, kernel=args.kernel)
     if rule == "fast":  # full steps where the local model agrees, stopping when it predicts no change
-        return dict(step_rule="backtracking", gamma=1.0, tol_expected=args.tol_expected)
+        return dict(step_rule="backtracking", gamma=1.0, tol_expected=args.tol_expected, kernel=args.kernel)
     raise ValueError(f"--rules: expected 'before', 'paper' or 'fast', got {rule!r}")
 
 

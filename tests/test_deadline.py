@@ -188,3 +188,33 @@ def test_the_flight_sweeps_mpc_steps_run_on_the_specs_threads(monkeypatch):
     FlightTask().run(Spec(), [({"path": "hover"}, {}, [0, 1])])
     assert [case.threads for case in flown] == [3]
     assert "threads" not in CASE_FIELDS  # one knob: the spec's own threads
+
+
+def test_a_reset_freezes_what_the_process_holds_and_frees_what_an_earlier_controller_left():
+    import gc
+    import weakref
+
+    class Cycle:  # garbage the collector alone can free: it refers to itself
+        def __init__(self):
+            self.me = self
+
+    try:
+        gc.unfreeze()
+        first = _controller()
+        first.reset(0.0, torch.tensor([[1.0, 0.0]], dtype=F64))
+        assert gc.get_freeze_count() > 1000  # the process's objects, torch's included
+        # A cycle dropped after a freeze, and frozen by a reset without a collection, would stay for
+        # good; the next reset unfreezes and collects first.
+        left = Cycle()
+        gone = weakref.ref(left)
+        del left
+        gc.freeze()
+        assert gone() is not None
+        _controller().reset(0.0, torch.tensor([[1.0, 0.0]], dtype=F64))
+        assert gone() is None
+        # freeze_gc=False leaves the collector alone.
+        gc.unfreeze()
+        _controller(freeze_gc=False).reset(0.0, torch.tensor([[1.0, 0.0]], dtype=F64))
+        assert gc.get_freeze_count() == 0
+    finally:
+        gc.unfreeze()

@@ -11,6 +11,7 @@ FORWARD_PASSES = ("nonlinear", "linearized")
 INTEGRATORS = ("euler", "rk4")
 REGULARIZATIONS = ("remark2", "adaptive")
 ODE_SOLVERS = ("dopri5", "rosenbrock23", "exponential")
+KERNELS = ("auto", "numba", "torch")
 # The formulations `solver.methods.METHODS` registers, by name (tests/test_structure.py checks they agree).
 METHOD_NAMES = ("discrete", "continuous")
 
@@ -93,6 +94,13 @@ class SolverOptions:
             whatever it holds, most of a knot's time at small B, so 10 makes the pendulum's
             recursion about 7x faster at B = 1, for a first compile of about 20 s more per
             function and batch size (inductor's on-disk cache keeps it across processes).
+        kernel: the discrete method's backward recursion: "auto" (the numba kernel of
+            `torch_gtddp.mpc.kernels` on the CPU, for problems without control bounds, where
+            nothing is to be differentiated through the pass and ``compile`` is off; PyTorch
+            otherwise), "numba" or "torch". Both give the same values to rounding; the kernel
+            runs each member's knots as scalar loops, where the PyTorch recursion is a few
+            dozen small batched operations per knot (at B = 1024 on the pendulum, 137 ms of a
+            207 ms iteration).
     """
 
     method: str = "discrete"
@@ -115,6 +123,7 @@ class SolverOptions:
     ode_solver: str = "dopri5"
     compile: bool = False
     compile_chunk: int = 1
+    kernel: str = "auto"
     regularization: str = "remark2"
     mu_min: float = 1e-2
     mu_max: float = 1e10
@@ -134,6 +143,7 @@ class SolverOptions:
         require_choice("step_rule", self.step_rule, STEP_RULES)
         require_choice("regularization", self.regularization, REGULARIZATIONS)
         require_choice("ode_solver", self.ode_solver, ODE_SOLVERS)
+        require_choice("kernel", self.kernel, KERNELS)
         if not isinstance(self.compile, bool):
             raise ValueError(f"compile: expected True or False, got {self.compile!r}")
         require_int("compile_chunk", self.compile_chunk, 1)

@@ -88,13 +88,37 @@ def backward(
     _, grad, hess = _maybe_compiled(cost_expansion, options)(problem.running_cost, x, nominal.u, nominal.v, t, params)
     _, V_x, V_xx = _maybe_compiled(terminal_expansion, options)(problem.terminal_cost, nominal.x[:, -1], params)  # (37)
     B_c = torch.cat([B_u, B_v], dim=-1)
-    policy = backward_pass(
-        A, B_c, grad * problem.dt, hess * problem.dt, V_x, V_xx, problem.m_u, options.xi_u, options.xi_v,
-        damping=damping, fused=options.compile, bounds=step_box(nominal), chunk=options.compile_chunk,
-    )
+    if _on_numba(problem, options, A, B_c, grad, hess, V_x, V_xx):
+        from torch_gtddp.mpc import kernels
+
+        policy = kernels.backward_policy(torch.cat([A, B_c], dim=-1), A.new_zeros(A.shape[:-1]), grad * problem.dt,
+                                         hess * problem.dt, V_x, V_xx, problem.m_u, options.xi_u, options.xi_v,
+                                         damping)
+    else:
+        policy = backward_pass(
+            A, B_c, grad * problem.dt, hess * problem.dt, V_x, V_xx, problem.m_u, options.xi_u, options.xi_v,
+            damping=damping, fused=options.compile, bounds=step_box(nominal), chunk=options.compile_chunk,
+        )
     if options.forward_pass == "linearized":
         policy = dataclasses.replace(policy, linearization=(A, B_c))
     return policy
+
+
+def _on_numba(problem: Problem, options: SolverOptions, *terms: Tensor) -> bool:
+    """Whether the backward recursion runs as the numba kernel (``options.kernel``): "auto" takes it
+    where `torch_gtddp.mpc.rti.uses_numba` does (the CPU, no control bounds), with ``compile``
+    off and no graph or torch.func transform to follow the pass's terms."""
+    if options.kernel == "torch" or (options.kernel == "auto" and options.compile):
+        return False
+    from torch_gtddp.mpc.rti import uses_numba
+
+    if not uses_numba(options.kernel, problem, options):
+        return False
+    traced = any(t.requires_grad or torch._C._functorch.is_functorch_wrapped_tensor(t) for t in terms)
+    if traced and options.kernel == "numba":
+        raise ValueError("kernel: 'numba' cannot run a backward pass that is to be differentiated; "
+                         "use kernel='torch' (or 'auto')")
+    return not traced
 
 
 def forward(

@@ -34,6 +34,7 @@ from the next step on. Without it every plan is flown, so that a run depends on 
 from __future__ import annotations
 
 import dataclasses
+import gc
 import math
 import time
 
@@ -175,6 +176,12 @@ class MPCController:
         x = self._states(x)
         with held_threads(self.threads, self._numba_pool):
             self._reset(t0, x)
+        if self.options.freeze_gc:
+            # The collector's full passes skip what is frozen. Unfrozen and collected first, so that
+            # what an earlier controller left behind (its cycles) is freed, not kept for good.
+            gc.unfreeze()
+            gc.collect()
+            gc.freeze()
 
     def control(self, t: float, x: Tensor) -> Tensor:
         """The controls u (R, m_u) at time ``t`` for the measured states ``x`` (R, n)."""
@@ -383,7 +390,8 @@ class MPCController:
         diverged, or whose returned trajectory has knots without one (`SolveResult.no_saddle_knots`,
         the game's own, without the adaptive regularisation), is solved again as DDP (`_ddp_solve`).
         Returns as `_real_time_iterations`."""
-        problem, options = self.horizon.problem, self.options.solver
+        problem = self.horizon.problem
+        options = dataclasses.replace(self.options.solver, kernel=self.options.kernel)  # one knob for both recursions
         if iterations is not None:
             options = dataclasses.replace(options, max_iter=iterations)
         if first or self._result is None:

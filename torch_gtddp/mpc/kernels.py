@@ -19,9 +19,12 @@ the others or on the batch size. The tests compare both kernels with the PyTorch
 from __future__ import annotations
 
 import numpy as np
+import torch
 from numba import njit, prange
+from torch import Tensor
 
 from torch_gtddp.core.numba_jit import JIT, compilation, serial_and_parallel
+from torch_gtddp.core.trajectory import Policy
 from torch_gtddp.mpc.threads import PARALLEL_FROM  # below it the serial compilation runs
 
 
@@ -277,3 +280,24 @@ def backward_pass(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, run):
 def linear_forward(F, d, l, K, dx0, gamma):
     """The linearised step of every member (see `_linear_forward_members`)."""
     return _compiled(F.shape[0])[1](F, d, l, K, dx0, gamma)
+
+
+def backward_policy(F: Tensor, defects: Tensor, cost_grad: Tensor, cost_hess: Tensor, V_x: Tensor, V_xx: Tensor,
+                    m_u: int, xi_u: float, xi_v: float, damping: tuple[Tensor, Tensor] | None) -> Policy:
+    """The backward pass of every member as a `Policy`, from CPU tensors: F (B, N, n, n+m),
+    defects (B, N, n), cost_grad (B, N, n+m), cost_hess (B, N, n+m, n+m), V_x (B, n),
+    V_xx (B, n, n), ``damping`` (mu_u, mu_v) (B,) or None (see `_backward_members`)."""
+    B = F.shape[0]
+    zeros = torch.zeros(B, dtype=F.dtype)
+    mu_u, mu_v = (zeros, zeros) if damping is None else (d.to(F.dtype).cpu() for d in damping)
+    arrays = (as_numpy(a) for a in (F, defects, cost_grad, cost_hess, V_x, V_xx, mu_u, mu_v))
+    l, K, flags = backward_pass(*arrays, m_u, xi_u, xi_v, np.ones(B, dtype=bool))
+    flags = torch.from_numpy(flags)
+    counts = flags[:, :3].round().long()
+    return Policy(torch.from_numpy(l), torch.from_numpy(K), flags[:, 3], counts[:, 0], counts[:, 1], counts[:, 2],
+                  flags[:, 4] > 0, stats={})
+
+
+def as_numpy(t: Tensor) -> np.ndarray:
+    """``t`` as the numpy array the kernels take (a view where it can be)."""
+    return t.detach().cpu().numpy()

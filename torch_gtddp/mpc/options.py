@@ -5,9 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from torch_gtddp.core.checks import require_choice, require_int, require_positive
-from torch_gtddp.core.options import SolverOptions
+from torch_gtddp.core.options import KERNELS, SolverOptions
 from torch_gtddp.mpc.estimator import EstimatorOptions
-from torch_gtddp.mpc.rti import KERNELS
 from torch_gtddp.mpc.wind_estimator import WindEstimatorOptions
 
 TAILS = ("reference", "hold")
@@ -50,6 +49,12 @@ class MPCOptions:
             late; the flight then depends on the machine's speed). None: the steps are timed
             against the control period (1000 dt) and the misses counted, but the new plan is
             flown even when late, so that a flight depends on its seed and start only.
+        freeze_gc: after each `MPCController.reset` (its first solve), collect and then move every
+            object the process holds into Python's permanent generation (``gc.freeze``), so
+            that the collector's full passes, which come every few hundred steps, no longer scan
+            them (some 390 000 objects in a flight's process: a 170 ms step on the 2-core
+            machine). Objects made later are collected as before; the next reset unfreezes and
+            collects first (about 0.13 s). False leaves the collector alone.
     """
 
     horizon: float = 1.0
@@ -63,6 +68,7 @@ class MPCOptions:
                                           regularization="adaptive", max_iter=30)
     threads: int | None = None
     deadline_ms: float | None = None
+    freeze_gc: bool = True
 
     def __post_init__(self) -> None:
         require_positive("horizon", self.horizon)
@@ -79,5 +85,7 @@ class MPCOptions:
             require_int("threads", self.threads, 1)
         if self.deadline_ms is not None:
             require_positive("deadline_ms", self.deadline_ms)
+        if not isinstance(self.freeze_gc, bool):
+            raise ValueError(f"freeze_gc: expected True or False, got {self.freeze_gc!r}")
         if not isinstance(self.solver, SolverOptions):
             raise ValueError(f"solver: expected SolverOptions, got {type(self.solver).__name__}")

@@ -47,8 +47,6 @@ from torch_gtddp.discrete.compiled import compiled
 from torch_gtddp.discrete.discretization import STEP_MAPS
 from torch_gtddp.discrete.forward import linear_rollout
 
-KERNELS = ("auto", "numba", "torch")
-
 
 @dataclass(frozen=True)
 class Linearization:
@@ -132,10 +130,6 @@ def without_maximiser(linearization: Linearization, n: int, m_u: int) -> Lineari
                          lin.V_xx)
 
 
-def _numpy(t: Tensor):
-    return t.detach().cpu().numpy()
-
-
 def backward(
     problem: Problem,
     nominal: Trajectory,
@@ -156,18 +150,9 @@ def backward(
         return dataclasses.replace(policy, linearization=(lin.F, lin.defects))
     from torch_gtddp.mpc import kernels
 
-    B = lin.F.shape[0]
-    zeros = torch.zeros(B, dtype=lin.F.dtype)
-    mu_u, mu_v = (zeros, zeros) if damping is None else (d.to(lin.F.dtype).cpu() for d in damping)
-    l, K, flags = kernels.backward_pass(
-        _numpy(lin.F), _numpy(lin.defects), _numpy(lin.cost_grad), _numpy(lin.cost_hess), _numpy(lin.V_x),
-        _numpy(lin.V_xx), _numpy(mu_u), _numpy(mu_v), m_u, options.xi_u, options.xi_v,
-        torch.ones(B, dtype=torch.bool).numpy(),
-    )
-    flags = torch.from_numpy(flags)
-    counts = flags[:, :3].round().long()
-    return Policy(torch.from_numpy(l), torch.from_numpy(K), flags[:, 3], counts[:, 0], counts[:, 1], counts[:, 2],
-                  flags[:, 4] > 0, stats={}, linearization=(lin.F, lin.defects))
+    policy = kernels.backward_policy(lin.F, lin.defects, lin.cost_grad, lin.cost_hess, lin.V_x, lin.V_xx, m_u,
+                                     options.xi_u, options.xi_v, damping)
+    return dataclasses.replace(policy, linearization=(lin.F, lin.defects))
 
 
 def advance(nominal: Trajectory, policy: Policy, dx0: Tensor, gamma: float, numba: bool) -> Trajectory:
@@ -179,8 +164,8 @@ def advance(nominal: Trajectory, policy: Policy, dx0: Tensor, gamma: float, numb
     if numba:
         from torch_gtddp.mpc import kernels
 
-        dx, dc = (torch.from_numpy(a) for a in kernels.linear_forward(
-            _numpy(F), _numpy(defects), _numpy(policy.l), _numpy(policy.K), _numpy(dx0), float(gamma)))
+        arrays = (kernels.as_numpy(a) for a in (F, defects, policy.l, policy.K, dx0))
+        dx, dc = (torch.from_numpy(a) for a in kernels.linear_forward(*arrays, float(gamma)))
     else:
         box = step_box(nominal)
         dx, dc = linear_rollout(F[..., :n], F[..., n:], policy.l, policy.K, dx0, gamma, defects, box)
