@@ -4,7 +4,7 @@ A receding-horizon step linearises the step map at every knot of its horizon. Bu
 torch operations, the rate and the closed-form F_x of `quadrotor_jacobians` at each of RK4's
 four stages, chained through the stages, are some 600 small tensor operations per step: at
 B = 1 (100 knots of 16 states) their per-call overhead, not their arithmetic, takes about
-4 ms of a 9 ms step. Here each knot is one pass of scalar loops: the rate and F_x of
+5 ms of a 10 ms step. Here each knot is one pass of scalar loops: the rate and F_x of
 eq. (44) at a stage, and the chain rule dk_i = F_x(x_i) (I + c_i dt dk_{i-1}) + [0, G, G_v]
 through the stages, with F_x's zero entries skipped (about 60 of its 256 are not zero).
 
@@ -31,7 +31,7 @@ if TYPE_CHECKING:  # models/quadrotor.py imports this module where its linearize
 
 STATE_DIM = 16
 # From this many knots the kernel runs over them in parallel (where the caller has threads):
-# a B = 1 horizon of 100 knots takes about 0.2 ms serially, less than a pool's wake-up.
+# a B = 1 horizon of 100 knots takes about 0.3 ms serially, little more than a pool's wake-up.
 PARALLEL_KNOTS = 1024
 BLOCK = 64  # knots per block of the kernel's (parallel) loop
 # The stages of the explicit Runge-Kutta maps the kernel knows (torch_gtddp.core.derivatives' _STAGES).
@@ -44,7 +44,8 @@ def _rate_and_jacobian(x, s, offset, knot, scalars, mixer, G, k, F, wrench):
     """k (16,) = f(x) + G s + offset[knot] and F (16, 16) = df/dx at x (16,); s (4,) is u + v.
 
     scalars: (mass, gravity, I_x, I_y, I_z, motor_gain, hover speed); mixer (4, 4): w^2 ->
-    (thrust, moments); G (16, 4). F must come in zero where this does not write.
+    (thrust, moments); G (16, 4); wrench (4,) scratch. F must come in zero where this does not
+    write (every call writes the same entries).
     """
     mass, gravity, I_x, I_y, I_z = scalars[0], scalars[1], scalars[2], scalars[3], scalars[4]
     k_m, w_h = scalars[5], scalars[6]
@@ -203,7 +204,7 @@ def linearized_step(model: QuadrotorDynamics, x: Tensor, u: Tensor, v: Tensor, t
     tensors = (x, u, v) if rate_offset is None else (x, u, v, rate_offset)
     if (integrator not in NODES or type(model).drift is not QuadrotorDynamics.drift
             or type(model).forward is not QuadrotorDynamics.forward
-            or x.ndim != 2 or x.dtype not in (torch.float32, torch.float64)
+            or x.ndim != 2 or v.shape[-1] > 4 or x.dtype not in (torch.float32, torch.float64)
             or any(a.device.type != "cpu" or a.requires_grad or torch._C._functorch.is_functorch_wrapped_tensor(a)
                    for a in tensors)):
         return None

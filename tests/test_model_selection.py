@@ -80,13 +80,18 @@ def losses(selection) -> dict:
     return {r.candidate.family: r.validation_loss for r in selection.results}
 
 
+def ranked_first(selection):
+    """The candidate of the lowest (multi-step, one-step) validation losses, computed here from the table."""
+    return min(selection.results, key=lambda r: (r.validation_multi_step, r.validation_one_step))
+
+
 def test_the_head_family_wins_where_the_truth_is_linear_in_its_features():
     model, report, selection = select(flights(rotor_drag))
     loss = losses(selection)
     # The network on top may take up the central differences' own small errors, never the drag.
     assert selection.chosen_candidate.family in ("head", "head+network")
     assert loss["head"] < loss["network"] and loss["head"] <= 1.25 * min(loss.values())
-    assert selection.results[selection.chosen].validation_loss == min(loss.values())
+    assert selection.results[selection.chosen] is ranked_first(selection)
     # The head represents the drag: its correction climbing at 0.1 m/s from hover is that drag.
     state, zero = model.analytic.hover_state()[None].clone(), torch.zeros(1, 4, dtype=torch.float64)
     state[0, 8] = 0.1
@@ -100,9 +105,11 @@ def test_a_network_wins_where_the_truth_is_nonlinear_in_what_the_head_cannot_see
     loss = losses(selection)
     assert selection.chosen_candidate.family != "head"
     assert min(loss["network"], loss["head+network"]) < 0.85 * loss["head"]
-    # The kept model is the table's lowest, and its report is that candidate's.
-    assert selection.results[selection.chosen].validation_loss == min(loss.values())
-    assert report.validation_loss[report.best_epoch] == min(loss.values())
+    # The kept model is the table's first by multi-step (then one-step) loss, and its report is that candidate's.
+    kept = selection.results[selection.chosen]
+    assert kept is ranked_first(selection)
+    assert report.validation_rollout[report.best_epoch] == kept.validation_multi_step
+    assert report.validation_loss[report.best_epoch] == kept.validation_loss
 
 
 def test_a_time_limit_plans_fewer_epochs_and_says_so():
@@ -161,3 +168,28 @@ def test_hidden_sizes_and_family_force_one_candidate(csv_logs, tmp_path, capsys)
     model, metadata = load_checkpoint(out)
     assert model.linear_head is None
     assert metadata["training"]["family"] == "network 4" and metadata["training"]["model_selection"]["forced"]
+
+
+def test_candidates_rank_by_their_multi_step_loss_then_their_one_step_loss():
+    from types import SimpleNamespace
+
+    # (one-step, multi-step) per candidate: the network fits the accelerations best but rolls
+    # out worst; the two heads+networks tie on multi-step and the one-step decides between them.
+    terms = {"head": (0.014, 0.0007), "network 16": (0.008, 0.005), "head+network 16": (0.010, 0.0007),
+             "head+network 32": (0.009, 0.0007)}
+    candidates = (Candidate("head"), Candidate("network", (16,)), Candidate("head+network", (16,)),
+                  Candidate("head+network", (32,)))
+
+    def fit(config, options):
+        label = next(c.label for c in candidates if c.config(DEFAULT_MODEL_CONFIG) == config)
+        one, multi = terms[label]
+        report = SimpleNamespace(best_epoch=0, validation_loss=(one + 0.1 * multi,), validation_one_step=(one,),
+                                 validation_rollout=(multi,), epochs_run=1, epochs_planned=1, cut_by_time_limit=False)
+        return label, report
+
+    model, _, selection = select_model(candidates, fit, DEFAULT_MODEL_CONFIG, OPTIONS, 0.0)
+    assert model == "head+network 32" and selection.chosen_candidate.label == "head+network 32"
+    assert "multi-step" in selection.choice_line()
+    # Without multi-step windows every multi-step term is 0: the one-step loss ranks alone.
+    terms.update({label: (one, 0.0) for label, (one, _) in terms.items()})
+    assert select_model(candidates, fit, DEFAULT_MODEL_CONFIG, OPTIONS, 0.0)[0] == "network 16"

@@ -1,4 +1,4 @@
-"""Which learned model to keep: the candidate families fitted in turn, the lowest validation loss kept.
+"""Which learned model to keep: the candidate families fitted in turn, the lowest validation multi-step loss kept.
 
 The families (`FAMILIES`), on the same features, targets and normalisation, so their losses
 compare:
@@ -8,13 +8,19 @@ compare:
 * ``network``: a network alone (no linear head), trained by `training.fit.optimise`;
 * ``head+network``: the fitted head with a network trained on what it leaves.
 
-The networks come in the widths of `GRID_SIZES`. The validation loss is the one training
-selects its epochs by: one-step plus ``rollout_weight`` times the multi-step loss, on the
-validation flights (`training.dataset.split_flights`: a seeded share of whole flights, held
-out of the training flights; the test flights stay out of both). The candidate with the
-lowest wins, the earlier one on a tie (the cheaper and simpler: the head comes first, then
-the networks by size); it is kept as fitted, not refitted on the validation flights, whose
-loss chose its epoch.
+The networks come in the widths of `GRID_SIZES`. Each candidate's epoch is the one with the
+lowest validation loss, the loss training uses (one-step plus ``rollout_weight`` times the
+multi-step loss), on the validation flights (`training.dataset.split_flights`: a seeded share
+of whole flights, held out of the training flights; the test flights stay out of both). The
+candidates are ranked by that epoch's multi-step term alone, the error of the model's own
+rollouts over the training windows (what a receding-horizon controller asks of it), and by
+the one-step term where it ties (without multi-step windows every candidate's is 0). A
+candidate that fits the one-step accelerations better can still predict worse over a horizon:
+on the flights of another distribution than the training's, the head's rollouts were 12x
+closer to the flights than the best-fitting network's (docs/results_flight_logs.md). The
+earlier candidate wins a tie (the cheaper and simpler: the head comes first, then the networks
+by size); the winner is kept as fitted, not refitted on the validation flights, whose loss
+chose its epoch.
 
 The time budget: the head goes first (it costs the least and always fits); each network then
 gets an equal share of what is left of the budget when it starts (`TrainingOptions.time_limit_s`
@@ -169,14 +175,15 @@ class Selection:
         kept = self.results[self.chosen]
         if len(self.results) == 1:
             return f"model: {kept.candidate.label}, as asked (validation loss {kept.validation_loss:.4g})"
-        return (f"chosen: {kept.candidate.label}, the lowest validation loss ({kept.validation_loss:.4g}) of "
-                f"{len(self.results)} candidates; kept as fitted")  # fmt: skip
+        return (f"chosen: {kept.candidate.label}, the lowest validation multi-step loss "
+                f"({kept.validation_multi_step:.4g}) of {len(self.results)} candidates; kept as fitted")  # fmt: skip
 
     def lines(self) -> tuple[str, ...]:
         return (TABLE_HEADER, *(r.row() for r in self.results), self.choice_line())
 
     def to_dict(self) -> dict:
-        return {"rule": "lowest validation loss (one-step + rollout_weight x multi-step) on the validation flights; "
+        return {"rule": "lowest validation multi-step loss on the validation flights (then the one-step loss); "
+                        "each candidate at its epoch of lowest one-step + rollout_weight x multi-step; "
                         "the earlier candidate on a tie; kept as fitted",
                 "budget_s": self.budget_s, "forced": self.forced, "chosen": self.chosen,
                 "chosen_label": self.chosen_candidate.label, "candidates": [r.to_dict() for r in self.results]}
@@ -190,7 +197,8 @@ def select_model(
     budget_s: float = DEFAULT_BUDGET_S,
     on_result: Callable[[CandidateResult], None] | None = None,
 ):
-    """Fit each candidate in turn within the budget and keep the one with the lowest validation loss.
+    """Fit each candidate in turn within the budget and keep the one with the lowest validation
+    multi-step loss (then one-step loss; see the module docstring).
 
     Args:
         candidates: from `candidate_grid`, in the order to fit them.
@@ -237,7 +245,10 @@ def select_model(
     return kept_model, kept_report, Selection(tuple(results), kept, float(budget_s), forced)
 
 
-def _score(result: CandidateResult) -> float:
-    """The validation loss to rank by; a candidate whose loss could not be computed ranks last."""
-    loss = result.validation_loss
-    return loss if loss is not None and math.isfinite(loss) else math.inf
+def _score(result: CandidateResult) -> tuple[float, float]:
+    """(multi-step, one-step) validation losses to rank by; a candidate whose loss could not be
+    computed ranks last."""
+    terms = (result.validation_multi_step, result.validation_one_step)
+    if any(term is None or not math.isfinite(term) for term in terms):
+        return (math.inf, math.inf)
+    return terms

@@ -7,8 +7,8 @@ a normalised thrust command): the translational model, on top of a thrust map id
 from the logs (`training.thrust_map`); ``--vehicle-description`` or the flags ``--mass``,
 ``--command``, ``--pwm-range``, ``--thrust-map`` say what the command is. The model is chosen
 by validation (`training.selection`): the closed-form linear head, a network, and the head with
-a network on top, in two sizes, fitted within ``--budget`` seconds, the lowest validation loss
-kept; ``--family`` or ``--hidden-sizes`` fit one family only. What is learned is
+a network on top, in two sizes, fitted within ``--budget`` seconds, the lowest validation
+multi-step (rollout) loss kept; ``--family`` or ``--hidden-sizes`` fit one family only. What is learned is
 printed as soon as it is known (the clock, the thrust map and its candidate forms); the model
 is saved as soon as it is trained, and the held-out flights are scored after, as ``evaluate``
 would, so a failing evaluation never loses it.
@@ -37,7 +37,7 @@ def register(commands) -> None:
         help="train a learned quadrotor model on flight logs (ours, PX4 ULog, or any CSV through a mapping)",
         description="Split the logs by flight into train / validation / test, fit the candidate models (the "
         "linear head in closed form, networks by one-step plus multi-step loss and AdamW) within a time budget, "
-        "keep the one with the lowest validation loss, write the checkpoint and a loss-curve PNG beside it, "
+        "keep the one with the lowest validation multi-step loss, write the checkpoint and a loss-curve PNG beside it, "
         "and print the candidate table and the held-out flights' evaluation table.",
     )
     p.add_argument("--logs", required=True, nargs="+", help="flight logs: folders or files (.npz, .csv, .ulg)")
@@ -70,7 +70,7 @@ def register(commands) -> None:
     p.add_argument("--adversary", default="control", help="where v acts: control (default) | wind (needs --wind-input)")
     p.add_argument("--family", choices=FAMILIES, default=None,
                    help="fit this family only: the linear head alone (closed form), a network alone, or the head "
-                   "with a network on top (default: every family, the lowest validation loss kept)")
+                   "with a network on top (default: every family, the lowest validation multi-step loss kept)")
     p.add_argument("--hidden-sizes", type=int, nargs="+", default=None, metavar="N",
                    help="fit this width only: the network's hidden layers (on top of the linear head unless "
                    f"--family network); 0 for the head alone (default: {' and '.join(map(grid_label, GRID_SIZES))})")
@@ -330,5 +330,5 @@ def selection_header(pieces, candidates, options, budget: float) -> str:
                           seed=options.seed)  # fmt: skip
     names = ", ".join(Path(pieces[i].source).name for i in split.validation)
     limit = f"within a budget of {budget:g} s" if budget else "without a time budget"
-    return (f"fitting {len(candidates)} candidate model(s) {limit}, scored by the validation loss on "
+    return (f"fitting {len(candidates)} candidate model(s) {limit}, ranked by the validation multi-step loss on "
             f"{len(split.validation)} held-out flight(s) ({names}):")

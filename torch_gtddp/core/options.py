@@ -100,7 +100,8 @@ class SolverOptions:
             otherwise), "numba" or "torch". Both give the same values to rounding; the kernel
             runs each member's knots as scalar loops, where the PyTorch recursion is a few
             dozen small batched operations per knot (at B = 1024 on the pendulum, 137 ms of a
-            207 ms iteration).
+            207 ms iteration). Its first call compiles it, about 15 s once per installation and
+            dtype (numba keeps the machine code on disk).
     """
 
     method: str = "discrete"
