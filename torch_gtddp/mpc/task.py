@@ -145,8 +145,7 @@ class RateDisturbance(nn.Module):
         return d @ self.selection.to(dtype=d.dtype, device=d.device)
 
     def forward(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor, d: Tensor) -> Tensor:
-        out = self.fn(x, u, v, t)
-        return out + d @ self.selection.to(dtype=out.dtype, device=out.device)
+        return self.fn(x, u, v, t) + self._rates(d)
 
 
 class AnyTime(nn.Module):
