@@ -1,7 +1,7 @@
 """Where one receding-horizon step's time goes: the figure-eight step of `mpc_latency.py`, part by part.
 
     python benchmarks/mpc_step_profile.py [--out out/benchmark] [--runs 1] [--steps 300]
-        [--paths kernel,torch] [--overwrite]
+        [--paths kernel,torch] [--model analytic|MODEL.pt] [--overwrite]
 
 Each part is timed by wrapping the function the step calls for it (perf_counter around each
 call, about a microsecond a call): the step map's value and Jacobians at the horizon's knots,
@@ -11,9 +11,10 @@ latency less these (Python glue, the saddle test, the damping update, the feedba
 Figures are the mean per step over ``--steps`` steps after ``--warmup``; the median latency
 is printed beside them.
 
-Paths: "kernel" is the default (the quadrotor's step map and Jacobians in one numba kernel,
-models/quadrotor_step.py); "torch" runs the chain rule through RK4's stages in PyTorch, from
-the model's closed-form F_x, as every model without such a kernel does.
+Paths: "kernel" is the default (the step map and its Jacobians in one numba kernel:
+models/quadrotor_step.py for the analytic quadrotor, training/learned_step.py for a learned
+checkpoint given with ``--model``); "torch" runs the chain rule through RK4's stages in
+PyTorch, from the model's closed-form F_x, as every model without such a kernel does.
 """
 
 from __future__ import annotations
@@ -39,6 +40,8 @@ from torch_gtddp.models.vehicles import vehicle_params  # noqa: E402
 from torch_gtddp.mpc import EstimatorOptions, MPCController, MPCOptions, controller, rti  # noqa: E402
 from torch_gtddp.mpc.estimator import DisturbanceEstimator  # noqa: E402
 from torch_gtddp.mpc.target import SteadyTarget  # noqa: E402
+from torch_gtddp.training.checkpoint import load_model  # noqa: E402
+from torch_gtddp.training.model import LearnedQuadrotorDynamics  # noqa: E402
 
 PARTS = ("step map", "cost expansions", "backward pass", "forward step", "estimate", "target", "shift", "rest")
 
@@ -64,11 +67,12 @@ def timed(spent: dict, part: str, fn):
     return wrapper
 
 
-def profile(path: str, runs: int, steps: int, warmup: int) -> dict:
+def profile(path: str, runs: int, steps: int, warmup: int, model: str = "analytic") -> dict:
     spent: dict[str, float] = defaultdict(float)
     with ExitStack() as stack:
         if path == "torch":
-            stack.enter_context(patched(QuadrotorDynamics, "linearized_step", lambda self, *a, **k: None))
+            for owner in (QuadrotorDynamics, LearnedQuadrotorDynamics):
+                stack.enter_context(patched(owner, "linearized_step", lambda self, *a, **k: None))
         chain_of = rti.step_jacobians
         stack.enter_context(patched(rti, "step_jacobians",
                                     lambda *a, **k: timed(spent, "step map", chain_of(*a, **k))))
@@ -77,7 +81,8 @@ def profile(path: str, runs: int, steps: int, warmup: int) -> dict:
                                   (controller, "advance", "forward step"), (DisturbanceEstimator, "update", "estimate"),
                                   (SteadyTarget, "update", "target"), (MPCController, "_shift", "shift")):
             stack.enter_context(patched(owner, name, timed(spent, part, getattr(owner, name))))
-        task = figure8_task(duration=(warmup + steps) * DT + 1.1, dt=DT, vehicle=VEHICLE)
+        learned = None if model == "analytic" else load_model(model)
+        task = figure8_task(duration=(warmup + steps) * DT + 1.1, dt=DT, vehicle=VEHICLE, model=learned)
         mpc = MPCController(task, MPCOptions(horizon=1.0, iterations=1, estimator=EstimatorOptions()), runs=runs)
         plant = rk4_step(QuadrotorDynamics(vehicle_params(VEHICLE)), DT)
         x = task.reference(torch.zeros(1, dtype=torch.float64))[0].expand(runs, 16).clone()
@@ -91,7 +96,7 @@ def profile(path: str, runs: int, steps: int, warmup: int) -> dict:
     latency = np.asarray(mpc.latency_ms[warmup:])
     parts = {part: 1e3 * spent[part] / steps for part in PARTS[:-1]}
     parts["rest"] = float(latency.mean()) - sum(parts.values())
-    return {"path": path, "runs": runs, "steps": steps, "mean_ms": float(latency.mean()),
+    return {"path": path, "model": model, "runs": runs, "steps": steps, "mean_ms": float(latency.mean()),
             "median_ms": float(np.median(latency)), "parts_ms": parts}
 
 
@@ -103,6 +108,7 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=300, help="timed steps")
     parser.add_argument("--warmup", type=int, default=10, help="untimed steps first")
     parser.add_argument("--paths", default="kernel,torch", help="kernel and/or torch")
+    parser.add_argument("--model", default="analytic", help="plan on the analytic model or a learned checkpoint")
     args = parser.parse_args(argv)
     paths = args.paths.split(",")
     for path in paths:
@@ -116,7 +122,7 @@ def main(argv=None) -> int:
     record = {"machine": machine_info(torch.device("cpu")), "load_average_start": load_average(), "cases": [],
               "settings": vars(args)}
     for path in paths:
-        record["cases"].append(profile(path, args.runs, args.steps, args.warmup))
+        record["cases"].append(profile(path, args.runs, args.steps, args.warmup, args.model))
         write_json(out, record)
     record["load_average_end"] = load_average()
     write_json(out, record)
@@ -124,7 +130,7 @@ def main(argv=None) -> int:
     rows = [[part] + [f"{case['parts_ms'][part]:.3f}" for case in record["cases"]] for part in PARTS]
     rows.append(["step, mean"] + [f"{case['mean_ms']:.3f}" for case in record["cases"]])
     rows.append(["step, median"] + [f"{case['median_ms']:.3f}" for case in record["cases"]])
-    print(f"B = {args.runs}, H = 1 s (100 knots), one iteration, {args.steps} steps")
+    print(f"{Path(args.model).name}, B = {args.runs}, H = 1 s (100 knots), one iteration, {args.steps} steps")
     print(table(header, rows))
     print(f"\nwrote {out}")
     return 0

@@ -32,12 +32,20 @@ class WithoutAdversary(nn.Module):
         own = getattr(model, "jacobians", None)
         if callable(own):  # the model's own Jacobians, F_v empty
             self.jacobians = lambda x, u, v, t, *p: own(x, u, self._zeros(u), t)[:2] + (v.new_zeros(*x.shape, 0),)
+        own_step = getattr(model, "linearized_step", None)
+        if callable(own_step):  # the model's own step kernel, B_v empty
+            self.linearized_step = lambda x, u, v, t, *p, **step: _without_v(own_step(x, u, self._zeros(u), t, **step))
 
     def _zeros(self, u: Tensor) -> Tensor:
         return torch.zeros(*u.shape[:-1], self.model_m_v, dtype=u.dtype, device=u.device)
 
     def forward(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor) -> Tensor:
         return self.model(x, u, self._zeros(u), t)
+
+
+def _without_v(linearized: tuple | None) -> tuple | None:
+    """(x_next, A, B_u, B_v) with B_v's columns dropped (None stays None)."""
+    return None if linearized is None else (*linearized[:3], linearized[3][..., :0])
 
 
 class WindInputDynamics(nn.Module):
@@ -54,6 +62,8 @@ class WindInputDynamics(nn.Module):
         self.time_invariant = bool(getattr(model, "time_invariant", False))
         if not callable(getattr(model, "input_jacobians", None)):  # then torch.func differentiates G
             self.jacobians = None
+        if callable(getattr(model, "input_linearized_step", None)):
+            self.linearized_step = self._linearized_step  # a learned model's step kernel
 
     def _inputs(self, u: Tensor, v: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
         """What reaches the model: the input u_in and the wind."""
@@ -64,6 +74,26 @@ class WindInputDynamics(nn.Module):
 
     def forward(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor, w: Tensor) -> Tensor:
         return self.model.state_derivative(x, *self._inputs(u, v, w))
+
+    def _linearized_step(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor, w: Tensor, **step) -> tuple | None:
+        """The step of G at the wind w (M, 3) and its Jacobians, in the learned model's kernel
+        (its ``input_linearized_step``), or None where the torch path must run."""
+        step_of = self.model.input_linearized_step
+        if not self.adversary:
+            return step_of(x, u, v, self._inputs(u, v, w)[1], "none", **step)
+        if self.kind == "wind":
+            return step_of(x, u, v, w, "wind", **step)
+        return step_of(x, u, v, self.model.wind.to(w.dtype) + w, "input", **step)
+
+    def wind_step(self, x: Tensor, u: Tensor, w: Tensor, *, dt: float) -> tuple[Tensor, Tensor] | None:
+        """The RK4 step of length dt of G(x, u, 0, t, w) from x (M, 16) under u (M, 4) and the wind
+        w (M, 3), and its Jacobian in w (M, 16, 3), in a learned model's step kernel; None where
+        there is none (a wind estimate then differentiates the step itself)."""
+        if not callable(getattr(self, "linearized_step", None)):
+            return None
+        base = self.model.wind if self.kind == "control" else torch.zeros_like(self.model.wind)
+        done = self.model.input_linearized_step(x, u, w, base, "wind", integrator="rk4", dt=dt)
+        return None if done is None else (done[0], done[3])
 
     def jacobians(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor, w: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """F_x, F_u, F_v of G at the wind w, from the model's own ``input_jacobians`` (by x, by the

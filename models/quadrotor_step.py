@@ -202,21 +202,35 @@ def linearized_step(model: QuadrotorDynamics, x: Tensor, u: Tensor, v: Tensor, t
     from torch_gtddp.models.quadrotor import QuadrotorDynamics
 
     tensors = (x, u, v) if rate_offset is None else (x, u, v, rate_offset)
-    if (integrator not in NODES or type(model).drift is not QuadrotorDynamics.drift
-            or type(model).forward is not QuadrotorDynamics.forward
-            or x.ndim != 2 or v.shape[-1] > 4 or x.dtype not in (torch.float32, torch.float64)
-            or any(a.device.type != "cpu" or a.requires_grad or torch._C._functorch.is_functorch_wrapped_tensor(a)
-                   for a in tensors)):
+    if (type(model).drift is not QuadrotorDynamics.drift or type(model).forward is not QuadrotorDynamics.forward
+            or v.shape[-1] > 4 or not kernel_takes(tensors, integrator)):
         return None
-    p = model.params
-    scalars = np.array([p.mass, p.gravity, p.inertia_xx, p.inertia_yy, p.inertia_zz, p.motor_gain,
-                        p.hover_motor_speed])
-    mixer = np.array(model._mixer)
-    G = np.array(model._constant_values["input_matrix"])
     M = x.shape[0]
     offset = torch.zeros_like(x) if rate_offset is None else rate_offset.expand_as(x)
     arrays = [_array(a, x.dtype) for a in (x, u.expand(M, 4), v.expand(M, v.shape[-1]), offset)]
-    return tuple(torch.from_numpy(a) for a in linearize_knots(*arrays, scalars, mixer, G, dt, integrator))
+    return tuple(torch.from_numpy(a) for a in linearize_knots(*arrays, *kernel_constants(model), dt, integrator))
+
+
+def kernel_takes(tensors: tuple[Tensor, ...], integrator: str) -> bool:
+    """Whether a kernel may stand in for the torch step: a step it knows, knots (M, n) first among
+    ``tensors``, float32 or float64 on the CPU, and no graph or torch.func transform to follow."""
+    x = tensors[0]
+    return (integrator in NODES and x.ndim == 2 and x.dtype in (torch.float32, torch.float64)
+            and not any(a.device.type != "cpu" or a.requires_grad or torch._C._functorch.is_functorch_wrapped_tensor(a)
+                        for a in tensors))
+
+
+def kernel_constants(model: QuadrotorDynamics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``_rate_and_jacobian``'s constants of ``model``: the scalars (7,), the mixer (4, 4) and G (16, 4),
+    float64, built at the first call and kept on the model (its parameters are fixed at construction)."""
+    constants = getattr(model, "_kernel_constants", None)
+    if constants is None:
+        p = model.params
+        scalars = np.array([p.mass, p.gravity, p.inertia_xx, p.inertia_yy, p.inertia_zz, p.motor_gain,
+                            p.hover_motor_speed])
+        constants = (scalars, np.array(model._mixer), np.array(model._constant_values["input_matrix"]))
+        model._kernel_constants = constants
+    return constants
 
 
 def _array(a: Tensor, dtype: torch.dtype) -> np.ndarray:

@@ -302,6 +302,26 @@ class LearnedQuadrotorDynamics(nn.Module):
 
         return learned_jacobians(self, x, u, v)
 
+    def linearized_step(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor | None = None, *,
+                        rate_offset: Tensor | None = None, **step) -> tuple | None:
+        """The step map ``step["integrator"]`` of length ``step["dt"]`` and its Jacobians at the knots
+        x (M, 16), with ``rate_offset`` (M, 16) added to the rate, in one numba kernel, or None where
+        the torch path must run (`input_linearized_step`)."""
+        if self.config.adversary == "control":
+            return self.input_linearized_step(x, u, v, self.wind, "input", rate_offset=rate_offset, **step)
+        return self.input_linearized_step(x, u, v, torch.zeros_like(self.wind), "wind", rate_offset=rate_offset,
+                                          **step)
+
+    def input_linearized_step(self, x: Tensor, u: Tensor, v: Tensor, wind: Tensor, v_enters: str, **step
+                              ) -> tuple | None:
+        """`state_derivative`'s step and its Jacobians (x_next, A, B_u, B_v) at the knots x (M, 16) under
+        u (M, 4) and the wind (M, 3) or (3,), v (M, m_v) added to the input ("input"), to the wind
+        ("wind") or nowhere ("none"); None where the torch path must run
+        (`training.learned_step.linearized_step`, imported at the first call)."""
+        from torch_gtddp.training.learned_step import linearized_step
+
+        return linearized_step(self, x, u, v, wind, v_enters, **step)
+
     def input_jacobians(self, x: Tensor, u_in: Tensor, wind: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """The Jacobians of `state_derivative` by x (..., 16, 16), by u_in (..., 16, 4) and by the
         wind (..., 16, 3), in closed form."""

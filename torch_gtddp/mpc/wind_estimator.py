@@ -4,9 +4,10 @@ A model that takes the wind as an input (a learned model trained with it, `Task.
 tell the wind from the motion: after each control interval of length h, its prediction of
 the measured velocity from the last sample's state, under the applied input and the current
 estimate w, misses the measurement by r; the Jacobian H = d(prediction)/dw (through the
-model's drag, about h dF/dw; by central differences of the prediction, all runs and the
-seven winds in one batched call: forward-mode autodiff through the model measured 10x slower)
-turns r into a wind correction. The filter takes the wind as a
+model's drag, about h dF/dw; from the model's step kernel where it has one (a learned model:
+its ``wind_step``, the chain rule through RK4's stages), else by central differences of the
+prediction, all runs and the seven winds in one batched call: forward-mode autodiff through
+the model measured 10x slower) turns r into a wind correction. The filter takes the wind as a
 random walk,
 
     w_k+1 = w_k + q sqrt(h) n_k,      y_k = prediction(x_k, u_k, w_k) + sigma_a sqrt(h) e_k,
@@ -102,8 +103,13 @@ class WindEstimator:
         return step(x, u, v, torch.as_tensor(t, dtype=x.dtype, device=x.device), w)[..., self.rows]
 
     def _prediction_and_jacobian(self, x: Tensor, u: Tensor, t: float, w: Tensor) -> tuple[Tensor, Tensor]:
-        """The prediction (R, n_y) at w (R, 3) and its Jacobian in w (R, n_y, 3), by central
-        differences of step FD_STEP, the 1 + 2 * 3 winds of every run in one call."""
+        """The prediction (R, n_y) at w (R, 3) and its Jacobian in w (R, n_y, 3): from the model's
+        ``wind_step`` where it gives one, else by central differences of step FD_STEP, the
+        1 + 2 * 3 winds of every run in one call."""
+        wind_step = getattr(self.task.wind.dynamics, "wind_step", None)
+        done = None if wind_step is None else wind_step(x, u, w, dt=self.interval)
+        if done is not None:
+            return done[0][:, self.rows], done[1][:, self.rows]
         size = w.shape[-1]
         offsets = torch.cat([torch.zeros(1, size, dtype=w.dtype, device=w.device),
                              FD_STEP * self._eye, -FD_STEP * self._eye])  # (7, 3)
