@@ -33,6 +33,15 @@ class PendulumDynamics(nn.Module):
         accel = (torque - self.damping * omega + gravity) / self.inertia
         return torch.stack([omega, accel], dim=-1)
 
+    def rate_kernel(self) -> tuple:
+        """The rate as compiled code and its constants, for the discrete method's rollout kernel
+        (`torch_gtddp.discrete.rollout_kernel`; numba is imported at the first call)."""
+        import numpy as np
+
+        from torch_gtddp.models.pendulum_rate import pendulum_rate
+
+        return pendulum_rate, np.array([self.mass * self.gravity * self.length, self.damping, self.inertia])
+
     def jacobians(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """F_x (..., 2, 2), F_u (..., 2, m_u), F_v (..., 2, m_v) in closed form, used by the
         solver instead of torch.func (`torch_gtddp.core.derivatives`)."""

@@ -51,11 +51,51 @@ def trajectory_cost(
     return running.sum(dim=1) * problem.dt + terminal
 
 
+def _rollout_rate(problem: Problem, options: SolverOptions, params: Tensor | None, *tensors: Tensor) -> tuple | None:
+    """The dynamics' compiled rate where the rollout kernel runs the forward pass
+    (`rollout_kernel.kernel_rate`): ``options.kernel`` not "torch", no compile, no params.
+    numba is imported only for dynamics that supply a rate kernel."""
+    if (options.kernel == "torch" or options.compile or params is not None
+            or not callable(getattr(problem.dynamics, "rate_kernel", None))):
+        return None
+    from torch_gtddp.discrete import rollout_kernel
+
+    return rollout_kernel.kernel_rate(problem.dynamics, options.integrator, problem.x0, *tensors)
+
+
+def _open_loop(problem: Problem, options: SolverOptions, params: Tensor | None, x0: Tensor, u: Tensor,
+               v: Tensor) -> Tensor:
+    """The states (B, N+1, n) from x0 (B, n) under u (B, N, m_u), v (B, N, m_v)."""
+    rate = _rollout_rate(problem, options, params, x0, u, v)
+    if rate is not None:
+        from torch_gtddp.discrete import rollout_kernel
+
+        c = torch.cat([u, v], dim=-1)
+        return rollout_kernel.policy_rollout(rate, options.integrator, problem.dt, x0, x0, c, None,
+                                             problem.times, problem.m_u, None)[0]
+    step = over_members(step_map(problem, options), params, problem.batched)
+    return rollout(step, x0, u, v, problem.times, fused=options.compile, chunk=options.compile_chunk)
+
+
+def _closed_loop(problem: Problem, options: SolverOptions, params: Tensor | None, nominal: Trajectory,
+                 policy: Policy, gamma: float) -> Trajectory:
+    """`policy_rollout` of ``policy`` about ``nominal``, in the rollout kernel where it runs."""
+    rate = _rollout_rate(problem, options, params, nominal.x, nominal.u, nominal.v, policy.l, policy.K)
+    if rate is None:
+        step = over_members(step_map(problem, options), params, problem.batched)
+        return policy_rollout(step, nominal, policy, gamma, problem.times, fused=options.compile,
+                              chunk=options.compile_chunk)
+    from torch_gtddp.discrete import rollout_kernel
+
+    feedforward = torch.cat([nominal.u, nominal.v], dim=-1) + gamma * policy.l
+    x, c = rollout_kernel.policy_rollout(rate, options.integrator, problem.dt, nominal.x[:, 0], nominal.x,
+                                         feedforward, policy.K, problem.times, problem.m_u, nominal.bounds)
+    return Trajectory(x, c[..., :problem.m_u], c[..., problem.m_u:], nominal.bounds)
+
+
 def initial(problem: Problem, options: SolverOptions) -> tuple[Trajectory, Tensor]:
     """Roll the initial controls out from x0: the first nominal and its cost."""
-    step = over_members(step_map(problem, options), problem.params, problem.batched)
-    x = rollout(step, problem.x0, problem.u_init, problem.v_init, problem.times, fused=options.compile,
-                chunk=options.compile_chunk)
+    x = _open_loop(problem, options, problem.params, problem.x0, problem.u_init, problem.v_init)
     traj = Trajectory(x, problem.u_init, problem.v_init, problem.control_bounds())
     return traj, trajectory_cost(problem, traj, problem.params, options)
 
@@ -63,10 +103,8 @@ def initial(problem: Problem, options: SolverOptions) -> tuple[Trajectory, Tenso
 def initial_from(problem: Problem, warm: Trajectory, K: Tensor, options: SolverOptions) -> tuple[Trajectory, Tensor]:
     """The first nominal from a warm start: ``warm`` (controls (B, N, m)) tracked by
     c = c_w + K (x - x_w) from x0 = ``warm.x[:, 0]``, K (B, N, m, n); and its cost."""
-    step = over_members(step_map(problem, options), problem.params, problem.batched)
     warm = dataclasses.replace(warm, bounds=problem.control_bounds())  # the tracking law saturates too
-    traj = policy_rollout(step, warm, Policy.feedback(K), 1.0, problem.times, fused=options.compile,
-                          chunk=options.compile_chunk)
+    traj = _closed_loop(problem, options, problem.params, warm, Policy.feedback(K), 1.0)
     return traj, trajectory_cost(problem, traj, problem.params, options)
 
 
@@ -125,14 +163,11 @@ def forward(
     problem: Problem, nominal: Trajectory, policy: Policy, params: Tensor | None, options: SolverOptions
 ) -> tuple[Trajectory, Tensor]:
     """The next nominal: the nonlinear policy rollout, or Algorithm 1's linearised update."""
-    step = over_members(step_map(problem, options), params, problem.batched)
     if options.forward_pass == "nonlinear":
-        traj = policy_rollout(step, nominal, policy, options.gamma, problem.times, fused=options.compile,
-                              chunk=options.compile_chunk)
+        traj = _closed_loop(problem, options, params, nominal, policy, options.gamma)
     else:
         u, v = linearized_update(nominal, policy, options.gamma)
-        traj = Trajectory(rollout(step, nominal.x[:, 0], u, v, problem.times, fused=options.compile,
-                                  chunk=options.compile_chunk), u, v, nominal.bounds)
+        traj = Trajectory(_open_loop(problem, options, params, nominal.x[:, 0], u, v), u, v, nominal.bounds)
     return traj, trajectory_cost(problem, traj, params, options)
 
 

@@ -29,10 +29,11 @@ from torch_gtddp.mpc.threads import PARALLEL_FROM  # below it the serial compila
 
 
 @njit(**JIT)
-def _cholesky_ok(M: np.ndarray, shift: float) -> bool:
-    """Whether the symmetric M (k, k) - shift I is positive definite (its Cholesky factor exists)."""
+def _cholesky_ok(M: np.ndarray, shift: float, L: np.ndarray) -> bool:
+    """Whether the symmetric M (k, k) - shift I is positive definite (its Cholesky factor exists);
+    L (>= k, >= k) is the factor's scratch (allocated once per member: an allocation per knot
+    was most of a small problem's knot)."""
     k = M.shape[0]
-    L = np.zeros((k, k), dtype=M.dtype)
     for j in range(k):
         s = M[j, j] - shift
         for p in range(j):
@@ -58,6 +59,10 @@ def _clamp_below(M: np.ndarray, floor: float) -> float:
         for j in range(k):
             if not np.isfinite(M[i, j]):
                 return np.nan
+    if k == 1:  # the eigendecomposition's own value, without LAPACK's call (a scalar player's block)
+        smallest = M[0, 0]
+        M[0, 0] = max(smallest, floor)
+        return smallest
     values, vectors = np.linalg.eigh(M)
     for i in range(k):
         for j in range(k):
@@ -116,6 +121,8 @@ def _member_backward(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, l, K, f
     H_cc = np.empty((m, m), dtype=dtype)
     rhs = np.empty((m, n + 1), dtype=dtype)
     V_new = np.empty((n, n), dtype=dtype)
+    factor = np.zeros((m, m), dtype=dtype)
+    neg = np.empty((m - m_u, m - m_u), dtype=dtype)
     expected = 0.0
     for k in range(N - 1, -1, -1):
         Fk = F[k]
@@ -162,14 +169,16 @@ def _member_backward(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, l, K, f
                 H_cc[i, j] = Theta[n + i, n + j]
         # Remark 2: clamp only where the block is not already definite beyond xi (same values).
         H_uu = H_cc[:m_u, :m_u]
-        if not _cholesky_ok(H_uu, xi_u):
+        if not _cholesky_ok(H_uu, xi_u, factor):
             block = H_uu.copy()
             if _clamp_below(block, xi_u) < xi_u:
                 flags[0] += 1.0
             H_cc[:m_u, :m_u] = block
         if m > m_u:
-            neg = -H_cc[m_u:, m_u:]
-            if not _cholesky_ok(neg, xi_v):
+            for i in range(m - m_u):
+                for j in range(m - m_u):
+                    neg[i, j] = -H_cc[m_u + i, m_u + j]
+            if not _cholesky_ok(neg, xi_v, factor):
                 smallest = _clamp_below(neg, xi_v)
                 if smallest < xi_v:
                     flags[1] += 1.0
