@@ -35,6 +35,9 @@ class WithoutAdversary(nn.Module):
         own_step = getattr(model, "linearized_step", None)
         if callable(own_step):  # the model's own step kernel, B_v empty
             self.linearized_step = lambda x, u, v, t, *p, **step: _without_v(own_step(x, u, self._zeros(u), t, **step))
+        own_rate = getattr(model, "rate_kernel", None)
+        if callable(own_rate):  # a compiled rate reads an empty v as zeros
+            self.rate_kernel = own_rate
 
     def _zeros(self, u: Tensor) -> Tensor:
         return torch.zeros(*u.shape[:-1], self.model_m_v, dtype=u.dtype, device=u.device)

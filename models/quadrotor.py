@@ -617,6 +617,19 @@ class QuadrotorDynamics(torch.nn.Module):
 
         return linearized_step(self, x, u, v, t, **step)
 
+    def rate_kernel(self) -> tuple | None:
+        """The rate as compiled code and its constants, for the discrete method's rollout kernel
+        (`torch_gtddp.discrete.rollout_kernel`, `models/quadrotor_rate.py`); None for a subclass that
+        may change the dynamics."""
+        if type(self).drift is not QuadrotorDynamics.drift or type(self).forward is not QuadrotorDynamics.forward:
+            return None
+        import numpy as np
+
+        from torch_gtddp.models.quadrotor_rate import quadrotor_rate
+        from torch_gtddp.models.quadrotor_step import kernel_constants
+
+        return quadrotor_rate, np.concatenate([a.ravel() for a in kernel_constants(self)])
+
     def forward(self, x: Tensor, u: Tensor, v: Tensor, t: Tensor | float | None = None) -> Tensor:
         """dx/dt = f(x) + G (u + v), eq. (44); time-invariant, ``t`` is ignored.
 

@@ -117,6 +117,19 @@ def _rate_and_jacobian(x, s, offset, knot, scalars, mixer, G, k, F, wrench):
 
 
 @njit(**JIT)
+def add_chain_row(F, a, h, dk, new_dk, first):
+    """new_dk[a] += F[a] (I + h dk) over F's nonzeros in row a (the identity's part alone at the
+    ``first`` stage): a row of the chain rule through the stages, F (n, n), dk and new_dk (n, nz)."""
+    for b in range(F.shape[1]):
+        f = F[a, b]
+        if f != 0.0:
+            new_dk[a, b] += f
+            if not first:
+                for c in range(new_dk.shape[1]):
+                    new_dk[a, c] += f * h * dk[b, c]
+
+
+@njit(**JIT)
 def _linearize_knot(j, x, s, offset, scalars, mixer, G, dt, nodes, weights, work, x_next, A, B_u, B_v):
     """Knot j of `_linearize_knots`' arrays, s = u_j + v_j (4,). ``work``: the scratch of `_scratch`.
     The arrays go in whole with the index, not as views x[j]: a view counts a reference to its
@@ -139,13 +152,7 @@ def _linearize_knot(j, x, s, offset, scalars, mixer, G, dt, nodes, weights, work
                 new_dk[a, n + c] = G[a, c]
             for c in range(m_v):
                 new_dk[a, n + 4 + c] = G[a, c]
-            for b in range(n):
-                f = F[a, b]
-                if f != 0.0:
-                    new_dk[a, b] += f
-                    if stage > 0:
-                        for c in range(nz):
-                            new_dk[a, c] += f * h * dk[b, c]
+            add_chain_row(F, a, h, dk, new_dk, stage == 0)
         w = weights[stage]
         for a in range(n):
             slope[a] += w * k[a]

@@ -79,15 +79,15 @@ def test_adaptive_options_are_checked():
 
 
 def test_a_well_posed_member_returns_its_own_gains_not_the_damped_ones():
-    # Half a second of the figure-eight on rotorpy's hummingbird: backtracking leaves
-    # mu_u = 0.01 behind, and mu B'B (B_u ~ 75 rad/s per N a step) dwarfs R_u dt. The game
+    # Half a second of the figure-eight on rotorpy's hummingbird: the damping started at mu_min
+    # leaves mu_u = 0.01 behind, and mu B'B (B_u ~ 75 rad/s per N a step) dwarfs R_u dt. The game
     # has its saddle point, so the returned gains must be its own: a fixed-rule solve's at
     # the same optimum, not the damped ones.
     from torch_gtddp.models.figure8 import figure8_problem
 
     problem = figure8_problem(t_f=0.5, adversary=False)
-    adaptive = solve(problem, options=SolverOptions(integrator="rk4", max_iter=5, gamma=1.0,
-                                                    step_rule="backtracking", regularization="adaptive"))
+    adaptive = solve(problem, options=SolverOptions(integrator="rk4", max_iter=5, gamma=1.0, step_rule="backtracking",
+                                                    regularization="adaptive", mu_init=0.01))
     plain = solve(problem, options=SolverOptions(integrator="rk4", max_iter=5, gamma=1.0))
     assert adaptive.stats["mu_u"][0] > 0
     torch.testing.assert_close(adaptive.x, plain.x, rtol=1e-8, atol=1e-8)

@@ -94,3 +94,37 @@ def test_the_kernel_gives_way_where_it_cannot_run():
     # float32 solves run the torch rollout, and still converge.
     result = solve(pendulum_problem(dtype=torch.float32), options=SolverOptions(max_iter=30))
     assert result.status[0] is Status.CONVERGED
+
+
+@pytest.mark.parametrize("integrator", ["euler", "rk4"])
+@pytest.mark.parametrize("with_maximiser", [True, False])
+def test_the_quadrotors_rollout_equals_the_torch_one(integrator, with_maximiser):
+    from torch_gtddp.models.adversary import WithoutAdversary
+    from torch_gtddp.models.quadrotor import QuadrotorDynamics
+    from torch_gtddp.models.vehicles import vehicle_params
+
+    model = QuadrotorDynamics(vehicle_params("grasp"))
+    dynamics = model if with_maximiser else WithoutAdversary(model, 4)
+    B, N, dt, n = 3, 50, 0.01, 16
+    m = 8 if with_maximiser else 4
+    g = torch.Generator().manual_seed(4)
+    x_bar = model.hover_state().repeat(B, N + 1, 1)
+    x_bar[..., :12] += 0.3 * torch.randn(B, N + 1, 12, generator=g, dtype=F64)
+    c_bar = 1e-3 * torch.randn(B, N, m, generator=g, dtype=F64)  # N and N m: the moments move a light vehicle fast
+    K = 1e-5 * torch.randn(B, N, m, n, generator=g, dtype=F64)
+    times = torch.arange(N + 1, dtype=F64) * dt
+    nominal = Trajectory(x_bar, c_bar[..., :4], c_bar[..., 4:], None)
+    step = over_members(STEP_MAPS[integrator](dynamics, dt), None, True)
+    want = policy_rollout(step, nominal, Policy(torch.zeros_like(c_bar), K, *([None] * 6)), 1.0, times)
+    rate = rollout_kernel.kernel_rate(dynamics, integrator, x_bar)
+    x, c = rollout_kernel.policy_rollout(rate, integrator, dt, x_bar[:, 0], x_bar, c_bar, K, times, 4, None)
+    scale = want.x.abs().amax(dim=(0, 1))  # per state: rotor speeds of 1e3, angles of 1
+    assert bool(torch.isfinite(want.x).all())
+    torch.testing.assert_close(x / scale, want.x / scale, **TOL)
+    torch.testing.assert_close(c, torch.cat([want.u, want.v], dim=-1), **TOL)
+
+    class Heavier(QuadrotorDynamics):  # a subclass may change the dynamics: no compiled rate
+        def drift(self, x):
+            return 2 * super().drift(x)
+
+    assert Heavier(vehicle_params("grasp")).rate_kernel() is None

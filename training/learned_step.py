@@ -34,6 +34,7 @@ from torch_gtddp.models.quadrotor_step import (
     PARALLEL_KNOTS,
     WEIGHTS,
     _rate_and_jacobian,
+    add_chain_row,
     kernel_constants,
     kernel_takes,
 )
@@ -208,10 +209,14 @@ def _stage_chain(first, h, w, x_i, u, v, wind, offset, analytic, learned, residu
         work = (np.zeros((3, 3)), np.zeros((3, 3, 3)), np.zeros(3), np.zeros(FEATURES), np.zeros(F),
                 np.zeros((6, FEATURES)), np.zeros((6, 17)), np.zeros(6), np.zeros((6, INPUTS)))
         kk, xs, F_a, F_s, new_dk = np.zeros(n), np.zeros(n), np.zeros((n, n)), np.zeros((n, n)), np.zeros((n, nz))
+        previous = np.zeros((n, nz))  # the knot's dk of the stage before
         wrench, s, air, rows, L = np.zeros(4), np.zeros(4), np.zeros(3), np.zeros(6), np.zeros((6, INPUTS))
         for j in range(block * BLOCK, min(M, (block + 1) * BLOCK)):
             for i in range(n):
                 xs[i] = x_i[j, i]
+            for a in range(n):
+                for c in range(nz):
+                    previous[a, c] = dk[j, a, c]
             _knot_inputs(j, x_i, u, v, wind, v_mode, s, air)
             _rate_and_jacobian(xs, s, offset, j, scalars, mixer, G, kk, F_a, wrench)
             _learned_rows(j, xs, s, air, columns, norm, net_raw, net_back, head, head_start, work, rows, L)
@@ -235,13 +240,7 @@ def _stage_chain(first, h, w, x_i, u, v, wind, offset, analytic, learned, residu
                         new_dk[a, n + c] += L[a - 6, 16 + c]
                     for c in range(m_v):
                         new_dk[a, n + 4 + c] += L[a - 6, (16 if v_mode == 0 else 20) + c]
-                for b in range(n):
-                    f = F_s[a, b]
-                    if f != 0.0:
-                        new_dk[a, b] += f
-                        if not first:
-                            for c in range(nz):
-                                new_dk[a, c] += f * h * dk[j, b, c]
+                add_chain_row(F_s, a, h, previous, new_dk, first)
             for a in range(n):
                 k[j, a] = kk[a]
                 slope[j, a] += w * kk[a]

@@ -102,9 +102,10 @@ class SolverOptions:
             dozen small batched operations per knot (at B = 1024 on the pendulum, 137 ms of a
             207 ms iteration). Its first call compiles it, about 15 s once per installation and
             dtype (numba keeps the machine code on disk). Not "torch" also lets the rollouts of
-            dynamics that supply their rate as compiled code (``rate_kernel()``, the pendulum's;
-            `torch_gtddp.discrete.rollout_kernel`) run as one numba kernel, in float64 on the
-            CPU, without params, compile or anything to differentiate.
+            dynamics that supply their rate as compiled code (``rate_kernel()``: the pendulum's
+            and the analytic quadrotor's; `torch_gtddp.discrete.rollout_kernel`) run as one
+            numba kernel, in float64 on the CPU, without params, compile or anything to
+            differentiate.
     """
 
     method: str = "discrete"

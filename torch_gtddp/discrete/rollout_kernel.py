@@ -1,6 +1,7 @@
 """The discrete method's rollouts in one numba kernel, for dynamics that supply their rate as compiled code.
 
-The policy rollout of the forward pass and the open-loop rollout both run through it. A rollout is sequential in the knots: in PyTorch each knot is some 15 small tensor operations
+The policy rollout of the forward pass and the open-loop rollout both run through it. A
+rollout is sequential in the knots: in PyTorch each knot is some 15 small tensor operations
 (the feedback law, the rate, the step), about 8 ms for the pendulum's 100 knots at B = 1, most of
 a solve's iteration. Dynamics may supply ``rate_kernel()``, returning ``(rate, constants)``:
 ``rate`` a numba ``cfunc`` of `RATE_SIGNATURE` (decorate it with `rate_kernel`), writing
@@ -100,7 +101,8 @@ _SERIAL, _PARALLEL = serial_and_parallel(_policy_rollout)
 def kernel_rate(dynamics, integrator: str, *tensors: Tensor) -> tuple | None:
     """``dynamics``' (rate, constants) where a rollout kernel may stand in for the torch rollout:
     dynamics with a ``rate_kernel()``, a step the kernel knows, and ``tensors`` float64 on the
-    CPU with no graph or torch.func transform to follow them; None otherwise."""
+    CPU with no graph or torch.func transform to follow them; None otherwise (and where the
+    dynamics' ``rate_kernel()`` gives None)."""
     supplier = getattr(dynamics, "rate_kernel", None)
     if (not callable(supplier) or integrator not in INTEGRATORS
             or any(t.dtype != torch.float64 or t.device.type != "cpu" or t.requires_grad
