@@ -26,6 +26,8 @@ class QuadraticRunningCost(nn.Module):
         scale: 1 for eq. (43), 1/2 for eq. (45).
     """
 
+    time_invariant = True  # t is ignored
+
     def __init__(self, Q: Tensor, R_u: Tensor, R_v: Tensor, x_goal: Tensor, scale: float = 1.0):
         super().__init__()
         self.register_buffer("Q", Q)

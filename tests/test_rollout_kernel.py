@@ -128,3 +128,24 @@ def test_the_quadrotors_rollout_equals_the_torch_one(integrator, with_maximiser)
             return 2 * super().drift(x)
 
     assert Heavier(vehicle_params("grasp")).rate_kernel() is None
+
+
+def test_a_batched_time_invariant_cost_is_called_once_on_every_knot_with_vmaps_values():
+    from torch_gtddp.core.derivatives import evaluate_at_knots
+
+    cost = pendulum_problem().running_cost
+    g = torch.Generator().manual_seed(5)
+    x, u, v = (torch.randn(3, 20, k, generator=g, dtype=F64) for k in (2, 1, 1))
+    t = torch.arange(20, dtype=F64) * 0.01
+    calls = []
+    counted = type(cost).forward
+    direct = evaluate_at_knots(lambda *a: calls.append(a[0].shape) or counted(cost, *a), x, u, v, t)
+    assert calls == [(2,)]  # vmapped: one traced call on a sample
+    calls.clear()
+    wrapper = lambda *a: calls.append(a[0].shape) or counted(cost, *a)  # noqa: E731
+    wrapper.time_invariant = True
+    once = evaluate_at_knots(wrapper, x, u, v, t, batched=True)
+    assert calls == [(60, 2)]  # every member and knot in one call
+    torch.testing.assert_close(once, direct, rtol=0, atol=0)
+    want = torch.stack([torch.stack([cost(x[b, k], u[b, k], v[b, k], t[k]) for k in range(20)]) for b in range(3)])
+    torch.testing.assert_close(once, want, rtol=1e-15, atol=1e-15)

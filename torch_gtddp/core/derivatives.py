@@ -74,11 +74,19 @@ def flatten_knots(x: Tensor, u: Tensor, v: Tensor, t: Tensor, params: Tensor | N
 
 
 def evaluate_at_knots(
-    fn: Callable, x: Tensor, u: Tensor, v: Tensor, t: Tensor, params: Tensor | None = None
+    fn: Callable, x: Tensor, u: Tensor, v: Tensor, t: Tensor, params: Tensor | None = None, batched: bool = False
 ) -> Tensor:
-    """``fn(x_k, u_k, v_k, t_k[, p])`` at every member and knot: (B, N, ...)."""
+    """``fn(x_k, u_k, v_k, t_k[, p])`` at every member and knot: (B, N, ...).
+
+    ``batched``: ``fn`` broadcasts over leading dims (`Problem.batched`); with a ``time_invariant``
+    attribute that is True (t ignored) it is then called once on all the points, not vmapped.
+    """
     B, N = x.shape[:2]
-    out = vmap(fn)(*flatten_knots(x, u, v, t, params))
+    flat = flatten_knots(x, u, v, t, params)
+    if batched and getattr(fn, "time_invariant", False):
+        out = fn(*flat[:3], t[0], *flat[4:])
+    else:
+        out = vmap(fn)(*flat)
     return out.reshape(B, N, *out.shape[1:])
 
 

@@ -46,7 +46,7 @@ def trajectory_cost(
     """J = sum_k L(x_k, u_k, v_k, t_k) dt + phi(x_N), (B,)."""
     t = problem.times[:-1]
     evaluate = _maybe_compiled(evaluate_at_knots, options)
-    running = evaluate(problem.running_cost, traj.x[:, :-1], traj.u, traj.v, t, params)
+    running = evaluate(problem.running_cost, traj.x[:, :-1], traj.u, traj.v, t, params, batched=problem.batched)
     terminal = evaluate_over_members(problem.terminal_cost, traj.x[:, -1], params=params)
     return running.sum(dim=1) * problem.dt + terminal
 
