@@ -215,7 +215,7 @@ def linearized_step(model: QuadrotorDynamics, x: Tensor, u: Tensor, v: Tensor, t
     M = x.shape[0]
     offset = torch.zeros_like(x) if rate_offset is None else rate_offset.expand_as(x)
     arrays = [_array(a, x.dtype) for a in (x, u.expand(M, 4), v.expand(M, v.shape[-1]), offset)]
-    return tuple(torch.from_numpy(a) for a in linearize_knots(*arrays, *kernel_constants(model), dt, integrator))
+    return as_tensors(linearize_knots(*arrays, *kernel_constants(model), dt, integrator))
 
 
 def kernel_takes(tensors: tuple[Tensor, ...], integrator: str) -> bool:
@@ -246,11 +246,29 @@ def _array(a: Tensor, dtype: torch.dtype) -> np.ndarray:
 
 def linearize_knots(x, u, v, offset, scalars, mixer, G, dt, integrator):
     """numpy arrays x (M, 16), u (M, 4), v (M, m_v), offset (M, 16) -> x_next (M, 16),
-    A (M, 16, 16), B_u (M, 16, 4), B_v (M, 16, m_v) of the ``integrator`` step of length dt."""
+    A (M, 16, 16), B_u (M, 16, 4), B_v (M, 16, m_v) of the ``integrator`` step of length dt.
+    A, B_u and B_v are side by side in one (M, 16, 20 + m_v) array
+    (`torch_gtddp.core.derivatives.joined_columns` takes it back without a copy)."""
     M, dtype = x.shape[0], x.dtype
-    out = (np.empty((M, STATE_DIM), dtype), np.empty((M, STATE_DIM, STATE_DIM), dtype),
-           np.empty((M, STATE_DIM, 4), dtype), np.empty((M, STATE_DIM, v.shape[1]), dtype))
+    jacobian = np.empty((M, STATE_DIM, STATE_DIM + 4 + v.shape[1]), dtype)
+    out = (np.empty((M, STATE_DIM), dtype), *_column_blocks(jacobian, (STATE_DIM, 4, v.shape[1])))
     kernel = compilation(_SERIAL, _PARALLEL, M >= PARALLEL_KNOTS)
     kernel(x, u, v, offset, scalars, mixer, G, float(dt), NODES[integrator], WEIGHTS[integrator], *out)
     return out
+
+
+
+def _column_blocks(array: np.ndarray, widths: tuple[int, ...]) -> list[np.ndarray]:
+    """The views of ``array`` (..., sum(widths)) on consecutive column blocks of these widths."""
+    starts = np.cumsum((0, *widths))
+    return [array[..., a:b] for a, b in zip(starts[:-1], starts[1:])]
+
+
+def as_tensors(out: tuple[np.ndarray, ...]) -> tuple[Tensor, ...]:
+    """(x_next, A, B_u, B_v) of a step kernel as tensors, the three blocks kept views of their one
+    joined array (`torch_gtddp.core.derivatives.joined_columns` then joins them without a copy)."""
+    x_next, *blocks = out
+    joined = torch.from_numpy(blocks[0].base)
+    widths = [b.shape[-1] for b in blocks]
+    return (torch.from_numpy(x_next), *joined.split(widths, dim=-1))
 

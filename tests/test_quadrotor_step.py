@@ -145,3 +145,19 @@ def test_the_step_chain_on_a_learned_models_jacobians_equals_torch_func(integrat
     want = (vmap(step)(x, u, v, t), *vmap(jacrev(step, argnums=(0, 1, 2)))(x, u, v, t))
     for a, b in zip(chain(x, u, v, t), want):
         torch.testing.assert_close(a, b, **TOL)
+
+
+def test_the_kernels_jacobians_join_without_a_copy_and_other_blocks_are_concatenated():
+    model = QuadrotorDynamics(vehicle_params("rotorpy-hummingbird"))
+    x, u, v, t, offset = _knots(model, 12, 4, seed=6)
+    _, A, B_u, B_v = model.linearized_step(x, u, v, t, integrator="rk4", dt=0.01, rate_offset=offset)
+    blocks = tuple(a.reshape(3, 4, *a.shape[1:]) for a in (A, B_u, B_v))  # as a horizon reshapes them
+    joined = derivatives.joined_columns(blocks)
+    torch.testing.assert_close(joined, torch.cat(blocks, dim=-1), rtol=0, atol=0)
+    assert joined.data_ptr() == A.data_ptr() and joined.is_contiguous()  # a view, not a copy
+    apart = (A.clone(), B_u.clone(), B_v.clone())
+    joined = derivatives.joined_columns(apart)
+    assert joined.data_ptr() not in {a.data_ptr() for a in apart}
+    torch.testing.assert_close(joined, torch.cat(apart, dim=-1), rtol=0, atol=0)
+    swapped = derivatives.joined_columns((B_u, A, B_v))  # side by side, but not in this order
+    torch.testing.assert_close(swapped, torch.cat((B_u, A, B_v), dim=-1), rtol=0, atol=0)

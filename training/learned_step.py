@@ -33,8 +33,10 @@ from torch_gtddp.models.quadrotor_step import (
     NODES,
     PARALLEL_KNOTS,
     WEIGHTS,
+    _column_blocks,
     _rate_and_jacobian,
     add_chain_row,
+    as_tensors,
     kernel_constants,
     kernel_takes,
 )
@@ -313,8 +315,8 @@ def linearize_knots(x, u, v, wind, offset, analytic, learned, residual, v_mode, 
         kernel["_stage_chain"](stage == 0, h, float(w), x_i, u, v, wind, offset, analytic,
                                (columns, norm, head, head_start), residual, v_mode, net_raw, net_back,
                                k, dk, total, slope)
-    out = (np.empty((M, n), dtype), np.empty((M, n, n), dtype), np.empty((M, n, 4), dtype),
-           np.empty((M, n, m_v), dtype))
+    jacobian = np.empty((M, n, n + 4 + m_v), dtype)  # A, B_u, B_v side by side, as the analytic kernel's
+    out = (np.empty((M, n), dtype), *_column_blocks(jacobian, (n, 4, m_v)))
     kernel["_finish"](x, float(dt), slope, total, *out)
     return out
 
@@ -403,4 +405,4 @@ def linearized_step(model: LearnedQuadrotorDynamics, x: Tensor, u: Tensor, v: Te
     offset = torch.zeros_like(x) if rate_offset is None else rate_offset.expand_as(x)
     arrays = [np.ascontiguousarray(a.detach().to(x.dtype).expand(M, a.shape[-1]).numpy())
               for a in (x, u, v, wind, offset)]
-    return tuple(torch.from_numpy(a) for a in linearize_knots(*arrays, *arguments, V_MODES[v_enters], dt, integrator))
+    return as_tensors(linearize_knots(*arrays, *arguments, V_MODES[v_enters], dt, integrator))

@@ -181,6 +181,27 @@ def step_jacobians(
     return jacobians
 
 
+def joined_columns(blocks: tuple[Tensor, ...]) -> Tensor:
+    """``torch.cat(blocks, dim=-1)``, as a view without the copy where the blocks already lie side
+    by side in one contiguous tensor (the step kernels write A, B_u and B_v so: at B = 100 the
+    copy of the horizon's [A, B_u, B_v] was a tenth of a receding-horizon step)."""
+    blocks = tuple(blocks)
+    first = blocks[0]
+    lead, total = tuple(first.shape[:-1]), sum(b.shape[-1] for b in blocks)
+    stride = [1]
+    for size in reversed((*lead, total)[1:]):
+        stride.insert(0, stride[0] * size)
+    offset = first.storage_offset()
+    for b in blocks:
+        if b.shape[-1] == 0:
+            continue
+        if (tuple(b.shape[:-1]) != lead or list(b.stride()) != stride or b.storage_offset() != offset
+                or b.untyped_storage().data_ptr() != first.untyped_storage().data_ptr()):
+            return torch.cat(blocks, dim=-1)
+        offset += b.shape[-1]
+    return first.as_strided((*lead, total), stride, first.storage_offset())
+
+
 def _fused_chain(F_x: Tensor, dk: Tensor, h: float) -> Tensor:
     """F_x (I + h dk) = F_x + h F_x dk for (..., n, n) stacks, as one fused batched product."""
     if F_x.ndim == 3:

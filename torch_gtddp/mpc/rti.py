@@ -36,6 +36,7 @@ from torch_gtddp.core.derivatives import (
     dynamics_jacobians,
     evaluate_at_knots,
     flatten_knots,
+    joined_columns,
     step_jacobians,
     terminal_expansion,
 )
@@ -90,7 +91,7 @@ def _linearization(problem: Problem, x_bar: Tensor, u: Tensor, v: Tensor, params
         x_next, A, B_u, B_v = (a.reshape(B, N, *a.shape[1:]) for a in chain(*flatten_knots(x, u, v, t, params)))
     _, grad, hess = cost_expansion(problem.running_cost, x, u, v, t, params)
     _, V_x, V_xx = terminal_expansion(problem.terminal_cost, x_bar[:, -1], params)
-    return (torch.cat([A, B_u, B_v], dim=-1), x_next - x_bar[:, 1:], grad * problem.dt, _scaled(hess, problem.dt),
+    return (joined_columns((A, B_u, B_v)), x_next - x_bar[:, 1:], grad * problem.dt, _scaled(hess, problem.dt),
             V_x, V_xx)
 
 
