@@ -117,6 +117,19 @@ def _rate_and_jacobian(x, s, offset, knot, scalars, mixer, G, k, F, wrench):
 
 
 @njit(**JIT)
+def start_chain_row(a, G, new_dk, v_in_input):
+    """new_dk[a] (n + 4 + m_v,) = [0, G[a], G[a] (``v_in_input``: v adds to u) or 0]: a row of
+    d k_i / d(x, u, v)'s direct input columns, before F's part (`add_chain_row`)."""
+    n = G.shape[0]
+    for c in range(n):
+        new_dk[a, c] = 0.0
+    for c in range(4):
+        new_dk[a, n + c] = G[a, c]
+    for c in range(new_dk.shape[1] - n - 4):
+        new_dk[a, n + 4 + c] = G[a, c] if v_in_input else 0.0
+
+
+@njit(**JIT)
 def add_chain_row(F, a, h, dk, new_dk, first):
     """new_dk[a] += F[a] (I + h dk) over F's nonzeros in row a (the identity's part alone at the
     ``first`` stage): a row of the chain rule through the stages, F (n, n), dk and new_dk (n, nz)."""
@@ -146,12 +159,7 @@ def _linearize_knot(j, x, s, offset, scalars, mixer, G, dt, nodes, weights, work
         _rate_and_jacobian(x_i, s, offset, j, scalars, mixer, G, k, F, wrench)
         # dk_i = F (I + h dk_{i-1}) + [0, G, G_v]: the identity's part and then F's nonzeros.
         for a in range(n):
-            for c in range(n):
-                new_dk[a, c] = 0.0
-            for c in range(4):
-                new_dk[a, n + c] = G[a, c]
-            for c in range(m_v):
-                new_dk[a, n + 4 + c] = G[a, c]
+            start_chain_row(a, G, new_dk, True)
             add_chain_row(F, a, h, dk, new_dk, stage == 0)
         w = weights[stage]
         for a in range(n):

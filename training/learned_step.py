@@ -39,6 +39,7 @@ from torch_gtddp.models.quadrotor_step import (
     as_tensors,
     kernel_constants,
     kernel_takes,
+    start_chain_row,
 )
 from torch_gtddp.training.features import SMOOTH_SPEED
 
@@ -231,12 +232,7 @@ def _stage_chain(first, h, w, x_i, u, v, wind, offset, analytic, learned, residu
                 for b in range(n):
                     F_s[6 + r, b] += L[r, b]
             for a in range(n):
-                for c in range(n):
-                    new_dk[a, c] = 0.0
-                for c in range(4):
-                    new_dk[a, n + c] = G[a, c]
-                for c in range(m_v):
-                    new_dk[a, n + 4 + c] = G[a, c] if v_mode == 0 else 0.0
+                start_chain_row(a, G, new_dk, v_mode == 0)
                 if 6 <= a < 12:
                     for c in range(4):
                         new_dk[a, n + c] += L[a - 6, 16 + c]
