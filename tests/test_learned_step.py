@@ -159,3 +159,19 @@ def test_the_step_jacobians_take_the_kernel_and_it_gives_way_where_it_cannot_run
     relu = _model()
     relu.network = nn.Sequential(nn.Linear(47, 4, dtype=F64), nn.ReLU(), nn.Linear(4, 6, dtype=F64))
     assert relu.linearized_step(x, u, v, t, **step) is None  # an activation the kernel does not know
+
+
+def test_the_kernel_follows_the_weights_after_they_change_in_place():
+    """The kernel's arguments are kept on the model between calls; a training step that changes
+    the weights in place, or new normalisations, must reach the next call."""
+    model = _model(hidden_sizes=(6,))
+    x, u, v, t, _, _ = _knots(model, 5)
+    step = dict(integrator="rk4", dt=0.01)
+    before = model.linearized_step(x, u, v, t, **step)
+    with torch.no_grad():
+        model.network[0].weight.mul_(1.5)
+        model.linear_head.bias.add_(0.1)
+    model.set_normalization(model.feature_mean + 0.1, model.feature_scale, model.output_mean, model.output_scale)
+    after = model.linearized_step(x, u, v, t, **step)
+    assert not torch.allclose(after[1], before[1])
+    _assert_equal(after, _reference(model, "rk4", x, u, v, t))

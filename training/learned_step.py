@@ -319,7 +319,22 @@ def linearize_knots(x, u, v, wind, offset, analytic, learned, residual, v_mode, 
 
 def kernel_arguments(model: LearnedQuadrotorDynamics) -> tuple | None:
     """The kernel's (analytic, learned, residual) arguments for ``model``, float64; None for a
-    model the kernel does not know (a subclass, another network, another analytic model)."""
+    model the kernel does not know (a subclass, another network, another analytic model).
+
+    Kept on the model with the identity of what they were built from (each parameter's and
+    buffer's storage and in-place version, the network, the config): a receding-horizon step
+    calls the kernel several times, and building them took about 0.1 ms a call."""
+    key = (model.config, id(model.network), id(model.linear_head),
+           tuple((t.data_ptr(), t._version, t.dtype) for t in (*model.parameters(), *model.buffers())))
+    kept = getattr(model, "_kernel_arguments", None)
+    if kept is not None and kept[0] == key:
+        return kept[1]
+    arguments = _build_kernel_arguments(model)
+    model._kernel_arguments = (key, arguments)
+    return arguments
+
+
+def _build_kernel_arguments(model: LearnedQuadrotorDynamics) -> tuple | None:
     from torch_gtddp.models.quadrotor import QuadrotorDynamics
     from torch_gtddp.training.model import LearnedQuadrotorDynamics
 
