@@ -82,11 +82,9 @@ class WindInputDynamics(nn.Module):
         """The step of G at the wind w (M, 3) and its Jacobians, in the learned model's kernel
         (its ``input_linearized_step``), or None where the torch path must run."""
         step_of = self.model.input_linearized_step
-        if not self.adversary:
-            return step_of(x, u, v, self._inputs(u, v, w)[1], "none", **step)
-        if self.kind == "wind":
+        if self.adversary and self.kind == "wind":  # v is the wind's deviation from w
             return step_of(x, u, v, w, "wind", **step)
-        return step_of(x, u, v, self.model.wind.to(w.dtype) + w, "input", **step)
+        return step_of(x, u, v, self._inputs(u, v, w)[1], "input" if self.adversary else "none", **step)
 
     def wind_step(self, x: Tensor, u: Tensor, w: Tensor, *, dt: float) -> tuple[Tensor, Tensor] | None:
         """The RK4 step of length dt of G(x, u, 0, t, w) from x (M, 16) under u (M, 4) and the wind
