@@ -1,7 +1,7 @@
 """A cart-pole swing-up written as a new user would: per-sample functions, the solver's defaults.
 
     python benchmarks/cartpole_swingup.py [--batch 16] [--max-iter 500] [--cases unbounded,box15,box8,game]
-        [--step-rule armijo|backtracking|fixed] [--threads T] [--out out/benchmark] [--overwrite]
+        [--step-rule armijo|backtracking|fixed] [--second-order] [--threads T] [--out out/benchmark] [--overwrite]
 
 The problem: a cart of 1 kg with a pole of 0.3 kg and 0.5 m (a point mass at its tip), the
 force on the cart, explicit Euler at dt = 0.02 over 2.5 s, the cost
@@ -142,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"comma separated, some of {', '.join(CASES)} (default all)")
     parser.add_argument("--step-rule", choices=STEP_RULES, default=None,
                         help="SolverOptions.step_rule (default: the default, armijo)")
+    parser.add_argument("--second-order", action="store_true",
+                        help="SolverOptions.second_order: DDP's second-order terms of the dynamics")
     parser.add_argument("--threads", type=int, default=None, help="torch's intra-op threads (default: torch's)")
     parser.add_argument("--out", type=Path, default=Path("out/benchmark"), help="folder for the JSON")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing JSON")
@@ -154,9 +156,10 @@ def main(argv: list[str] | None = None) -> int:
     path = args.out / "cartpole_swingup.json"
     if path.exists() and not args.overwrite:
         parser.error(f"--out: {path} exists; pass --overwrite to replace it")
-    options = SolverOptions(max_iter=args.max_iter, **({} if args.step_rule is None else {"step_rule": args.step_rule}))
+    options = SolverOptions(max_iter=args.max_iter, second_order=args.second_order,
+                            **({} if args.step_rule is None else {"step_rule": args.step_rule}))
     print(f"cart-pole swing-up, B = {args.batch}, defaults with max_iter = {args.max_iter}, "
-          f"step_rule = {options.step_rule}")
+          f"step_rule = {options.step_rule}, second_order = {options.second_order}")
     print(f"{'case':>10} {'conv':>7} {'it min':>5} {'median':>7} {'max':>5} {'rises':>6} {'largest':>10} "
           f"{'end err':>9} {'wall s':>7}")
     rows = []

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import torch
 from torch import Tensor
 
@@ -39,3 +42,14 @@ def rotor_drag_model(vehicle: str = "rotorpy-hummingbird"):
                 column = AERO_PRODUCT_NAMES.index(f"rotor_{i + 1}_x_airspeed_{'xyz'[axis]}")
                 model.linear_head.weight[axis, column] = -k[axis] / p.mass
     return freeze(model)
+
+
+def cartpole_problem(**kwargs):
+    """The cart-pole swing-up of `benchmarks/cartpole_swingup.py`, so that the problem tested is
+    the one its tables report."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    try:
+        from cartpole_swingup import cartpole_problem as problem
+    finally:
+        sys.path.pop(0)
+    return problem(**kwargs)

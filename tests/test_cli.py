@@ -130,3 +130,10 @@ def test_main_command_defaults_reach_the_paper_presets_costs(tmp_path, capsys):
         assert abs(mine - theirs) <= 1e-8 * abs(theirs), (mine, theirs)
     assert sum(default["iterations"]) < sum(paper["iterations"])
     capsys.readouterr()
+
+
+def test_second_order_flag_reaches_the_solver_and_is_refused_by_the_continuous_method(monkeypatch, capsys):
+    assert _options_of(["solve", "pendulum", "--second-order", "--quiet"], monkeypatch).second_order is True
+    assert _options_of(["solve", "pendulum", "--quiet"], monkeypatch).second_order is False
+    assert main(["solve", "pendulum", "--method", "continuous", "--second-order", "--quiet"]) == 2
+    assert "second_order: True is not available with method='continuous'" in capsys.readouterr().err

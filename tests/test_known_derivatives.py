@@ -96,6 +96,34 @@ def test_quadratic_costs_expansions_equal_torch_func(m_v):
         torch.testing.assert_close(a, b, **TOL)
 
 
+def test_quadratic_costs_kept_curvature_follows_their_weights():
+    # The closed-form Hessians are kept between calls: weights changed in place, replaced, or
+    # a new scale must reach the next expansion (checked against torch.func each time).
+    n, m_u, m_v = 2, 1, 1
+    running = QuadraticRunningCost(torch.eye(n, dtype=F64), torch.eye(m_u, dtype=F64), torch.eye(m_v, dtype=F64),
+                                   torch.zeros(n, dtype=F64))
+    terminal = QuadraticTerminalCost(torch.eye(n, dtype=F64), torch.zeros(n, dtype=F64))
+    x, u, v, t = _knots(2, 3, n, m_u, m_v, seed=4)
+
+    def check():
+        for a, b in zip(derivatives.cost_expansion(running, x, u, v, t),
+                        derivatives.cost_expansion(_plain(running), x, u, v, t)):
+            torch.testing.assert_close(a, b, **TOL)
+        for a, b in zip(derivatives.terminal_expansion(terminal, x[:, 0]),
+                        derivatives.terminal_expansion(_plain(terminal), x[:, 0])):
+            torch.testing.assert_close(a, b, **TOL)
+
+    check()
+    running.Q.mul_(3.0)
+    running.R_v[0, 0] = 5.0
+    terminal.Q_f.add_(torch.tensor([[0.0, 1.0], [0.0, 0.0]], dtype=F64))
+    check()
+    running.R_u = torch.full((m_u, m_u), 7.0, dtype=F64)
+    running.scale, terminal.scale = 0.5, 4.0
+    check()
+    assert derivatives.cost_expansion(running, x, u, v, t)[2][0, 0, n, n] == 7.0  # the new R_u, scale 0.5 (2 R_u / 2)
+
+
 @pytest.mark.outcome
 def test_a_solve_with_supplied_derivatives_equals_one_by_torch_func():
     problem = pendulum_problem(dt=0.05, batch=3)

@@ -68,13 +68,24 @@ def test_the_parallel_kernels_equal_the_pytorch_recursions_member_by_member(monk
     assert parallel_chosen == (numba.config.NUMBA_NUM_THREADS >= 2)
     assert kernels._compiled(B - 1) is kernels._SERIAL
     backward, forward = kernels._PARALLEL
-    l, K, flags = backward(*arrays[:6], *arrays[6:], m_u, xi, xi, run)
+    unread = np.zeros((B, 1, 1, 1, 1))
+    l, K, flags = backward(*arrays[:6], *arrays[6:], m_u, xi, xi, unread, False, run)
     tol = dict(rtol=1e-10, atol=1e-10)
     members = torch.from_numpy(run)
     torch.testing.assert_close(torch.from_numpy(l)[members], reference.l[members], **tol)
     torch.testing.assert_close(torch.from_numpy(K)[members], reference.K[members], **tol)
     torch.testing.assert_close(torch.from_numpy(flags[:, 3])[members], reference.expected_change[members], **tol)
     assert not l[5].any() and not K[5].any() and (flags[run, 4] == 1).all()
+    # With second-order terms of the dynamics (small, symmetric in z): the PyTorch recursion's too.
+    nz = F.shape[-1]
+    T = 1e-3 * torch.randn(B, N, n, nz, nz, dtype=F64, generator=torch.Generator().manual_seed(5))
+    T = T + T.mT
+    second = backward_pass(A, B_c, grad, hess, V_x, V_xx, m_u, xi, xi, damping=(mu_u, mu_v), defects=defects,
+                           curvature=T)
+    l2, K2, flags2 = backward(*arrays[:6], *arrays[6:], m_u, xi, xi, T.numpy(), True, run)
+    assert float((second.l - reference.l)[members].abs().max()) > 1e-8  # the terms change the pass
+    torch.testing.assert_close(torch.from_numpy(l2)[members], second.l[members], **tol)
+    torch.testing.assert_close(torch.from_numpy(K2)[members], second.K[members], **tol)
 
     dx0 = torch.randn(B, n, dtype=F64, generator=torch.Generator().manual_seed(4))
     dx_ref, dc_ref = linear_rollout(A, B_c, reference.l, reference.K, dx0, 0.7, defects)

@@ -1,11 +1,10 @@
 """The step rules: same saddle point, smaller steps where the model is poor, no rise of a DDP cost."""
 
 import dataclasses
-import sys
-from pathlib import Path
 
 import pytest
 import torch
+from helpers import cartpole_problem
 
 from torch_gtddp import SolverOptions, Status, solve
 from torch_gtddp.models.pendulum import pendulum_problem
@@ -39,16 +38,6 @@ def test_backtracking_shortens_steps_where_fixed_steps_diverge():
 
 
 
-def _cartpole(**kwargs):
-    # The benchmark's swing-up, so that the problem tested is the one its table reports.
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    try:
-        from cartpole_swingup import cartpole_problem
-    finally:
-        sys.path.pop(0)
-    return cartpole_problem(**kwargs)
-
-
 # The cart-pole swing-up over 1 s from hanging: the old model-agreement rule accepts a rise
 # of J at its 9th iteration (+1.3), which the default rule must not.
 SWING_UP = dict(batch=1, num_steps=50)
@@ -56,7 +45,7 @@ SWING_UP_ITERATIONS = 12
 
 
 def test_ddp_cost_never_rises_under_the_default_step_rule():
-    result = solve(_cartpole(**SWING_UP), options=SolverOptions(max_iter=SWING_UP_ITERATIONS))
+    result = solve(cartpole_problem(**SWING_UP), options=SolverOptions(max_iter=SWING_UP_ITERATIONS))
     change = result.cost_history[:, 1:] - result.cost_history[:, :-1]
     assert bool((change <= 0).all()), change.max()
     assert float(result.cost[0]) < 0.2 * float(result.cost_history[0, 0])  # and it does descend
@@ -66,7 +55,7 @@ def test_ddp_cost_never_rises_under_the_default_step_rule():
 def test_the_model_agreement_rule_lets_the_same_ddp_cost_rise():
     # The problem above discriminates: with "backtracking" the same iterations raise J.
     options = SolverOptions(max_iter=SWING_UP_ITERATIONS, step_rule="backtracking")
-    result = solve(_cartpole(**SWING_UP), options=options)
+    result = solve(cartpole_problem(**SWING_UP), options=options)
     change = result.cost_history[:, 1:] - result.cost_history[:, :-1]
     assert float(change.max()) > 0.1
 

@@ -112,6 +112,35 @@ def test_a_batched_running_cost_is_checked_like_the_dynamics():
         _per_member_problem(torch.ones(2, 1, dtype=torch.float64), batched=True, running_cost=per_sample_only)
 
 
+def test_a_batched_terminal_cost_is_checked_and_called_on_the_whole_batch():
+    from torch_gtddp import Problem, SolverOptions, solve
+
+    def dynamics(x, u, v, t):
+        return torch.stack([x[..., 1], torch.sin(x[..., 0]) + u[..., 0] + v[..., 0]], dim=-1)
+
+    def cost(x, u, v, t):
+        return (x**2).sum(-1) + 0.01 * (u**2).sum(-1) - (v**2).sum(-1)
+
+    shapes = []
+
+    def terminal(x):
+        shapes.append(tuple(x.shape))
+        return (x**2).sum(-1)
+
+    def build(phi, batched):
+        return Problem(dynamics, cost, phi, n=2, m_u=1, m_v=1, t_f=0.1, dt=0.05, batched=batched,
+                       x0=torch.tensor([[0.1, 0.0], [0.2, 0.0], [0.3, 0.0]], dtype=torch.float64))
+
+    with pytest.raises(ValueError, match=r"^batched: the terminal_cost called on the whole batch"):
+        build(lambda x: (x**2).sum(), batched=True)  # right for one sample, one number for a batch
+    problem = build(terminal, True)
+    shapes.clear()
+    batched = solve(problem, options=SolverOptions(max_iter=3))
+    assert shapes.count((3, 2)) >= 2  # the costs of the rollouts (derivatives are vmapped, per sample)
+    per_sample = solve(build(lambda x: (x**2).sum(-1), False), options=SolverOptions(max_iter=3))
+    torch.testing.assert_close(batched.cost, per_sample.cost, rtol=1e-12, atol=0)
+
+
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_ready_made_starts_are_built_in_the_problems_dtype(dtype):
     from torch_gtddp.models.quadrotor_flip import quadrotor_flip_problem
@@ -126,3 +155,23 @@ def test_ready_made_starts_are_built_in_the_problems_dtype(dtype):
     assert flip.x0.dtype == dtype
     torch.testing.assert_close(flip.x0[:, 0], torch.tensor([-0.15, 0.0, 0.15], dtype=torch.float64).to(dtype),
                                rtol=0, atol=float(torch.finfo(dtype).eps))
+
+
+def test_a_trajectory_is_sane_where_finite_and_within_max_state():
+    from torch_gtddp.core.trajectory import Trajectory
+
+    x = torch.zeros(4, 3, 2, dtype=torch.float64)
+    u = torch.zeros(4, 2, 1, dtype=torch.float64)
+    v = torch.zeros(4, 2, 1, dtype=torch.float64)
+    x[1, 2, 0] = 50.0  # beyond max_state 10, within 100
+    u[2, 1, 0] = float("nan")
+    v[3, 0, 0] = float("-inf")
+    traj = Trajectory(x, u, v)
+    assert traj.is_sane(10.0).tolist() == [True, False, False, False]
+    mask = traj.is_sane(10.0)
+    mask[0] = False  # the caller's own tensor: the next answer is unchanged
+    assert traj.is_sane(10.0).tolist() == [True, False, False, False]
+    assert traj.is_sane(100.0).tolist() == [True, True, False, False]
+    x[0, 0, 1] = float("nan")
+    assert Trajectory(x, u, v).is_sane(100.0).tolist() == [False, True, False, False]
+    assert Trajectory(x[:, :, :], u[:, :, :0], v[:, :, :0]).is_sane(100.0).tolist() == [False, True, True, True]

@@ -32,7 +32,7 @@ PROBLEM_SETTINGS = ("dt", "t_f", "R_v", "spread")
 # The SolverOptions fields the command sets; None means the problem's default, else the option's.
 SOLVER_SETTINGS = ("method", "max_iter", "gamma", "step_rule", "forward_pass", "integrator", "compile",
                    "compile_chunk", "regularization", "ode_solver", "rtol", "atol", "backtracks", "max_state",
-                   "mu_init", "tol_control", "tol_expected")
+                   "mu_init", "tol_control", "tol_expected", "second_order")
 # --preset paper: the paper's step rule, regularisation and discretisation (`SolverOptions.paper`)
 # over the problem's defaults; flags given on the command line still win.
 PAPER_FIELDS = ("gamma", "step_rule", "tol_expected", "regularization", "integrator")
@@ -90,6 +90,9 @@ def register(commands: argparse._SubParsersAction) -> None:
                    help="torch.compile the discrete method's hot loops (one-off compile, faster large batches)")
     s.add_argument("--compile-chunk", type=int, default=None, metavar="KNOTS",
                    help="with --compile: knots per compiled call (10: fast at small B, longer first compile)")
+    s.add_argument("--second-order", action="store_true", default=None,
+                   help="discrete method: DDP's second-order terms of the dynamics in the backward pass "
+                        "(quadratic convergence near a solution; the step map's second derivatives by torch.func)")
     s.add_argument("--device", default="cpu")
     s.add_argument("--dtype", choices=sorted(DTYPES), default="float64")
     s.add_argument("--out", type=Path, default=None, help="folder for the PNG plots")

@@ -99,7 +99,7 @@ class ContinuousMethod:
     """
 
     name = "continuous"
-    fixed_settings = {"compile": False}
+    fixed_settings = {"compile": False, "second_order": False}
 
     @staticmethod
     def control_samples(num_steps: int) -> int:

@@ -17,7 +17,7 @@ from typing import Callable
 
 import torch
 from torch import Tensor
-from torch.func import grad_and_value, jacrev, vjp, vmap
+from torch.func import grad_and_value, jacfwd, jacrev, vjp, vmap
 
 
 def supplied(fn: Callable, name: str) -> Callable | None:
@@ -36,11 +36,16 @@ def _as(dtype: torch.dtype, *tensors: Tensor) -> tuple[Tensor, ...]:
     return tuple(t.to(dtype) for t in tensors)
 
 
-def evaluate_over_members(fn: Callable, *args: Tensor, params: Tensor | None = None) -> Tensor:
+def evaluate_over_members(
+    fn: Callable, *args: Tensor, params: Tensor | None = None, batched: bool = False
+) -> Tensor:
     """Evaluate per-sample ``fn`` along the leading (B,) dim of every argument.
 
-    Returns ``fn``'s per-sample output stacked to (B, ...).
+    ``batched``: ``fn`` broadcasts over the leading dim already (`Problem.batched`), and is
+    called once without vmap. Returns ``fn``'s per-sample output stacked to (B, ...).
     """
+    if batched:
+        return fn(*_with_params(args, params))
     return vmap(fn)(*_with_params(args, params))
 
 
@@ -179,6 +184,28 @@ def step_jacobians(
         return (x + dt * slope, *jac) if with_value else jac
 
     return jacobians
+
+
+def step_curvature(
+    fn: Callable, x: Tensor, u: Tensor, v: Tensor, t: Tensor, params: Tensor | None = None
+) -> Tensor:
+    """Second derivatives of a per-sample step map ``fn(x, u, v, t[, p]) -> (n,)`` at every knot, in
+    the stacked z = [x, u, v]: (B, N, n, nz, nz), nz = n+m_u+m_v, by torch.func (forward over reverse).
+
+    They are the dynamics' second-order terms of DDP, V_x' f_zz, which the paper's expansion
+    (a first-order one of the dynamics) leaves out (`SolverOptions.second_order`).
+    """
+    B, N, n = x.shape
+    m_u = u.shape[-1]
+
+    def stacked(z: Tensor, *rest: Tensor) -> Tensor:
+        return fn(z[:n], z[n : n + m_u], z[n + m_u :], *rest)
+
+    flat = flatten_knots(x, u, v, t, params)
+    z = torch.cat(flat[:3], dim=-1)
+    hess = vmap(jacfwd(jacrev(stacked)))(z, *flat[3:])
+    nz = z.shape[-1]
+    return hess.reshape(B, N, n, nz, nz).to(x.dtype)
 
 
 def joined_columns(blocks: tuple[Tensor, ...]) -> Tensor:

@@ -73,6 +73,17 @@ class SolverOptions:
             detect), and the step retried. mu_v is halved after an accepted step, mu_u after
             a full one (gamma as given); either drops to 0 below ``mu_min``. A member whose
             mu_u passes ``mu_max`` is stalled. See `torch_gtddp.solver.damping`.
+        second_order: the discrete method's backward pass with DDP's second-order terms of
+            the dynamics, Theta_zz + V_x' f_zz (the step map's second derivatives by
+            torch.func at every knot, `core.derivatives.step_curvature`), where the paper's
+            expansion is first order in the dynamics (Gauss-Newton's curvature). Near a
+            solution it converges quadratically where the first-order pass converges
+            linearly: a cart-pole swing-up converges in 47-68 iterations instead of 102-172
+            (docs/results.md). A member whose second-order pass needs Remark 2 (a player's
+            block indefinite), is not finite, or whose step no gamma accepts, takes the
+            first-order pass's step that iteration. The pass runs in PyTorch (not the numba
+            kernel), and the second derivatives cost n (n+m)^2 numbers a knot: for small
+            models and hard problems, not for the 16-state quadrotor at real-time rates.
         mu_min, mu_max: the smallest non-zero and the largest mu of "adaptive".
         mu_init: the mu_u every member starts with under "adaptive" (0, the default, or
             in [mu_min, mu_max]): for a problem whose first steps are known to need damping
@@ -130,6 +141,7 @@ class SolverOptions:
     compile_chunk: int = 1
     kernel: str = "auto"
     regularization: str = "remark2"
+    second_order: bool = False
     mu_min: float = 1e-2
     mu_max: float = 1e10
     mu_init: float = 0.0
@@ -149,8 +161,9 @@ class SolverOptions:
         require_choice("regularization", self.regularization, REGULARIZATIONS)
         require_choice("ode_solver", self.ode_solver, ODE_SOLVERS)
         require_choice("kernel", self.kernel, KERNELS)
-        if not isinstance(self.compile, bool):
-            raise ValueError(f"compile: expected True or False, got {self.compile!r}")
+        for name in ("compile", "second_order"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}: expected True or False, got {getattr(self, name)!r}")
         require_int("compile_chunk", self.compile_chunk, 1)
         require_int("backtracks", self.backtracks, 0)
         require_int("max_iter", self.max_iter, 0)

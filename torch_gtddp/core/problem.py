@@ -48,8 +48,9 @@ class Problem:
         params: optional per-member parameters (B, P).
         batched: True if the functions also accept leading batch dims (``x`` (B, n), ``u``
             (B, m_u), ``v`` (B, m_v), a shared scalar ``t``, ``p`` (B, P)) and broadcast over
-            them, as the models in ``torch_gtddp.models`` do: rollouts then call them
-            directly instead of through vmap, which is faster. Derivatives always vmap.
+            them, as the models in ``torch_gtddp.models`` do: rollouts and the terminal cost
+            then call them directly instead of through vmap, which is faster. Derivatives
+            always vmap.
         u_bounds: optional box (lo, hi) of the minimiser's controls, lo <= u <= hi; each a
             number, a shared (m_u,) or a per-member (B, m_u) tensor, with -inf / +inf for
             an unbounded side. Stored as two (B, m_u) tensors. Initial controls outside
@@ -73,6 +74,7 @@ class Problem:
     u_bounds: tuple | None = None
     v_bounds: tuple | None = None
     num_steps: int = field(init=False)
+    _times: Tensor = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         for name in ("n", "m_u", "m_v"):
@@ -87,6 +89,9 @@ class Problem:
             )
         object.__setattr__(self, "num_steps", int(round(steps)))
         self._check_x0()
+        # Built once: the solver asks for the knot times several times an iteration.
+        times = torch.arange(self.num_steps + 1, dtype=self.dtype, device=self.device) * self.dt
+        object.__setattr__(self, "_times", times)
         self._check_controls()
         self._check_bounds()
         self._check_params()
@@ -106,8 +111,8 @@ class Problem:
 
     @property
     def times(self) -> Tensor:
-        """Knot times t_0..t_N, (N+1,)."""
-        return torch.arange(self.num_steps + 1, dtype=self.dtype, device=self.device) * self.dt
+        """Knot times t_0..t_N, (N+1,); shared, not to be written to."""
+        return self._times
 
     def _check_x0(self) -> None:
         x0 = self.x0
@@ -223,8 +228,9 @@ class Problem:
                 raise ValueError(
                     f"{name}: expected a per-sample output of shape {shape}, got {tuple(out.shape[1:])}"
                 )
-            if self.batched and name != "terminal_cost":  # the rollouts call these two batched
-                direct = fn(*args[:3], t[0], *(() if self.params is None else (self.params,)))
+            if self.batched:  # the rollouts and the cost call them on the whole batch
+                shared = (x,) if name == "terminal_cost" else (x, u, v, t[0])
+                direct = fn(*shared, *(() if self.params is None else (self.params,)))
                 if tuple(direct.shape) != tuple(out.shape) or not torch.allclose(direct, out, equal_nan=True):
                     raise ValueError(
                         f"batched: the {name} called on the whole batch disagree with their "

@@ -75,11 +75,21 @@ class Trajectory:
         return scatter_members(self, index, part)
 
     def is_sane(self, max_state: float) -> Tensor:
-        """(B,) True where every entry is finite and every |x| <= max_state."""
-        finite = torch.ones(self.x.shape[0], dtype=torch.bool, device=self.x.device)
-        for value in (self.x, self.u, self.v):
-            finite &= torch.isfinite(value).flatten(1).all(dim=1)
-        return finite & (self.x.abs().flatten(1).amax(dim=1) <= max_state)
+        """(B,) True where every entry is finite and every |x| <= max_state.
+
+        Kept on the trajectory for the last ``max_state`` asked (its tensors are never written
+        in place): the step rule and the solver's bookkeeping both ask of the same trial."""
+        kept = self.__dict__.get("_sane")
+        if kept is not None and kept[0] == max_state:
+            return kept[1].clone()  # the caller's own, to write to
+        # The largest |entry| of each member is NaN if any entry is (amax propagates NaN).
+        largest = self.x.abs().flatten(1).amax(dim=1)
+        sane = torch.isfinite(largest) & (largest <= max_state)
+        for value in (self.u, self.v):
+            if value.shape[-1] and value.shape[1]:
+                sane &= torch.isfinite(value.abs().flatten(1).amax(dim=1))
+        object.__setattr__(self, "_sane", (max_state, sane))
+        return sane
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,7 @@ def knot_step(
     fused: bool = False,
     box: tuple[Tensor, Tensor] | None = None,
     defect: Tensor | None = None,
+    curvature: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """One knot of the recursion: from V at t_{k+1} to the policy at t_k and V at t_k.
 
@@ -66,6 +67,9 @@ def knot_step(
         defect: None, or (B, n) the gap f(x_k, c_k) - x_{k+1} of a multiple-shooting nominal
             (`torch_gtddp.mpc.rti`): the next state's deviation is then A dx + B dc + defect,
             so V at t_{k+1} is read at it, V_x + V_xx defect, in the gradients (27a-c).
+        curvature: None, or (B, n, n+m, n+m) the step map's second derivatives f_zz at the
+            knot: Theta then has DDP's second-order terms of the dynamics, + V_x' f_zz
+            (`SolverOptions.second_order`), which the paper's first-order expansion leaves out.
 
     Returns:
         l (B, m), K (B, m, n), dV (B,), V_x (B, n), V_xx (B, n, n) at t_k and the flags
@@ -78,6 +82,8 @@ def knot_step(
     if defect is not None:
         V_x = V_x + (V_xx * defect.unsqueeze(-2)).sum(-1)
     Theta = cost_hess_k + matmul(F_k.mT, matmul(V_xx, F_k))  # (27d-j)
+    if curvature is not None:
+        Theta = Theta + (V_x[:, :, None, None] * curvature).sum(1)
     theta = cost_grad_k + (F_k * V_x.unsqueeze(-1)).sum(-2)  # (27a-c)
     g_x, g_c = theta[:, :n], theta[:, n:]
     H_xx, H_cx, H_cc = Theta[:, :n, :n], Theta[:, n:, :n], Theta[:, n:, n:]
@@ -126,6 +132,7 @@ def knot_chunk(
     fused: bool,
     box: tuple[Tensor, Tensor] | None = None,
     defects: Tensor | None = None,
+    curvature: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """`knot_step` over a chunk of C knots, last to first, in one call (one compiled call
     a chunk with ``fused``; the whole horizon as one chunk without).
@@ -135,6 +142,7 @@ def knot_chunk(
         V_x (B, n), V_xx (B, n, n): at the knot after the chunk.
         box: None, or the chunk's boxes (lower, upper), each (B, C, m); see `knot_step`.
         defects: None, or the chunk's defects (B, C, n); see `knot_step`.
+        curvature: None, or the chunk's f_zz (B, C, n, n+m, n+m); see `knot_step`.
 
     Returns:
         l (B, C, m), K (B, C, m, n), dV (B,) summed over the chunk, V_x and V_xx at its first
@@ -145,7 +153,8 @@ def knot_chunk(
         box_k = None if box is None else (box[0][:, k], box[1][:, k])
         defect = None if defects is None else defects[:, k]
         l, K, dV, V_x, V_xx, flag = knot_step(
-            F[:, k], cost_grad[:, k], cost_hess[:, k], V_x, V_xx, m_u, xi_u, xi_v, damping, fused, box_k, defect
+            F[:, k], cost_grad[:, k], cost_hess[:, k], V_x, V_xx, m_u, xi_u, xi_v, damping, fused, box_k, defect,
+            None if curvature is None else curvature[:, k],
         )
         ls.append(l)
         Ks.append(K)
@@ -170,6 +179,7 @@ def backward_pass(
     bounds: tuple[Tensor, Tensor] | None = None,
     chunk: int = 1,
     defects: Tensor | None = None,
+    curvature: Tensor | None = None,
 ) -> Policy:
     """Sweep eqs. (27) and (34)-(36) from t_N back to t_0.
 
@@ -189,6 +199,7 @@ def backward_pass(
         bounds: None, or the box (lower, upper), each (B, N, m), of each knot's step
             c = [du, dv]; see `knot_step`. Not with ``fused``.
         defects: None, or (B, N, n) the gaps of a multiple-shooting nominal; see `knot_step`.
+        curvature: None, or (B, N, n, n+m, n+m) the step map's second derivatives; see `knot_step`.
 
     Returns:
         the policy at the N knots, with per-member regularisation counts (and, with
@@ -206,8 +217,9 @@ def backward_pass(
     for start, end in chunks(N, chunk, reverse=True) if fused else [(0, N)]:
         box = None if bounds is None else (bounds[0][:, start:end], bounds[1][:, start:end])
         gaps = None if defects is None else defects[:, start:end]
+        second = None if curvature is None else curvature[:, start:end]
         l, K, dV, V_x, V_xx, flag = run_chunk(F[:, start:end], cost_grad[:, start:end], cost_hess[:, start:end],
-                                          V_x, V_xx, m_u, xi_u, xi_v, damping, fused, box, gaps)
+                                          V_x, V_xx, m_u, xi_u, xi_v, damping, fused, box, gaps, second)
         ls.append(l)
         Ks.append(K)
         dVs.append(dV)

@@ -13,7 +13,9 @@ from torch_gtddp.core.derivatives import (
     dynamics_jacobians,
     evaluate_at_knots,
     evaluate_over_members,
+    joined_columns,
     over_members,
+    step_curvature,
     step_jacobians,
     terminal_expansion,
 )
@@ -47,7 +49,8 @@ def trajectory_cost(
     t = problem.times[:-1]
     evaluate = _maybe_compiled(evaluate_at_knots, options)
     running = evaluate(problem.running_cost, traj.x[:, :-1], traj.u, traj.v, t, params, batched=problem.batched)
-    terminal = evaluate_over_members(problem.terminal_cost, traj.x[:, -1], params=params)
+    terminal = evaluate_over_members(problem.terminal_cost, traj.x[:, -1], params=params,
+                                     batched=problem.batched)
     return running.sum(dim=1) * problem.dt + terminal
 
 
@@ -122,23 +125,47 @@ def backward(
     t = problem.times[:-1]
     x = nominal.x[:, :-1]
     jacobians = _maybe_compiled(dynamics_jacobians, options)
-    A, B_u, B_v = jacobians(step_map(problem, options), x, nominal.u, nominal.v, t, params)
+    step = step_map(problem, options)
+    A, B_u, B_v = jacobians(step, x, nominal.u, nominal.v, t, params)
     _, grad, hess = _maybe_compiled(cost_expansion, options)(problem.running_cost, x, nominal.u, nominal.v, t, params)
     _, V_x, V_xx = _maybe_compiled(terminal_expansion, options)(problem.terminal_cost, nominal.x[:, -1], params)  # (37)
-    B_c = torch.cat([B_u, B_v], dim=-1)
-    if _on_numba(problem, options, A, B_c, grad, hess, V_x, V_xx):
+    curvature = step_curvature(step, x, nominal.u, nominal.v, t, params) if options.second_order else None
+    recursion = (problem, options, nominal, (A, B_u, B_v), grad * problem.dt, hess * problem.dt, V_x, V_xx, damping)
+    policy = _recursion(*recursion, curvature)
+    if curvature is not None:
+        # Far from a solution the second-order terms can make a player's block indefinite; that
+        # member's pass is then the first-order one, whose blocks are the cost's and Gauss-Newton's.
+        fallback = ~policy.finite | (policy.clamped_u > 0) | (policy.clamped_v > 0) | (policy.no_saddle > 0)
+        if bool(fallback.any()):
+            members = fallback.nonzero().flatten()
+            policy = policy.scatter(members, _recursion(*recursion, None).select(members))
+    return _with_linearization(policy, A, B_u, B_v, options)
+
+
+def _recursion(problem: Problem, options: SolverOptions, nominal: Trajectory, blocks: tuple[Tensor, Tensor, Tensor],
+               cost_grad: Tensor, cost_hess: Tensor, V_x: Tensor, V_xx: Tensor,
+               damping: tuple[Tensor, Tensor] | None, curvature: Tensor | None) -> Policy:
+    """The Theta recursion on the terms of `backward` (the step's (A, B_u, B_v), L's gradient and
+    Hessian times dt), as the numba kernel where it runs (`_on_numba`), else in PyTorch; with the
+    step map's second derivatives ``curvature`` (B, N, n, n+m, n+m) or None."""
+    A = blocks[0]
+    if _on_numba(problem, options, *blocks, cost_grad, cost_hess, V_x, V_xx,
+                 *(() if curvature is None else (curvature,))):
         from torch_gtddp.mpc import kernels
 
-        policy = kernels.backward_policy(torch.cat([A, B_c], dim=-1), A.new_zeros(A.shape[:-1]), grad * problem.dt,
-                                         hess * problem.dt, V_x, V_xx, problem.m_u, options.xi_u, options.xi_v,
-                                         damping)
-    else:
-        policy = backward_pass(
-            A, B_c, grad * problem.dt, hess * problem.dt, V_x, V_xx, problem.m_u, options.xi_u, options.xi_v,
-            damping=damping, fused=options.compile, bounds=step_box(nominal), chunk=options.compile_chunk,
-        )
+        return kernels.backward_policy(joined_columns(blocks), A.new_zeros(A.shape[:-1]), cost_grad, cost_hess, V_x,
+                                       V_xx, problem.m_u, options.xi_u, options.xi_v, damping, curvature)
+    fused = options.compile and curvature is None
+    B_c = joined_columns(blocks[1:])
+    return backward_pass(A, B_c, cost_grad, cost_hess, V_x, V_xx, problem.m_u, options.xi_u, options.xi_v,
+                         damping=damping, fused=fused, bounds=step_box(nominal), chunk=options.compile_chunk,
+                         curvature=curvature)
+
+
+def _with_linearization(policy: Policy, A: Tensor, B_u: Tensor, B_v: Tensor, options: SolverOptions) -> Policy:
+    """``policy`` carrying (A, B_c) for the linearised forward pass, which reuses them."""
     if options.forward_pass == "linearized":
-        policy = dataclasses.replace(policy, linearization=(A, B_c))
+        policy = dataclasses.replace(policy, linearization=(A, joined_columns((B_u, B_v))))
     return policy
 
 

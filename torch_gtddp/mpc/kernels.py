@@ -29,20 +29,20 @@ from torch_gtddp.mpc.threads import PARALLEL_FROM  # below it the serial compila
 
 
 @njit(**JIT)
-def _cholesky_ok(M: np.ndarray, shift: float, L: np.ndarray) -> bool:
-    """Whether the symmetric M (k, k) - shift I is positive definite (its Cholesky factor exists);
-    L (>= k, >= k) is the factor's scratch (allocated once per member: an allocation per knot
-    was most of a small problem's knot)."""
-    k = M.shape[0]
+def _cholesky_ok(M: np.ndarray, start: int, k: int, sign: float, shift: float, L: np.ndarray) -> bool:
+    """Whether the symmetric block sign * M[start:start+k, start:start+k] - shift I is positive
+    definite (its Cholesky factor exists); L (>= k, >= k) is the factor's scratch (allocated once
+    per member). The block is read in place: a view of it and a negated copy per knot were a fifth
+    of a 2-state game's knot."""
     for j in range(k):
-        s = M[j, j] - shift
+        s = sign * M[start + j, start + j] - shift
         for p in range(j):
             s -= L[j, p] * L[j, p]
         if not s > 0.0:  # NaN fails too
             return False
         L[j, j] = np.sqrt(s)
         for i in range(j + 1, k):
-            s = M[i, j]
+            s = sign * M[start + i, start + j]
             for p in range(j):
                 s -= L[i, p] * L[j, p]
             L[i, j] = s / L[j, j]
@@ -103,11 +103,13 @@ def _solve_in_place(H: np.ndarray, R: np.ndarray) -> None:
 
 
 @njit(**JIT)
-def _member_backward(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, l, K, flags):
+def _member_backward(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, T, second, l, K, flags):
     """The backward pass of one member, from V at t_N to the policy at every knot.
 
     F (N, n, n+m), d (N, n), g (N, n+m), H (N, n+m, n+m), V_x (n,), V_xx (n, n) (both
-    overwritten, ending at t_0); writes l (N, m), K (N, m, n) and flags (5,): the knots
+    overwritten, ending at t_0); with ``second``, T (N, n, n+m, n+m) the step map's second
+    derivatives, whose terms V_x' T enter Theta (unread otherwise). Writes l (N, m), K (N, m, n)
+    and flags (5,): the knots
     where Remark 2 clamped Theta_uu, Theta_vv, where Theta_vv was not negative definite, the
     expected change sum dV, and 1 if every value is finite.
     """
@@ -125,7 +127,6 @@ def _member_backward(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, l, K, f
     neg = np.empty((m - m_u, m - m_u), dtype=dtype)
     expected = 0.0
     for k in range(N - 1, -1, -1):
-        Fk = F[k]
         # V at t_{k+1} read at the defect's end: x_{k+1} = f(x_k, c_k) - d_k's gap closed.
         for i in range(n):
             s = V_x[i]
@@ -138,7 +139,7 @@ def _member_backward(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, l, K, f
             for j in range(n):
                 a = V_xx[i, j]
                 for c in range(nz):
-                    VF[i, c] += a * Fk[j, c]
+                    VF[i, c] += a * F[k, j, c]
         for a in range(nz):  # (27a-j): Theta = L_zz dt + F' V_xx F, theta = L_z dt + F' w
             theta[a] = g[k, a]
             for b in range(nz):
@@ -146,10 +147,16 @@ def _member_backward(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, l, K, f
         for j in range(n):
             wj = w[j]
             for a in range(nz):
-                fa = Fk[j, a]
+                fa = F[k, j, a]
                 theta[a] += fa * wj
                 for b in range(nz):
                     Theta[a, b] += fa * VF[j, b]
+        if second:  # DDP's second-order terms of the dynamics, at V_x of the knot's end
+            for j in range(n):
+                wj = w[j]
+                for a in range(nz):
+                    for b in range(nz):
+                        Theta[a, b] += wj * T[k, j, a, b]
         if mu_u != 0.0 or mu_v != 0.0:  # state-space damping, as knot_step's: +-mu B_c' F on each player's rows
             for i in range(m):
                 mu = mu_u if i < m_u else -mu_v
@@ -160,7 +167,7 @@ def _member_backward(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, l, K, f
                         continue  # the cross block Theta_uv is left alone
                     s = 0.0
                     for j in range(n):
-                        s += Fk[j, n + i] * Fk[j, c]
+                        s += F[k, j, n + i] * F[k, j, c]
                     Theta[n + i, c] += mu * s
                     if c < n:
                         Theta[c, n + i] = Theta[n + i, c]
@@ -168,23 +175,21 @@ def _member_backward(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, l, K, f
             for j in range(m):
                 H_cc[i, j] = Theta[n + i, n + j]
         # Remark 2: clamp only where the block is not already definite beyond xi (same values).
-        H_uu = H_cc[:m_u, :m_u]
-        if not _cholesky_ok(H_uu, xi_u, factor):
-            block = H_uu.copy()
+        if not _cholesky_ok(H_cc, 0, m_u, 1.0, xi_u, factor):
+            block = H_cc[:m_u, :m_u].copy()
             if _clamp_below(block, xi_u) < xi_u:
                 flags[0] += 1.0
             H_cc[:m_u, :m_u] = block
-        if m > m_u:
+        if m > m_u and not _cholesky_ok(H_cc, m_u, m - m_u, -1.0, xi_v, factor):
             for i in range(m - m_u):
                 for j in range(m - m_u):
                     neg[i, j] = -H_cc[m_u + i, m_u + j]
-            if not _cholesky_ok(neg, xi_v, factor):
-                smallest = _clamp_below(neg, xi_v)
-                if smallest < xi_v:
-                    flags[1] += 1.0
-                if smallest <= 0.0:
-                    flags[2] += 1.0
-                H_cc[m_u:, m_u:] = -neg
+            smallest = _clamp_below(neg, xi_v)
+            if smallest < xi_v:
+                flags[1] += 1.0
+            if smallest <= 0.0:
+                flags[2] += 1.0
+            H_cc[m_u:, m_u:] = -neg
         for i in range(m):  # (29)-(33): H_cc [l, K] = -[g_c, H_cx]
             rhs[i, 0] = -theta[n + i]
             for j in range(n):
@@ -225,12 +230,13 @@ def _member_backward(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, l, K, f
     flags[4] = 1.0 if finite else 0.0
 
 
-def _backward_members(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, run):
+def _backward_members(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, T, second, run):
     """The backward pass of the members ``run`` (B,) bool, in parallel over members.
 
     F (B, N, n, n+m), d (B, N, n), g (B, N, n+m), H (B, N, n+m, n+m), V_x (B, n),
-    V_xx (B, n, n), mu_u, mu_v (B,). Returns l (B, N, m), K (B, N, m, n) and the flags
-    (B, 5) of `_member_backward`; members not run get zeros.
+    V_xx (B, n, n), mu_u, mu_v (B,), T (B, N, n, n+m, n+m) where ``second`` (else any
+    (B, 1, 1, 1, 1)). Returns l (B, N, m), K (B, N, m, n) and the flags (B, 5) of
+    `_member_backward`; members not run get zeros.
     """
     B, N, n, nz = F.shape
     m = nz - n
@@ -240,7 +246,7 @@ def _backward_members(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, run):
     for b in prange(B):
         if run[b]:
             _member_backward(F[b], d[b], g[b], H[b], V_x[b].copy(), V_xx[b].copy(), mu_u[b], mu_v[b], m_u, xi_u,
-                             xi_v, l[b], K[b], flags[b])
+                             xi_v, T[b], second, l[b], K[b], flags[b])
     return l, K, flags
 
 
@@ -281,9 +287,12 @@ def _compiled(members: int) -> tuple:
     return compilation(_SERIAL, _PARALLEL, members >= PARALLEL_FROM)
 
 
-def backward_pass(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, run):
-    """The backward pass of the members ``run`` (B,) bool (see `_backward_members`)."""
-    return _compiled(F.shape[0])[0](F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, run)
+def backward_pass(F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, run, curvature=None):
+    """The backward pass of the members ``run`` (B,) bool, with the second-order terms of
+    ``curvature`` (B, N, n, n+m, n+m) where given (see `_backward_members`)."""
+    second = curvature is not None
+    T = curvature if second else np.zeros((F.shape[0], 1, 1, 1, 1), dtype=F.dtype)
+    return _compiled(F.shape[0])[0](F, d, g, H, V_x, V_xx, mu_u, mu_v, m_u, xi_u, xi_v, T, second, run)
 
 
 def linear_forward(F, d, l, K, dx0, gamma):
@@ -292,15 +301,18 @@ def linear_forward(F, d, l, K, dx0, gamma):
 
 
 def backward_policy(F: Tensor, defects: Tensor, cost_grad: Tensor, cost_hess: Tensor, V_x: Tensor, V_xx: Tensor,
-                    m_u: int, xi_u: float, xi_v: float, damping: tuple[Tensor, Tensor] | None) -> Policy:
+                    m_u: int, xi_u: float, xi_v: float, damping: tuple[Tensor, Tensor] | None,
+                    curvature: Tensor | None = None) -> Policy:
     """The backward pass of every member as a `Policy`, from CPU tensors: F (B, N, n, n+m),
     defects (B, N, n), cost_grad (B, N, n+m), cost_hess (B, N, n+m, n+m), V_x (B, n),
-    V_xx (B, n, n), ``damping`` (mu_u, mu_v) (B,) or None (see `_backward_members`)."""
+    V_xx (B, n, n), ``damping`` (mu_u, mu_v) (B,) or None, ``curvature`` (B, N, n, n+m, n+m)
+    the step map's second derivatives or None (see `_backward_members`)."""
     B = F.shape[0]
     zeros = torch.zeros(B, dtype=F.dtype)
     mu_u, mu_v = (zeros, zeros) if damping is None else (d.to(F.dtype).cpu() for d in damping)
     arrays = (as_numpy(a) for a in (F, defects, cost_grad, cost_hess, V_x, V_xx, mu_u, mu_v))
-    l, K, flags = backward_pass(*arrays, m_u, xi_u, xi_v, np.ones(B, dtype=bool))
+    l, K, flags = backward_pass(*arrays, m_u, xi_u, xi_v, np.ones(B, dtype=bool),
+                                None if curvature is None else as_numpy(curvature))
     flags = torch.from_numpy(flags)
     counts = flags[:, :3].round().long()
     return Policy(torch.from_numpy(l), torch.from_numpy(K), flags[:, 3], counts[:, 0], counts[:, 1], counts[:, 2],

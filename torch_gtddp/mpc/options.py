@@ -89,3 +89,6 @@ class MPCOptions:
             raise ValueError(f"freeze_gc: expected True or False, got {self.freeze_gc!r}")
         if not isinstance(self.solver, SolverOptions):
             raise ValueError(f"solver: expected SolverOptions, got {type(self.solver).__name__}")
+        if self.solver.second_order:
+            raise ValueError("solver: second_order=True is not available in the receding-horizon step, whose "
+                             "real-time iteration linearises the dynamics to first order; use it with solve()")

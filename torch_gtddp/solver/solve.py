@@ -95,8 +95,11 @@ def solve(
         if idx.numel() == 0:
             break
         tic = time.perf_counter()
-        params = None if problem.params is None else problem.params[idx]
-        old, old_cost = state.nominal.select(idx), state.cost[idx]
+        if idx.numel() == problem.batch_size:  # everyone running: no copies of the nominal
+            params, old, old_cost = problem.params, state.nominal, state.cost.clone()
+        else:
+            params = None if problem.params is None else problem.params[idx]
+            old, old_cost = state.nominal.select(idx), state.cost[idx]
         if adaptive:
             policy, new, new_cost, gamma = damped_step(
                 method, problem, old, old_cost, params, options, idx, state.mu_u, state.mu_v
@@ -104,6 +107,9 @@ def solve(
         else:
             policy = method.backward(problem, old, params, options)
             new, new_cost, gamma = take_step(method, problem, old, old_cost, policy, params, options)
+            if options.second_order and bool((gamma == 0).any()):
+                policy, new, new_cost, gamma = _first_order_retry(method, problem, old, old_cost, params, options,
+                                                                  policy, new, new_cost, gamma)
         accepted = state.update(idx, it, policy, new, new_cost, gamma, options.max_state, tol_cost, tol_control,
                                 options.tol_expected, rounding)
         if adaptive:
@@ -189,6 +195,22 @@ def _warm_start(problem: Problem, result: SolveResult, method: Method) -> tuple[
     K = resampled(torch.cat([result.K_u, result.K_v], dim=-2))
     x = result.x.to(dtype=problem.dtype, device=problem.device)
     return Trajectory(torch.cat([problem.x0[:, None], x[:, 1:]], dim=1), u, v), K
+
+
+def _first_order_retry(method: Method, problem: Problem, old: Trajectory, old_cost: Tensor, params: Tensor | None,
+                       options: SolverOptions, policy: Policy, new: Trajectory, new_cost: Tensor, gamma: Tensor
+                       ) -> tuple[Policy, Trajectory, Tensor, Tensor]:
+    """The members whose second-order step no gamma made acceptable (``gamma`` 0) retried with the
+    first-order pass (Gauss-Newton's curvature of the dynamics), the step the solver takes without
+    ``second_order``: far from a solution the full model can predict a change no step achieves."""
+    retry = (gamma == 0).nonzero().flatten()
+    first = dataclasses.replace(options, second_order=False)
+    part = None if params is None else params[retry]
+    again = method.backward(problem, old.select(retry), part, first)
+    new_r, cost_r, gamma_r = take_step(method, problem, old.select(retry), old_cost[retry], again, part, first)
+    new_cost, gamma = new_cost.clone(), gamma.clone()
+    new_cost[retry], gamma[retry] = cost_r, gamma_r
+    return policy.scatter(retry, again), new.scatter(retry, new_r), new_cost, gamma
 
 
 def confirmed_escapes(

@@ -101,31 +101,37 @@ class SolverState:
         diverged = ~policy.finite | ~(new.is_sane(max_state) & torch.isfinite(new_cost))
         stalled = ~diverged & (gamma == 0)
         accepted = ~diverged & ~stalled
+        # With every member running (a batch's usual case, and always at B = 1) the members are
+        # written through a slice and the nominal is not copied: fewer small operations.
+        everyone = idx.numel() == self.cost.shape[0]
+        members = slice(None) if everyone else idx
         old_cost = self.cost[idx]
         tiny = torch.finfo(old_cost.dtype).tiny
-        self.change[idx] = (new_cost - old_cost).abs() / old_cost.abs().clamp_min(tiny)
-        old = self.nominal.select(idx)
-        self.step[idx] = largest_step(old, new)
+        change = (new_cost - old_cost).abs() / old_cost.abs().clamp_min(tiny)
+        old = self.nominal if everyone else self.nominal.select(idx)
+        step = largest_step(old, new)
         scale = 1.0 + control_size(old)
-        self.nominal = self.nominal.scatter(idx[accepted], new.select(accepted))
-        self.cost[idx[accepted]] = new_cost[accepted]
-        self.iterations[idx] = iteration
-        self.clamped_u[idx] += policy.clamped_u
-        self.clamped_v[idx] += policy.clamped_v
-        tests = torch.zeros_like(idx)
-        both = accepted & (self.change[idx] <= tol_cost) & (self.step[idx] <= tol_control * scale)
-        tests = torch.where(both, 1, tests)
+        if everyone and bool(accepted.all()):
+            self.nominal = new
+        else:
+            self.nominal = self.nominal.scatter(idx[accepted], new.select(accepted))
+        self.cost[members] = torch.where(accepted, new_cost, old_cost)
+        self.change[members] = change
+        self.step[members] = step
+        self.iterations[members] = iteration
+        self.clamped_u[members] += policy.clamped_u
+        self.clamped_v[members] += policy.clamped_v
+        # The test a member met (0: none), in REASONS' order of precedence.
+        tests = (accepted & (change <= tol_cost) & (step <= tol_control * scale)).long()
         if tol_expected > 0:
             E = policy.expected_change
-            expected = accepted & expected_change_converged(E, old_cost, self.change[idx], tol_expected)
+            expected = accepted & expected_change_converged(E, old_cost, change, tol_expected)
             tests = torch.where(expected & (tests == 0), 2, tests)
-        tests = torch.where(accepted & (self.change[idx] <= rounding) & (tests == 0), 3, tests)
-        done = tests > 0
-        self.reason[idx[done]] = tests[done]
-        self.code[idx[done]] = CONVERGED
-        self.code[idx[stalled]] = STALLED
-        self.code[idx[diverged]] = DIVERGED
-        self.stopped_at[idx[diverged]] = iteration
+        tests = torch.where(accepted & (change <= rounding) & (tests == 0), 3, tests)
+        self.reason[members] = tests  # a running member's reason is 0 until it converges
+        self.code[members] = torch.where(diverged, DIVERGED, torch.where(stalled, STALLED,
+                                                                         torch.where(tests > 0, CONVERGED, RUNNING)))
+        self.stopped_at[members] = torch.where(diverged, iteration, 0)
         return accepted
 
     def finish(self, finite: Tensor) -> None:

@@ -66,8 +66,6 @@ def take_step(
         return new, new_cost, torch.full_like(cost, options.gamma)
 
     B = cost.shape[0]
-    taken = torch.zeros_like(cost)
-    new, new_cost = nominal, cost.clone()
     pending = torch.arange(B, device=cost.device)
     E = policy.expected_change
     # Agreement to rounding, or to the integration error of a continuous J: below it the
@@ -83,13 +81,17 @@ def take_step(
             problem, nominal if everyone else nominal.select(pending), policy if everyone else policy.select(pending),
             params if everyone or params is None else params[pending], dataclasses.replace(options, gamma=gamma),
         )
+        part = slice(None) if everyone else pending
         sane = trial.is_sane(options.max_state) & torch.isfinite(trial_cost)
-        change = trial_cost - cost[pending]
+        change = trial_cost - cost[part]
         accept = sane & torch.where(
-            descent[pending], sufficient_decrease(change, E[pending], gamma, boxed[pending] > 0, options.armijo),
-            model_agrees(change, E[pending], gamma, cost[pending], floor, options.model_agreement))
-        if everyone and bool(accept.all()):  # the usual case near the optimum: the full step for all
-            return trial, trial_cost, torch.full_like(cost, gamma)
+            descent[part], sufficient_decrease(change, E[part], gamma, boxed[part] > 0, options.armijo),
+            model_agrees(change, E[part], gamma, cost[part], floor, options.model_agreement))
+        if everyone:
+            if bool(accept.all()):  # the usual case near the optimum: the full step for all
+                return trial, trial_cost, torch.full_like(cost, gamma)
+            taken = torch.zeros_like(cost)
+            new, new_cost = nominal, cost.clone()
         chosen = pending[accept]
         new = new.scatter(chosen, trial.select(accept))
         new_cost[chosen] = trial_cost[accept]
