@@ -77,3 +77,51 @@ def test_direct_batched_calls_equal_the_vmapped_path():
     a, b = solve(fast, options=OPTIONS), solve(plain, options=OPTIONS)
     for name in ("x", "u", "v", "K_u", "K_v", "cost", "cost_history"):
         torch.testing.assert_close(getattr(a, name), getattr(b, name), rtol=1e-10, atol=1e-10)
+
+
+
+def _damped_pendulum_step(x, u, v, t, p):
+    """A per-sample Euler step (n = 2) whose damping is the member's parameter p (1,)."""
+    theta, omega = x[0], x[1]
+    rate = torch.stack([omega, -9.81 * torch.sin(theta) - p[0] * omega + u[0] + 0.5 * v[0] + 0.1 * t])
+    return x + 0.05 * rate
+
+
+@pytest.mark.parametrize("bounded", [False, True])
+def test_a_rollout_vmapped_once_per_chunk_equals_single_member_rollouts(bounded):
+    from torch_gtddp.core.derivatives import over_members
+    from torch_gtddp.core.trajectory import Policy, Trajectory
+    from torch_gtddp.discrete.forward import policy_rollout, rollout
+
+    g = torch.Generator().manual_seed(3)
+
+    def draw(*shape):
+        return torch.randn(*shape, generator=g, dtype=torch.float64)
+
+    B, N = 4, 12
+    x0, params, u, v = draw(B, 2), draw(B, 1).abs(), draw(B, N, 1), draw(B, N, 1)
+    l, K = draw(B, N, 2), draw(B, N, 2, 2)
+    times = torch.arange(N + 1, dtype=torch.float64) * 0.05
+    bounds = (torch.full((B, 2), -0.7, dtype=torch.float64), torch.full((B, 2), 0.9, dtype=torch.float64))
+    bounds = bounds if bounded else None
+    step = over_members(_damped_pendulum_step, params)
+    assert hasattr(step, "per_member")  # the path under test: the whole chunk vmapped per member
+    x_nominal = rollout(step, x0, u, v, times)
+    policy = dataclasses.replace(Policy.feedback(K), l=l)
+    closed = policy_rollout(step, Trajectory(x_nominal, u, v, bounds), policy, 0.5, times)
+    for b in range(B):  # the reference: one member at a time, a plain Python loop over knots
+        x, xs, cs = x0[b], [x0[b]], []
+        for k in range(N):
+            x = _damped_pendulum_step(x, u[b, k], v[b, k], times[k], params[b])
+        torch.testing.assert_close(x_nominal[b, -1], x, rtol=1e-14, atol=1e-14)
+        x = x0[b]
+        for k in range(N):
+            c = torch.cat([u[b, k], v[b, k]]) + 0.5 * l[b, k] + K[b, k] @ (x - x_nominal[b, k])
+            if bounded:
+                c = c.clamp(-0.7, 0.9)
+            cs.append(c)
+            x = _damped_pendulum_step(x, c[:1], c[1:], times[k], params[b])
+            xs.append(x)
+        torch.testing.assert_close(closed.x[b], torch.stack(xs), rtol=1e-14, atol=1e-14)
+        torch.testing.assert_close(torch.cat([closed.u[b], closed.v[b]], dim=-1), torch.stack(cs), rtol=1e-14,
+                                   atol=1e-14)

@@ -59,9 +59,40 @@ def over_members(fn: Callable, params: Tensor | None = None, batched: bool = Fal
     if batched:
         return fn if params is None else (lambda x, u, v, t: fn(x, u, v, t, params))
     if params is None:
-        return vmap(fn, in_dims=(0, 0, 0, None))
-    batched = vmap(fn, in_dims=(0, 0, 0, None, 0))
-    return lambda x, u, v, t: batched(x, u, v, t, params)
+        step = vmap(fn, in_dims=(0, 0, 0, None))
+    else:
+        over_p = vmap(fn, in_dims=(0, 0, 0, None, 0))
+
+        def step(x: Tensor, u: Tensor, v: Tensor, t: Tensor) -> Tensor:
+            return over_p(x, u, v, t, params)
+
+    # A rollout vmaps its whole chunk of knots once with these, not every knot (`chunk_over_members`).
+    step.per_member = (fn, params)
+    return step
+
+
+def chunk_over_members(chunk: Callable, step: Callable, in_dims: tuple) -> Callable:
+    """``chunk`` (`forward.rollout_chunk` or `forward.policy_chunk`) as it runs with the batched ``step``.
+
+    Where ``step`` is `over_members`' vmap of a per-sample function (it carries
+    ``per_member`` = (fn, params)), the whole chunk is vmapped over the members instead, in one
+    call with ``fn`` inside: entering vmap costs about 0.15 ms of Python, which a vmap at every
+    knot paid N times a rollout; the values are the same. ``in_dims``: the member dim (0 or
+    None) of each of the chunk's arguments after ``step`` and x (B, n).
+    """
+    per_member = getattr(step, "per_member", None)
+    if per_member is None:
+        return chunk
+    fn, params = per_member
+
+    def member(x: Tensor, p: Tensor | None, *args):
+        def member_step(x: Tensor, u: Tensor, v: Tensor, t: Tensor) -> Tensor:
+            return fn(x, u, v, t) if p is None else fn(x, u, v, t, p)
+
+        return chunk(member_step, x, *args)
+
+    over_members = vmap(member, in_dims=(0, None if params is None else 0, *in_dims))
+    return lambda _step, x, *args: over_members(x, params, *args)
 
 
 def flatten_knots(x: Tensor, u: Tensor, v: Tensor, t: Tensor, params: Tensor | None) -> tuple:

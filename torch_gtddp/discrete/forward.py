@@ -7,6 +7,7 @@ from typing import Callable
 import torch
 from torch import Tensor
 
+from torch_gtddp.core.derivatives import chunk_over_members
 from torch_gtddp.core.trajectory import Policy, Trajectory
 from torch_gtddp.discrete.compiled import chunks, compiled_chunk
 
@@ -16,10 +17,10 @@ def rollout_chunk(step: Callable, x: Tensor, u: Tensor, v: Tensor, times: Tensor
     v (B, C, m_v) at times (C,), in one call (one compiled call a chunk with `rollout`'s
     ``fused``; the whole horizon as one chunk without)."""
     xs = []
-    for k in range(u.shape[1]):
-        x = step(x, u[:, k], v[:, k], times[k])
+    for k in range(u.shape[-2]):  # indexed from the right: `chunk_over_members` runs it per member
+        x = step(x, u[..., k, :], v[..., k, :], times[k])
         xs.append(x)
-    return torch.stack(xs, dim=1)
+    return torch.stack(xs, dim=-2)
 
 
 def rollout(step: Callable, x0: Tensor, u: Tensor, v: Tensor, times: Tensor, fused: bool = False,
@@ -34,7 +35,8 @@ def rollout(step: Callable, x0: Tensor, u: Tensor, v: Tensor, times: Tensor, fus
     Returns:
         x (B, N+1, n).
     """
-    run_chunk = compiled_chunk(rollout_chunk, x0.device, chunk) if fused else rollout_chunk
+    run_chunk = compiled_chunk(rollout_chunk, x0.device, chunk) if fused else chunk_over_members(
+        rollout_chunk, step, (0, 0, None))
     xs = [x0.unsqueeze(1)]
     for start, end in chunks(u.shape[1], chunk) if fused else [(0, u.shape[1])]:
         xs.append(run_chunk(step, xs[-1][:, -1], u[:, start:end], v[:, start:end], times[start:end]))
@@ -59,7 +61,7 @@ def policy_knot(
     c = feedforward + (K * (x - x_bar).unsqueeze(-2)).sum(-1)
     if bounds is not None:
         c = torch.minimum(torch.maximum(c, bounds[0]), bounds[1])
-    return step(x, c[:, :m_u], c[:, m_u:], t), c
+    return step(x, c[..., :m_u], c[..., m_u:], t), c
 
 
 def policy_chunk(
@@ -77,11 +79,11 @@ def policy_chunk(
         the states after each knot (B, C, n) and the controls (B, C, m).
     """
     xs, cs = [], []
-    for k in range(feedforward.shape[1]):
-        x, c = policy_knot(step, x, x_bar[:, k], feedforward[:, k], K[:, k], times[k], m_u, bounds)
+    for k in range(feedforward.shape[-2]):  # indexed from the right: `chunk_over_members` runs it per member
+        x, c = policy_knot(step, x, x_bar[..., k, :], feedforward[..., k, :], K[..., k, :, :], times[k], m_u, bounds)
         xs.append(x)
         cs.append(c)
-    return torch.stack(xs, dim=1), torch.stack(cs, dim=1)
+    return torch.stack(xs, dim=-2), torch.stack(cs, dim=-2)
 
 
 def policy_rollout(
@@ -98,7 +100,8 @@ def policy_rollout(
     m_u = nominal.u.shape[-1]
     feedforward = torch.cat([nominal.u, nominal.v], dim=-1) + gamma * policy.l
     N = feedforward.shape[1]
-    run_chunk = compiled_chunk(policy_chunk, feedforward.device, chunk) if fused else policy_chunk
+    run_chunk = compiled_chunk(policy_chunk, feedforward.device, chunk) if fused else chunk_over_members(
+        policy_chunk, step, (0, 0, 0, None, None, None if nominal.bounds is None else 0))
     xs, cs = [nominal.x[:, :1]], []
     for start, end in chunks(N, chunk) if fused else [(0, N)]:
         x_chunk, c = run_chunk(step, xs[-1][:, -1], nominal.x[:, start:end], feedforward[:, start:end],
