@@ -19,10 +19,10 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from numba import cfunc, njit, prange, types
+from numba import cfunc, prange, types
 from torch import Tensor
 
-from torch_gtddp.core.numba_jit import JIT, compilation, serial_and_parallel
+from torch_gtddp.core.numba_jit import compilation, serial_and_parallel
 
 RATE_SIGNATURE = types.void(types.float64[::1], types.float64[::1], types.float64[::1], types.float64,
                             types.float64[::1], types.float64[::1])
@@ -36,30 +36,6 @@ def rate_kernel(fn):
     return cfunc(RATE_SIGNATURE, cache=True, error_model="numpy")(fn)
 
 
-@njit(**JIT)
-def _step(rate, constants, rk4, dt, x, u, v, t, k1, k2, k3, k4, stage):
-    """x <- Euler's or RK4's step of length dt from x under (u, v) at t."""
-    n = x.shape[0]
-    rate(x, u, v, t, constants, k1)
-    if not rk4:
-        for i in range(n):
-            x[i] = x[i] + dt * k1[i]
-        return
-    half = 0.5 * dt
-    for i in range(n):
-        stage[i] = x[i] + half * k1[i]
-    rate(stage, u, v, t + half, constants, k2)
-    for i in range(n):
-        stage[i] = x[i] + half * k2[i]
-    rate(stage, u, v, t + half, constants, k3)
-    for i in range(n):
-        stage[i] = x[i] + dt * k3[i]
-    rate(stage, u, v, t + dt, constants, k4)
-    sixth = dt / 6.0
-    for i in range(n):
-        x[i] = x[i] + sixth * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-
-
 def _policy_rollout(rate, constants, rk4, dt, x0, x_bar, feedforward, K, feedback, lower, upper, bounded, times,
                     m_u, xs, cs):
     """xs (B, N+1, n) and cs (B, N, m) of the policy c_k = feedforward_k + K_k (x_k - x_bar_k) (without
@@ -68,8 +44,11 @@ def _policy_rollout(rate, constants, rk4, dt, x0, x_bar, feedforward, K, feedbac
     B, N, m = feedforward.shape
     n = x0.shape[1]
     for block in prange((B + BLOCK - 1) // BLOCK):
-        x, stage = np.empty(n), np.empty(n)
-        k1, k2, k3, k4 = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+        # The state and RK4's stages as rows of one array: as six separate allocations the RK4
+        # rollout ran 1.6x slower in some processes than in others (12 against 20 ms for the
+        # pendulum at B = 1024), by where the allocator put them.
+        work = np.empty((6, n))
+        x, stage, k1, k2, k3, k4 = work[0], work[1], work[2], work[3], work[4], work[5]
         u, v = np.empty(m_u), np.empty(m - m_u)
         for b in range(block * BLOCK, min(B, (block + 1) * BLOCK)):
             for i in range(n):
@@ -90,7 +69,29 @@ def _policy_rollout(rate, constants, rk4, dt, x0, x_bar, feedforward, K, feedbac
                         u[i] = c
                     else:
                         v[i - m_u] = c
-                _step(rate, constants, rk4, dt, x, u, v, times[j], k1, k2, k3, k4, stage)
+                # Euler's or RK4's step of length dt, written out here: as a call to another
+                # compiled function, with the rate and seven arrays for arguments, it cost about
+                # 100 ns a knot, three quarters of the pendulum's rollout (inline="always" did not
+                # remove it).
+                t = times[j]
+                rate(x, u, v, t, constants, k1)
+                if not rk4:
+                    for i in range(n):
+                        x[i] = x[i] + dt * k1[i]
+                else:
+                    half = 0.5 * dt
+                    for i in range(n):
+                        stage[i] = x[i] + half * k1[i]
+                    rate(stage, u, v, t + half, constants, k2)
+                    for i in range(n):
+                        stage[i] = x[i] + half * k2[i]
+                    rate(stage, u, v, t + half, constants, k3)
+                    for i in range(n):
+                        stage[i] = x[i] + dt * k3[i]
+                    rate(stage, u, v, t + dt, constants, k4)
+                    sixth = dt / 6.0
+                    for i in range(n):
+                        x[i] = x[i] + sixth * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
                 for i in range(n):
                     xs[b, j + 1, i] = x[i]
 

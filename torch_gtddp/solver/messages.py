@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 from torch import Tensor
 
 from torch_gtddp.core.options import SolverOptions
@@ -29,19 +31,37 @@ def describe_members(
     escapes to infinity along the returned trajectory (a conjugate point: no saddle point)
     while the regularised game's does not; reported `Status.NO_SADDLE_POINT` too.
     """
+    # Every figure as a Python list, once: reading B members' values one tensor element at a
+    # time cost about 13 us a member (13 ms of a solve at B = 1024).
+    rows = _MemberFigures(*(getattr(state, name).detach().tolist() for name in _MemberFigures._fields))
+    no_saddle = no_saddle_knots.tolist()
+    conjugate = [False] * len(no_saddle) if escaped is None else escaped.tolist()
+    bounds = None if active_u is None else list(zip(active_u.tolist(), active_v.tolist(), box_unsolved.tolist()))
     statuses, messages = [], []
-    for b, code in enumerate(state.code.tolist()):
-        conjugate = escaped is not None and bool(escaped[b])
-        status, message = _describe(CODES[code], b, state, int(no_saddle_knots[b]), options, conjugate)
-        if active_u is not None:
-            message += _bounds(int(active_u[b]), int(active_v[b]), int(box_unsolved[b]))
+    for b, code in enumerate(rows.code):
+        status, message = _describe(CODES[code], b, rows, int(no_saddle[b]), options, bool(conjugate[b]))
+        if bounds is not None:
+            message += _bounds(*(int(count) for count in bounds[b]))
         statuses.append(status)
         messages.append(message)
     return tuple(statuses), tuple(messages)
 
 
+class _MemberFigures(NamedTuple):
+    """The `SolverState` fields the messages quote, each a list over the members."""
+
+    code: list
+    iterations: list
+    stopped_at: list
+    change: list
+    step: list
+    mu_u: list
+    mu_v: list
+    reason: list
+
+
 def _describe(
-    status: Status, b: int, state: SolverState, no_saddle: int, options: SolverOptions, conjugate: bool = False
+    status: Status, b: int, state: _MemberFigures, no_saddle: int, options: SolverOptions, conjugate: bool = False
 ) -> tuple[Status, str]:
     if status is Status.STALLED:
         return status, _stalled(options, int(state.iterations[b]))
@@ -81,10 +101,8 @@ def _diverged(options: SolverOptions, iteration: int) -> str:
     )
 
 
-def _ending(status: Status, b: int, state: SolverState, options: SolverOptions) -> str:
-    # detach: a solve run with autograd on (gradients unrolled through the iterations) carries a graph here.
-    figures = (f"relative cost change {float(state.change[b].detach()):.1e}, "
-               f"control step {float(state.step[b].detach()):.1e}")
+def _ending(status: Status, b: int, state: _MemberFigures, options: SolverOptions) -> str:
+    figures = f"relative cost change {float(state.change[b]):.1e}, control step {float(state.step[b]):.1e}"
     if status is Status.CONVERGED:
         test = REASONS[int(state.reason[b])]
         return f"converged in {int(state.iterations[b])} iterations by the {test} test ({figures})"
