@@ -110,6 +110,29 @@ def test_an_indefinite_second_order_pass_is_replaced_by_the_first_order_one():
     assert torch.equal(second.l, first.l) and torch.equal(second.K, first.K)
 
 
+@pytest.mark.parametrize("kernel", ["numba", "torch"])
+def test_where_one_member_falls_back_the_other_keeps_its_second_order_pass(kernel):
+    # Member 0 hangs at rest (its second-order pass needs Remark 2: it falls back); member 1
+    # starts from a nominal near the swing-up's solution (its pass stands). Each member's
+    # policy must be what it gets alone.
+    options = SolverOptions(second_order=True, kernel=kernel)
+    single = cartpole_problem(batch=1, num_steps=40)
+    hanging, _ = initial(single, options)
+    near = solve(single, options=SolverOptions(max_iter=200))
+    near = Trajectory(near.x, near.u, near.v)
+    pair = cartpole_problem(batch=2, num_steps=40)
+    nominal = Trajectory(*(torch.cat([getattr(hanging, f), getattr(near, f)]) for f in ("x", "u", "v")))
+    both = backward(pair, nominal, None, options)
+    alone = [backward(single, hanging, None, options), backward(single, near, None, options)]
+    first = backward(single, near, None, dataclasses.replace(options, second_order=False))
+    assert not torch.allclose(alone[1].K, first.K, rtol=1e-6, atol=1e-9)  # member 1 keeps its own pass
+    assert torch.equal(alone[0].K, backward(single, hanging, None, dataclasses.replace(options, second_order=False)).K)
+    for b in range(2):
+        torch.testing.assert_close(both.l[b], alone[b].l[0], rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(both.K[b], alone[b].K[0], rtol=1e-12, atol=1e-12)
+        assert int(both.clamped_u[b]) == int(alone[b].clamped_u[0])
+
+
 @pytest.mark.outcome
 def test_the_swing_up_converges_in_fewer_iterations_with_second_order_terms():
     problem = cartpole_problem(batch=2, num_steps=60)

@@ -81,9 +81,10 @@ class SolverOptions:
             linearly: a cart-pole swing-up converges in 47-68 iterations instead of 102-172
             (docs/results.md). A member whose second-order pass needs Remark 2 (a player's
             block indefinite), is not finite, or whose step no gamma accepts, takes the
-            first-order pass's step that iteration. The pass runs in PyTorch (not the numba
-            kernel), and the second derivatives cost n (n+m)^2 numbers a knot: for small
-            models and hard problems, not for the 16-state quadrotor at real-time rates.
+            first-order pass's step that iteration. The recursion runs where the first-order
+            one does (the numba kernel on the CPU); the second derivatives, by torch.func, cost
+            n (n+m)^2 numbers a knot: for small models and hard problems, not for the 16-state
+            quadrotor at real-time rates.
         mu_min, mu_max: the smallest non-zero and the largest mu of "adaptive".
         mu_init: the mu_u every member starts with under "adaptive" (0, the default, or
             in [mu_min, mu_max]): for a problem whose first steps are known to need damping

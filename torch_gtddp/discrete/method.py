@@ -130,15 +130,18 @@ def backward(
     _, grad, hess = _maybe_compiled(cost_expansion, options)(problem.running_cost, x, nominal.u, nominal.v, t, params)
     _, V_x, V_xx = _maybe_compiled(terminal_expansion, options)(problem.terminal_cost, nominal.x[:, -1], params)  # (37)
     curvature = step_curvature(step, x, nominal.u, nominal.v, t, params) if options.second_order else None
-    recursion = (problem, options, nominal, (A, B_u, B_v), grad * problem.dt, hess * problem.dt, V_x, V_xx, damping)
-    policy = _recursion(*recursion, curvature)
+    terms = ((A, B_u, B_v), grad * problem.dt, hess * problem.dt, V_x, V_xx)
+    policy = _recursion(problem, options, nominal, *terms, damping, curvature)
     if curvature is not None:
         # Far from a solution the second-order terms can make a player's block indefinite; that
         # member's pass is then the first-order one, whose blocks are the cost's and Gauss-Newton's.
         fallback = ~policy.finite | (policy.clamped_u > 0) | (policy.clamped_v > 0) | (policy.no_saddle > 0)
         if bool(fallback.any()):
             members = fallback.nonzero().flatten()
-            policy = policy.scatter(members, _recursion(*recursion, None).select(members))
+            blocks, *rest = terms
+            part = (tuple(b[members] for b in blocks), *(t[members] for t in rest))
+            damped = None if damping is None else tuple(d[members] for d in damping)
+            policy = policy.scatter(members, _recursion(problem, options, nominal.select(members), *part, damped, None))
     return _with_linearization(policy, A, B_u, B_v, options)
 
 
