@@ -374,6 +374,16 @@ def _candidate_map(name: str, solution: list[float], command: str, description, 
     return ThrustMap(command, form, coefficients, pwm_range=pwm_range, mass=description.mass)
 
 
+def _least_squares(a: Tensor, b: Tensor) -> Tensor:
+    """argmin |a c - b|^2, minimum-norm where a (S, k) is rank deficient: (k,).
+
+    By the SVD driver: the regressors are rank deficient wherever a log lacks an excitation
+    (no horizontal airspeed makes the drag column zero), and torch's default ``gelsy`` decides
+    the rank of such a matrix differently with the memory it is given (pytorch/pytorch#187411).
+    """
+    return torch.linalg.lstsq(a.cpu(), b.cpu().unsqueeze(-1), driver="gelsd").solution.squeeze(-1).to(a.device)
+
+
 def _constrained_lstsq(a: Tensor, b: Tensor, h: Tensor, g: float) -> Tensor:
     """argmin |a c - b|^2 subject to h . c = g, by the KKT system."""
     n = a.shape[1]
@@ -381,7 +391,7 @@ def _constrained_lstsq(a: Tensor, b: Tensor, h: Tensor, g: float) -> Tensor:
     kkt[:n, :n] = 2.0 * a.T @ a
     kkt[:n, n], kkt[n, :n] = h, h
     rhs = torch.cat((2.0 * a.T @ b, torch.tensor([g], dtype=a.dtype)))
-    return torch.linalg.lstsq(kkt, rhs.unsqueeze(-1)).solution.squeeze(-1)[:n]
+    return _least_squares(kkt, rhs)[:n]
 
 
 def _why_not_physical(candidate_map: ThrustMap, x_grid: Tensor) -> str:
@@ -406,7 +416,7 @@ def _fit_candidates(x, s, aero_of, command, description, pwm_range, x_grid, hove
         regressors = torch.cat((map_columns, aero_columns), dim=-1)
         for x_h in constraints:
             if x_h is None:
-                solution = torch.linalg.lstsq(regressors, s.unsqueeze(-1)).solution.squeeze(-1)
+                solution = _least_squares(regressors, s)
             else:
                 at_hover = _form_columns(torch.full((1, x.shape[-1]), x_h, dtype=x.dtype), name)[0]
                 h = torch.cat((at_hover, torch.zeros(aero_columns.shape[-1], dtype=x.dtype)))
@@ -563,7 +573,7 @@ def identify_thrust_map(logs: list[FlightLog], description: VehicleDescription) 
         # No hover to anchor a map: the one-parameter map through the origin is determined by any
         # positive commands, however little they vary.
         regressors = torch.cat((_regressors(x, form)[:, :1], aero_columns), dim=-1)
-        solution = torch.linalg.lstsq(regressors, s.unsqueeze(-1)).solution.squeeze(-1)
+        solution = _least_squares(regressors, s)
         coefficients = (float(solution[0]), 0.0, 0.0) if form == "quadratic" else (float(solution[0]), 0.0)
         taken = ThrustMap(command, form, coefficients, pwm_range=pwm_range, mass=description.mass)
         aero = {"d_z": float(solution[1]), "d_h": float(solution[2])}
