@@ -22,11 +22,17 @@ from typing import Callable
 import torch
 from torch import Tensor
 
-from torch_gtddp.continuous import rosenbrock
+from torch_gtddp.continuous import rosenbrock, shooting
 from torch_gtddp.continuous.integration import _Field, _integrate
 from torch_gtddp.continuous.interpolation import linear, locate, nominal_path, time_major
 from torch_gtddp.continuous.stages import StageCache
-from torch_gtddp.core.derivatives import cost_expansion, dynamics_jacobians, evaluate_over_members, over_members
+from torch_gtddp.core.derivatives import (
+    cost_expansion,
+    dynamics_jacobians,
+    evaluate_at_knots,
+    evaluate_over_members,
+    over_members,
+)
 from torch_gtddp.core.options import SolverOptions
 from torch_gtddp.core.problem import Problem
 from torch_gtddp.core.trajectory import Policy, Trajectory
@@ -61,10 +67,95 @@ def flown_nominal(
     Returns:
         the trajectory, its cost (B,) and the function evaluations of both integrations.
     """
+    if options.ode_solver == "exponential":
+        return _shot_flown_nominal(problem, nominal, policy, params, options)
     flown, closed_loop_cost, nfe = policy_rollout(problem, nominal, policy, params, options)
     traj, cost, nfe_open = rollout(problem, nominal.x[:, 0], flown.u, flown.v, params, options,
                                    skip=~torch.isfinite(closed_loop_cost))
     return traj, cost, nfe + nfe_open
+
+
+def _shot_flown_nominal(
+    problem: Problem, nominal: Trajectory, policy: Policy, params: Tensor | None, options: SolverOptions
+) -> tuple[Trajectory, Tensor, int]:
+    """`flown_nominal` by interval-parallel shooting (`shooting`): the closed loop from the
+    linearised closed loop's flight, then the open loop under its controls from its states.
+    Members that either shooting leaves unconverged fly the sequential passes."""
+    m_u, gamma, dt = problem.m_u, options.gamma, problem.dt
+    path = nominal_path(problem, nominal, params)
+    l_samples, K_samples = time_major(policy.l), time_major(policy.K)
+    F_x, F_c = _jacobians(problem, nominal.x, path.c, params)
+    closed_b = gamma * (F_c @ policy.l.unsqueeze(-1)).squeeze(-1)
+    Phi, psi = shooting.interval_propagators(F_x + F_c @ policy.K, closed_b, dt)
+    finite = policy.finite & torch.isfinite(Phi).flatten(1).all(dim=1) & torch.isfinite(psi).flatten(1).all(dim=1)
+    guess = nominal.x + shooting.linear_flight(torch.zeros_like(nominal.x[:, 0]), Phi, psi)
+    guess = torch.where(finite[:, None, None], guess, nominal.x)
+
+    def closed_loop(s: Tensor, y: Tensor, members: Tensor | None) -> Tensor:
+        k, s_all = _intervals(problem, s)
+        x_bar, c_bar = path.at(k, s_all)
+        l, K = linear(l_samples, k, s_all), linear(K_samples, k, s_all)
+        x_bar, c_bar, l, K = (_rows_of(a, members) for a in (x_bar, c_bar, l, K))
+        c = _affine(c_bar, l, K, y[..., : problem.n] - x_bar, gamma)
+        return _interval_rates(problem, y, c, s, _rows_of(params, members))
+
+    def closed_loop_maps(X: Tensor, members: Tensor | None) -> Tensor:
+        c_bar, l, K, x_bar = (_rows_of(a, members) for a in (path.c, policy.l, policy.K, nominal.x))
+        F_x, F_c = _jacobians(problem, X, _affine(c_bar, l, K, X - x_bar, gamma), _rows_of(params, members))
+        return shooting.interval_propagators(F_x + F_c @ K, None, dt)[0]
+
+    x_closed, _, closed_ok, nfe = shooting.shoot(closed_loop, closed_loop_maps, guess, dt, options, skip=~finite)
+    c_flown = _affine(path.c, policy.l, policy.K, x_closed - nominal.x, gamma)
+    c_samples = time_major(c_flown)
+
+    def open_loop(s: Tensor, y: Tensor, members: Tensor | None) -> Tensor:
+        k, s_all = _intervals(problem, s)
+        return _interval_rates(problem, y, _rows_of(linear(c_samples, k, s_all), members), s, _rows_of(params, members))
+
+    def open_loop_maps(X: Tensor, members: Tensor | None) -> Tensor:
+        F_x, _ = _jacobians(problem, X, _rows_of(c_flown, members), _rows_of(params, members))
+        return shooting.interval_propagators(F_x, None, dt)[0]
+
+    x, integral, done, nfe_open = shooting.shoot(open_loop, open_loop_maps, x_closed, dt, options, skip=~closed_ok)
+    nfe += nfe_open
+    cost = integral + evaluate_over_members(problem.terminal_cost, x[:, -1], params=params)
+    cost = torch.where(done & (x.abs() <= options.max_state).flatten(1).all(dim=1), cost, torch.nan)
+    traj = Trajectory(x, c_flown[..., :m_u], c_flown[..., m_u:])
+    rest = ~done & policy.finite
+    if bool(rest.any()):  # the sequential passes decide for these members, and whether they diverged
+        flown, closed_cost, nfe_closed = policy_rollout(problem, nominal, policy, params, options, skip=~rest)
+        sequential, sequential_cost, nfe_rest = rollout(problem, nominal.x[:, 0], flown.u, flown.v, params, options,
+                                                        skip=~rest | ~torch.isfinite(closed_cost))  # fmt: skip
+        nfe += nfe_closed + nfe_rest
+        pairs = ((sequential.x, traj.x), (sequential.u, traj.u), (sequential.v, traj.v))
+        traj = Trajectory(*(torch.where(rest.reshape(-1, 1, 1), a, b) for a, b in pairs))
+        cost = torch.where(rest, sequential_cost, cost)
+    return traj, cost, nfe
+
+
+def _jacobians(problem: Problem, x: Tensor, c: Tensor, params: Tensor | None) -> tuple[Tensor, Tensor]:
+    """F_x (B, N+1, n, n) and F_c = [F_u, F_v] (B, N+1, n, m) at the grid times."""
+    F_x, F_u, F_v = dynamics_jacobians(problem.dynamics, x, c[..., : problem.m_u], c[..., problem.m_u :],
+                                       problem.times, params)  # fmt: skip
+    return F_x, torch.cat([F_u, F_v], dim=-1)
+
+
+def _intervals(problem: Problem, s: Tensor) -> tuple[Tensor, Tensor]:
+    """Every interval k (N,) and the position s (N,) in each, for `shooting`'s rates."""
+    k = torch.arange(problem.num_steps, device=problem.times.device)
+    return k, s.to(problem.times.dtype).expand(problem.num_steps)
+
+
+def _rows_of(tensor: Tensor | None, members: Tensor | None) -> Tensor | None:
+    return tensor if tensor is None or members is None else tensor[members]
+
+
+def _interval_rates(problem: Problem, y: Tensor, c: Tensor, s: Tensor, params: Tensor | None) -> Tensor:
+    """[F, L] (B', N, n+1) at y's states (B', N, n+1) under the controls c (B', N, m), at t_k + s dt."""
+    t = problem.times[:-1] + s.to(problem.times.dtype) * problem.dt
+    x = y[..., : problem.n]
+    return evaluate_at_knots(_flow_and_cost(problem), x, c[..., : problem.m_u], c[..., problem.m_u :], t, params,
+                             batched=problem.batched)  # fmt: skip
 
 
 def rollout(
@@ -91,12 +182,14 @@ def rollout(
 
 
 def policy_rollout(
-    problem: Problem, nominal: Trajectory, policy: Policy, params: Tensor | None, options: SolverOptions
+    problem: Problem, nominal: Trajectory, policy: Policy, params: Tensor | None, options: SolverOptions,
+    skip: Tensor | None = None,
 ) -> tuple[Trajectory, Tensor, int]:
     """The nonlinear forward pass's flight: (1) under c = c_bar + gamma*l + K (x - x_bar), c = [u, v].
 
     l, K and c_bar are interpolated linearly between the grid times, x_bar by `NominalPath`.
-    The new controls are the policy's values at the grid times.
+    The new controls are the policy's values at the grid times. ``skip`` (B,): members not
+    to integrate (cost NaN), besides those whose policy is not finite.
 
     Returns:
         the trajectory, its cost (B,) and the number of function evaluations.
@@ -115,7 +208,8 @@ def policy_rollout(
         return offset.unsqueeze(-1), K
 
     x, cost, nfe = _integrate_with_cost(
-        problem, policy_at, True, nominal.x[:, 0], params, options, skip=~policy.finite
+        problem, policy_at, True, nominal.x[:, 0], params, options,
+        skip=~policy.finite | (False if skip is None else skip),
     )
     c = _affine(path.c, policy.l, policy.K, x - nominal.x, gamma)
     return Trajectory(x, c[..., :m_u], c[..., m_u:]), cost, nfe
@@ -230,6 +324,7 @@ def _flow_and_cost(problem: Problem) -> Callable:
     def flow(x: Tensor, u: Tensor, v: Tensor, t: Tensor, *p: Tensor) -> Tensor:
         return torch.cat([dynamics(x, u, v, t, *p), running_cost(x, u, v, t, *p).unsqueeze(-1)], dim=-1)
 
+    flow.time_invariant = all(getattr(fn, "time_invariant", False) for fn in (dynamics, running_cost))
     return flow
 
 

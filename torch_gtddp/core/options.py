@@ -94,9 +94,13 @@ class SolverOptions:
         ode_solver: the continuous method's integrator: "dopri5" (torchdiffeq, explicit) or
             "rosenbrock23" (`torch_gtddp.continuous.rosenbrock`, linearly implicit, for stiff problems
             such as the quadrotor flip, whose value ODEs hold dopri5 to 2e-4 s steps), or
-            "exponential" for the backward pass (`torch_gtddp.continuous.exponential`: the value
-            Riccati equation by fourth-order Magnus interval exponentials, bisected where the
-            midpoint estimate exceeds rtol / atol; the forward passes stay dopri5).
+            "exponential": the backward pass by interval exponentials
+            (`torch_gtddp.continuous.exponential`: the value Riccati equation by fourth-order
+            Magnus interval exponentials, bisected where the midpoint estimate exceeds
+            rtol / atol), and the nonlinear forward pass by shooting
+            (`torch_gtddp.continuous.shooting`: every grid interval integrated at once by
+            dopri5 from the linearised flight's states, corrected by Newton steps until the
+            defects at the grid times are within rtol / atol).
         rtol, atol: tolerances of the continuous method's integrations.
         compile: run the discrete method's derivative evaluations, knot recursion and
             rollout knots through torch.compile (`torch_gtddp.discrete.compiled`); same values to

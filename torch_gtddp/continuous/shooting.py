@@ -1,0 +1,175 @@
+"""A forward flight by shooting: every grid interval integrated at once (``ode_solver="exponential"``).
+
+A sequential dopri5 pass over the grid takes hundreds of small steps one after another,
+each a few milliseconds of Python whatever the batch. Here the flight's states at the grid
+times are unknowns X_0..X_N (X_0 = x0), and each interval is integrated from its own X_k,
+all N intervals of all members as one batch over [0, dt] (`interval_flights`): a handful
+of dopri5 steps, each over B*N rows.
+
+- **Guess.** The interval linearisation of the flow, Phi_k = exp(dt (A_k + A_{k+1}) / 2)
+  from the Jacobians A at the grid times (`interval_propagators`), flies the first guess
+  (`linear_flight`).
+- **Newton.** The same maps about the current states give the Newton step of the shooting
+  equations X_{k+1} = flight_k(X_k) (`newton_sweep`): X'_{k+1} = flight_k(X_k) +
+  Phi_k (X'_k - X_k), one sequential sweep of small products. Near a solver's convergence
+  the guess is close, and one correction leaves the defects within the tolerance.
+- **Done.** A member is done when every defect |flight_k(X_k) - X_{k+1}| is within the
+  integration's own tolerance (atol + rtol |x|, RMS over the state). Its flight is then
+  x0 followed by the intervals' end states, and its cost the sum of the intervals'
+  integrals of L (plus phi, added by the caller). A member that does not get there in
+  `MAX_INTEGRATIONS` integrations, or whose interval integration fails, is left to the
+  sequential pass (`forward`), which decides whether it diverged.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from torch import Tensor
+from torchdiffeq import odeint
+
+from torch_gtddp.continuous.integration import _Field, _worst_member_rms
+from torch_gtddp.core.options import SolverOptions
+
+# Integrations of all intervals before a member is left to the sequential pass: each costs
+# a few dopri5 steps, where the sequential pass takes hundreds.
+MAX_INTEGRATIONS = 6
+
+
+def interval_propagators(A: Tensor, b: Tensor | None, dt: float) -> tuple[Tensor, Tensor | None]:
+    """The interval maps of dx' = A(t) dx + b(t), its coefficients frozen at each interval's mean.
+
+    Args:
+        A: (B, N+1, n, n) at the grid times.
+        b: (B, N+1, n) at the grid times, or None for dx' = A dx.
+
+    Returns:
+        Phi (B, N, n, n) and the affine term psi (B, N, n) (None without b):
+        dx_{k+1} = Phi_k dx_k + psi_k, from one batched ``matrix_exp``.
+    """
+    mean_A = 0.5 * (A[:, :-1] + A[:, 1:])
+    if b is None:
+        return torch.linalg.matrix_exp(dt * mean_A), None
+    n = A.shape[-1]
+    augmented = mean_A.new_zeros(*mean_A.shape[:2], n + 1, n + 1)
+    augmented[..., :n, :n] = mean_A
+    augmented[..., :n, n] = 0.5 * (b[:, :-1] + b[:, 1:])
+    flow = torch.linalg.matrix_exp(dt * augmented)
+    return flow[..., :n, :n], flow[..., :n, n]
+
+
+def linear_flight(dx0: Tensor, Phi: Tensor, psi: Tensor | None) -> Tensor:
+    """dx at the grid times (B, N+1, n) from dx0 (B, n) under dx_{k+1} = Phi_k dx_k + psi_k."""
+    states = [dx0]
+    for k in range(Phi.shape[1]):
+        step = torch.bmm(Phi[:, k], states[-1].unsqueeze(-1)).squeeze(-1)
+        states.append(step if psi is None else step + psi[:, k])
+    return torch.stack(states, dim=1)
+
+
+def newton_sweep(X: Tensor, ends: Tensor, Phi: Tensor) -> Tensor:
+    """The shooting equations' Newton step: X' (B, N+1, n) from the states X (B, N+1, n), the
+    intervals' end states ``ends`` = flight_k(X_k) (B, N, n) and their sensitivities Phi (B, N, n, n)."""
+    states = [X[:, 0]]
+    for k in range(Phi.shape[1]):
+        shift = torch.bmm(Phi[:, k], (states[-1] - X[:, k]).unsqueeze(-1)).squeeze(-1)
+        states.append(ends[:, k] + shift)
+    return torch.stack(states, dim=1)
+
+
+def interval_flights(
+    rates: Callable[[Tensor, Tensor], Tensor], starts: Tensor, dt: float, options: SolverOptions
+) -> tuple[Tensor, Tensor, Tensor, int]:
+    """Integrate [x, int L] over every interval at once from [X_k, 0] by dopri5.
+
+    Args:
+        rates: (s (), y (B, N, n+1)) -> dy/dt (B, N, n+1) at t_k + s*dt in interval k.
+        starts: X_k (B, N, n), the states each interval starts from.
+
+    Returns:
+        the end states (B, N, n), each interval's integral of L (B, N), (B,) True where a
+        member's interval failed (non-finite or beyond ``options.max_state``), and the
+        number of evaluations. Each interval gets dopri5's step control as if alone
+        (`integration._worst_member_rms` over the rows).
+    """
+    B, N, n = starts.shape
+    y0 = torch.cat([starts, starts.new_zeros(B, N, 1)], dim=-1).reshape(B * N, n + 1)
+
+    def row_rates(tau: Tensor, y: Tensor) -> Tensor:
+        return rates(tau / dt, y.reshape(B, N, n + 1)).reshape(B * N, n + 1)
+
+    field = _Field(row_rates, y0, options.max_state, watch=n)
+    span = torch.tensor([0.0, dt], dtype=torch.float64)
+    try:
+        y = odeint(field, y0, span, method="dopri5", rtol=options.rtol, atol=options.atol,
+                   options=dict(norm=_worst_member_rms, first_step=dt))[-1]  # fmt: skip
+    except AssertionError as error:  # a row that escapes shrinks the shared step to nothing
+        if "underflow in dt" not in str(error):
+            raise
+        nan = starts.new_full((B, N), torch.nan)
+        return starts, nan, torch.ones(B, dtype=torch.bool, device=starts.device), field.nfe
+    failed = field.failed(y.unsqueeze(1)).reshape(B, N).any(dim=1)
+    y = y.reshape(B, N, n + 1)
+    return y[..., :n], y[..., n], failed, field.nfe
+
+
+def defects_within_tolerance(X: Tensor, ends: Tensor, options: SolverOptions) -> Tensor:
+    """(B,) True where every interval's end state meets the next state X_{k+1} to the
+    integration's tolerance: RMS over the state of |end - X_{k+1}| / (atol + rtol |end|) <= 1."""
+    scale = options.atol + options.rtol * torch.maximum(ends.abs(), X[:, 1:].abs())
+    scaled = (ends - X[:, 1:]) / scale
+    rms = scaled.pow(2).mean(dim=-1).sqrt()
+    return (rms <= 1.0).all(dim=1)
+
+
+def shoot(
+    rates: Callable[[Tensor, Tensor, Tensor | None], Tensor],
+    sensitivities: Callable[[Tensor, Tensor], Tensor],
+    guess: Tensor,
+    dt: float,
+    options: SolverOptions,
+    skip: Tensor | None = None,
+) -> tuple[Tensor, Tensor, Tensor, int]:
+    """The flight through the grid by shooting from ``guess`` (B, N+1, n), its first row x0.
+
+    ``rates(s, y, members)``: `interval_flights`' rates of the members ``members`` (indices,
+    or None for all B) at y (len(members), N, n+1). A member is integrated until its defects
+    are within tolerance, at most `MAX_INTEGRATIONS` times. ``sensitivities(X, members)``:
+    the interval maps Phi (B', N, n, n) of the flow linearised about the states X
+    (B', N+1, n) of those members, for the Newton step. Members in ``skip`` (B,) are not
+    integrated (not converged).
+
+    Returns:
+        x (B, N+1, n), the integral of L over the horizon (B,), converged (B,) (where False,
+        x and the integral are not to be used) and the number of evaluations.
+    """
+    B, nfe = guess.shape[0], 0
+    x_out, integral = guess.clone(), guess.new_full((B,), torch.nan)
+    converged = torch.zeros(B, dtype=torch.bool, device=guess.device)
+    active = torch.arange(B, device=guess.device)
+    if skip is not None:
+        active = active[~skip]
+    X = guess[active]
+    for attempt in range(MAX_INTEGRATIONS):
+        if active.numel() == 0:
+            break
+        ends, pieces, failed, calls = interval_flights(_rows(rates, active, B), X[:, :-1], dt, options)
+        nfe += calls
+        done = defects_within_tolerance(X, ends, options) & ~failed
+        x_out[active[done], 1:] = ends[done]
+        integral[active[done]] = pieces[done].sum(dim=1)
+        converged[active[done]] = True
+        going = ~done & ~failed
+        if attempt == MAX_INTEGRATIONS - 1 or not bool(going.any()):
+            break
+        X, active = X[going], active[going]
+        X = newton_sweep(X, ends[going], sensitivities(X, None if active.numel() == B else active))
+    return x_out, integral, converged, nfe
+
+
+def _rows(rates: Callable, active: Tensor, B: int) -> Callable:
+    """``rates(s, y, members)`` as `interval_flights` calls it: members None for the whole batch,
+    else the indices ``active`` (B',) of the rows of y (B', N, n+1)."""
+    members = None if active.numel() == B else active
+    return lambda s, y: rates(s, y, members)
