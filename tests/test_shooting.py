@@ -112,3 +112,22 @@ def test_the_pendulum_solve_by_shooting_reaches_the_tight_dopri5_cost():
     assert result.converged.all()
     torch.testing.assert_close(result.cost, reference.cost, rtol=1e-6, atol=0)
     torch.testing.assert_close(result.u, reference.u, rtol=0, atol=1e-4 * float(reference.u.abs().max()))
+
+
+def test_a_stiff_flight_is_integrated_by_rosenbrock23_to_its_closed_form():
+    # x' = -k (x - f) with k dt = 1e3: dopri5 would be held to |h k| < 3.3, 300 steps an
+    # interval; the integration is taken as stiff and done again by rosenbrock23. Against the
+    # closed forms x(dt) = f + (x0 - f) e^(-k dt) and int x = f dt + (x0 - f)(1 - e^(-k dt))/k.
+    k, f, dt = 1e5, 2.0, 0.01
+    starts = torch.tensor([[[0.0], [1.0], [3.0]], [[-1.0], [2.0], [5.0]]], dtype=DT)  # (B, N, n)
+
+    def rates(s, y):
+        x = y[..., :1]
+        return torch.cat([-k * (x - f), x], dim=-1)
+
+    options = SolverOptions(method="continuous", ode_solver="exponential", rtol=1e-8, atol=1e-10)
+    ends, integrals, failed, nfe, stiff = shooting.interval_flights(rates, starts, dt, options)
+    assert stiff and not bool(failed.any()) and nfe > shooting.STIFF_EVALUATIONS
+    decay = math.exp(-k * dt)
+    torch.testing.assert_close(ends, f + (starts - f) * decay, rtol=0, atol=1e-8)
+    torch.testing.assert_close(integrals, (f * dt + (starts - f) * (1 - decay) / k)[..., 0], rtol=1e-6, atol=0)

@@ -17,6 +17,7 @@ their function evaluations to ``policy.stats["nfe_forward"]`` of the policy they
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Callable
 
 import torch
@@ -104,7 +105,8 @@ def _shot_flown_nominal(
         F_x, F_c = _jacobians(problem, X, _affine(c_bar, l, K, X - x_bar, gamma), _rows_of(params, members))
         return shooting.interval_propagators(F_x + F_c @ K, None, dt)[0]
 
-    x_closed, _, closed_ok, nfe = shooting.shoot(closed_loop, closed_loop_maps, guess, dt, options, skip=~finite)
+    x_closed, _, closed_ok, nfe, stiff = shooting.shoot(closed_loop, closed_loop_maps, guess, dt, options,
+                                                        skip=~finite)  # fmt: skip
     c_flown = _affine(path.c, policy.l, policy.K, x_closed - nominal.x, gamma)
     c_samples = time_major(c_flown)
 
@@ -116,15 +118,18 @@ def _shot_flown_nominal(
         F_x, _ = _jacobians(problem, X, _rows_of(c_flown, members), _rows_of(params, members))
         return shooting.interval_propagators(F_x, None, dt)[0]
 
-    x, integral, done, nfe_open = shooting.shoot(open_loop, open_loop_maps, x_closed, dt, options, skip=~closed_ok)
+    x, integral, done, nfe_open, stiff_open = shooting.shoot(open_loop, open_loop_maps, x_closed, dt, options,
+                                                             skip=~closed_ok)  # fmt: skip
     nfe += nfe_open
     cost = integral + evaluate_over_members(problem.terminal_cost, x[:, -1], params=params)
     cost = torch.where(done & (x.abs() <= options.max_state).flatten(1).all(dim=1), cost, torch.nan)
     traj = Trajectory(x, c_flown[..., :m_u], c_flown[..., m_u:])
     rest = ~done & policy.finite
     if bool(rest.any()):  # the sequential passes decide for these members, and whether they diverged
-        flown, closed_cost, nfe_closed = policy_rollout(problem, nominal, policy, params, options, skip=~rest)
-        sequential, sequential_cost, nfe_rest = rollout(problem, nominal.x[:, 0], flown.u, flown.v, params, options,
+        # by dopri5, or by rosenbrock23 where the shot flights were stiff
+        serial = dataclasses.replace(options, ode_solver="rosenbrock23" if stiff or stiff_open else "dopri5")
+        flown, closed_cost, nfe_closed = policy_rollout(problem, nominal, policy, params, serial, skip=~rest)
+        sequential, sequential_cost, nfe_rest = rollout(problem, nominal.x[:, 0], flown.u, flown.v, params, serial,
                                                         skip=~rest | ~torch.isfinite(closed_cost))  # fmt: skip
         nfe += nfe_closed + nfe_rest
         pairs = ((sequential.x, traj.x), (sequential.u, traj.u), (sequential.v, traj.v))

@@ -19,6 +19,8 @@ of dopri5 steps, each over B*N rows.
   integrals of L (plus phi, added by the caller). A member that does not get there in
   `MAX_INTEGRATIONS` integrations, or whose interval integration fails, is left to the
   sequential pass (`forward`), which decides whether it diverged.
+- **Stiff flights.** An integration on which dopri5 spends more than `STIFF_EVALUATIONS`
+  is done again by rosenbrock23, and so are the flight's later ones.
 """
 
 from __future__ import annotations
@@ -29,12 +31,16 @@ import torch
 from torch import Tensor
 from torchdiffeq import odeint
 
+from torch_gtddp.continuous import rosenbrock
 from torch_gtddp.continuous.integration import _Field, _worst_member_rms
 from torch_gtddp.core.options import SolverOptions
 
 # Integrations of all intervals before a member is left to the sequential pass: each costs
 # a few dopri5 steps, where the sequential pass takes hundreds.
 MAX_INTEGRATIONS = 6
+# dopri5 evaluations of one integration of the intervals before it is taken as stiff and
+# done again by rosenbrock23: an interval of a smooth flight takes one to four steps of 6.
+STIFF_EVALUATIONS = 600
 
 
 def interval_propagators(A: Tensor, b: Tensor | None, dt: float) -> tuple[Tensor, Tensor | None]:
@@ -79,9 +85,10 @@ def newton_sweep(X: Tensor, ends: Tensor, Phi: Tensor) -> Tensor:
 
 
 def interval_flights(
-    rates: Callable[[Tensor, Tensor], Tensor], starts: Tensor, dt: float, options: SolverOptions
-) -> tuple[Tensor, Tensor, Tensor, int]:
-    """Integrate [x, int L] over every interval at once from [X_k, 0] by dopri5.
+    rates: Callable[[Tensor, Tensor], Tensor], starts: Tensor, dt: float, options: SolverOptions, stiff: bool = False
+) -> tuple[Tensor, Tensor, Tensor, int, bool]:
+    """Integrate [x, int L] over every interval at once from [X_k, 0]: by dopri5, or by
+    rosenbrock23 where ``stiff`` or where dopri5 needs more than `STIFF_EVALUATIONS`.
 
     Args:
         rates: (s (), y (B, N, n+1)) -> dy/dt (B, N, n+1) at t_k + s*dt in interval k.
@@ -89,29 +96,43 @@ def interval_flights(
 
     Returns:
         the end states (B, N, n), each interval's integral of L (B, N), (B,) True where a
-        member's interval failed (non-finite or beyond ``options.max_state``), and the
-        number of evaluations. Each interval gets dopri5's step control as if alone
-        (`integration._worst_member_rms` over the rows).
+        member's interval failed (non-finite or beyond ``options.max_state``), the number of
+        evaluations, and whether it was integrated as stiff. Each interval gets the step
+        control it would get alone (`integration._worst_member_rms` over the rows).
     """
     B, N, n = starts.shape
     y0 = torch.cat([starts, starts.new_zeros(B, N, 1)], dim=-1).reshape(B * N, n + 1)
+    span = torch.tensor([0.0, dt], dtype=torch.float64)
+    budget = None if stiff else STIFF_EVALUATIONS
 
     def row_rates(tau: Tensor, y: Tensor) -> Tensor:
+        if budget is not None and field.nfe > budget:
+            raise _Stiff
         return rates(tau / dt, y.reshape(B, N, n + 1)).reshape(B * N, n + 1)
 
-    field = _Field(row_rates, y0, options.max_state, watch=n)
-    span = torch.tensor([0.0, dt], dtype=torch.float64)
-    try:
-        y = odeint(field, y0, span, method="dopri5", rtol=options.rtol, atol=options.atol,
-                   options=dict(norm=_worst_member_rms, first_step=dt))[-1]  # fmt: skip
-    except AssertionError as error:  # a row that escapes shrinks the shared step to nothing
-        if "underflow in dt" not in str(error):
-            raise
-        nan = starts.new_full((B, N), torch.nan)
-        return starts, nan, torch.ones(B, dtype=torch.bool, device=starts.device), field.nfe
+    nfe = 0
+    if not stiff:
+        field = _Field(row_rates, y0, options.max_state, watch=n)
+        try:
+            y = odeint(field, y0, span, method="dopri5", rtol=options.rtol, atol=options.atol,
+                       options=dict(norm=_worst_member_rms, first_step=dt))[-1]  # fmt: skip
+        except _Stiff:
+            stiff, budget, nfe = True, None, field.nfe
+        except AssertionError as error:  # a row that escapes shrinks the shared step to nothing
+            if "underflow in dt" not in str(error):
+                raise
+            nan = starts.new_full((B, N), torch.nan)
+            return starts, nan, torch.ones(B, dtype=torch.bool, device=starts.device), field.nfe, stiff
+    if stiff:
+        field = _Field(row_rates, y0, options.max_state, watch=n)
+        y = rosenbrock.integrate(field, span, options.rtol, options.atol, _worst_member_rms)[-1]
     failed = field.failed(y.unsqueeze(1)).reshape(B, N).any(dim=1)
     y = y.reshape(B, N, n + 1)
-    return y[..., :n], y[..., n], failed, field.nfe
+    return y[..., :n], y[..., n], failed, nfe + field.nfe, stiff
+
+
+class _Stiff(Exception):
+    """dopri5 spent `STIFF_EVALUATIONS` on one integration of the intervals."""
 
 
 def defects_within_tolerance(X: Tensor, ends: Tensor, options: SolverOptions) -> Tensor:
@@ -142,7 +163,8 @@ def shoot(
 
     Returns:
         x (B, N+1, n), the integral of L over the horizon (B,), converged (B,) (where False,
-        x and the integral are not to be used) and the number of evaluations.
+        x and the integral are not to be used), the number of evaluations, and whether the
+        flight was found stiff (`interval_flights`).
     """
     B, nfe = guess.shape[0], 0
     x_out, integral = guess.clone(), guess.new_full((B,), torch.nan)
@@ -150,11 +172,11 @@ def shoot(
     active = torch.arange(B, device=guess.device)
     if skip is not None:
         active = active[~skip]
-    X = guess[active]
+    X, stiff = guess[active], False
     for attempt in range(MAX_INTEGRATIONS):
         if active.numel() == 0:
             break
-        ends, pieces, failed, calls = interval_flights(_rows(rates, active, B), X[:, :-1], dt, options)
+        ends, pieces, failed, calls, stiff = interval_flights(_rows(rates, active, B), X[:, :-1], dt, options, stiff)
         nfe += calls
         done = defects_within_tolerance(X, ends, options) & ~failed
         x_out[active[done], 1:] = ends[done]
@@ -165,7 +187,7 @@ def shoot(
             break
         X, active = X[going], active[going]
         X = newton_sweep(X, ends[going], sensitivities(X, None if active.numel() == B else active))
-    return x_out, integral, converged, nfe
+    return x_out, integral, converged, nfe, stiff
 
 
 def _rows(rates: Callable, active: Tensor, B: int) -> Callable:
