@@ -131,3 +131,11 @@ def test_a_stiff_flight_is_integrated_by_rosenbrock23_to_its_closed_form():
     decay = math.exp(-k * dt)
     torch.testing.assert_close(ends, f + (starts - f) * decay, rtol=0, atol=1e-8)
     torch.testing.assert_close(integrals, (f * dt + (starts - f) * (1 - decay) / k)[..., 0], rtol=1e-6, atol=0)
+
+
+def test_a_float32_solve_by_shooting_stays_float32_and_reaches_the_float64_cost():
+    options = SolverOptions(method="continuous", ode_solver="exponential", rtol=1e-5, atol=1e-7)
+    result = solve(pendulum_problem(dtype=torch.float32, batch=2), options=options)
+    reference = solve(pendulum_problem(batch=2), options=SolverOptions(method="continuous", rtol=1e-10, atol=1e-12))
+    assert result.converged.all() and result.x.dtype == torch.float32 and result.cost.dtype == torch.float32
+    torch.testing.assert_close(result.cost.double(), reference.cost, rtol=3e-5, atol=0)

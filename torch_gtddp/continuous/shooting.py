@@ -102,7 +102,7 @@ def interval_flights(
     """
     B, N, n = starts.shape
     y0 = torch.cat([starts, starts.new_zeros(B, N, 1)], dim=-1).reshape(B * N, n + 1)
-    span = torch.tensor([0.0, dt], dtype=torch.float64)
+    span = torch.tensor([0.0, dt], dtype=torch.float64, device=starts.device)
     budget = None if stiff else STIFF_EVALUATIONS
 
     def row_rates(tau: Tensor, y: Tensor) -> Tensor:
