@@ -11,8 +11,11 @@
 - "linearized": Algorithm 1, lines 8-10: (8) for dx under dc = l + K dx, then
   c_bar += gamma*dc at the grid times, then an open-loop rollout of (1) with its cost.
 
-Each integrates through `integration._integrate`; the forward passes of an iteration add
-their function evaluations to ``policy.stats["nfe_forward"]`` of the policy they are given.
+Each integrates through `integration._integrate`, except that under ``ode_solver="exponential"``
+the nonlinear pass's two flights are shot, every grid interval at once (`shooting`,
+`_shot_flown_nominal`), and only the members that shooting leaves go through it. The forward
+passes of an iteration add their function evaluations to ``policy.stats["nfe_forward"]`` of
+the policy they are given.
 """
 
 from __future__ import annotations

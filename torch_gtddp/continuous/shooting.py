@@ -137,7 +137,7 @@ class _Stiff(Exception):
 
 def defects_within_tolerance(X: Tensor, ends: Tensor, options: SolverOptions) -> Tensor:
     """(B,) True where every interval's end state meets the next state X_{k+1} to the
-    integration's tolerance: RMS over the state of |end - X_{k+1}| / (atol + rtol |end|) <= 1."""
+    integration's tolerance: RMS over the state of |end - X_{k+1}| / (atol + rtol max(|end|, |X_{k+1}|)) <= 1."""
     scale = options.atol + options.rtol * torch.maximum(ends.abs(), X[:, 1:].abs())
     scaled = (ends - X[:, 1:]) / scale
     rms = scaled.pow(2).mean(dim=-1).sqrt()
@@ -151,7 +151,7 @@ def shoot(
     dt: float,
     options: SolverOptions,
     skip: Tensor | None = None,
-) -> tuple[Tensor, Tensor, Tensor, int]:
+) -> tuple[Tensor, Tensor, Tensor, int, bool]:
     """The flight through the grid by shooting from ``guess`` (B, N+1, n), its first row x0.
 
     ``rates(s, y, members)``: `interval_flights`' rates of the members ``members`` (indices,
