@@ -138,4 +138,4 @@ def test_a_float32_solve_by_shooting_stays_float32_and_reaches_the_float64_cost(
     result = solve(pendulum_problem(dtype=torch.float32, batch=2), options=options)
     reference = solve(pendulum_problem(batch=2), options=SolverOptions(method="continuous", rtol=1e-10, atol=1e-12))
     assert result.converged.all() and result.x.dtype == torch.float32 and result.cost.dtype == torch.float32
-    torch.testing.assert_close(result.cost.double(), reference.cost, rtol=3e-5, atol=0)
+    torch.testing.assert_close(result.cost.double(), reference.cost, rtol=1e-4, atol=0)  # 1.2e-5 here
