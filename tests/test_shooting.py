@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import pytest
 import torch
 
 from torch_gtddp import SolverOptions, solve
@@ -67,6 +68,7 @@ def test_the_shooting_forward_pass_gives_the_sequential_flight_and_cost():
     torch.testing.assert_close(cost, sequential_cost, rtol=1e-7, atol=0)
 
 
+@pytest.mark.outcome
 def test_a_small_step_needs_at_most_two_integrations_of_the_intervals():
     # Near convergence the guess is already close: one correction leaves the defects within
     # the tolerance. Counted by the right-hand side's evaluations: each integration of all
@@ -91,6 +93,7 @@ def test_a_small_step_needs_at_most_two_integrations_of_the_intervals():
     torch.testing.assert_close(cost, reference_cost, rtol=1e-7, atol=0)
 
 
+@pytest.mark.outcome
 def test_a_member_that_escapes_fails_alone():
     problem, nominal, policy = _pendulum_step()
     l = policy.l.clone()
@@ -105,6 +108,7 @@ def test_a_member_that_escapes_fails_alone():
     torch.testing.assert_close(cost[0], solo_cost[0], rtol=1e-7, atol=0)
 
 
+@pytest.mark.outcome
 def test_the_pendulum_solve_by_shooting_reaches_the_tight_dopri5_cost():
     problem = pendulum_problem()
     reference = solve(problem, options=SolverOptions(method="continuous", rtol=1e-10, atol=1e-12))
@@ -114,6 +118,7 @@ def test_the_pendulum_solve_by_shooting_reaches_the_tight_dopri5_cost():
     torch.testing.assert_close(result.u, reference.u, rtol=0, atol=1e-4 * float(reference.u.abs().max()))
 
 
+@pytest.mark.outcome
 def test_a_stiff_flight_is_integrated_by_rosenbrock23_to_its_closed_form():
     # x' = -k (x - f) with k dt = 1e3: dopri5 would be held to |h k| < 3.3, 300 steps an
     # interval; the integration is taken as stiff and done again by rosenbrock23. Against the
@@ -133,6 +138,7 @@ def test_a_stiff_flight_is_integrated_by_rosenbrock23_to_its_closed_form():
     torch.testing.assert_close(integrals, (f * dt + (starts - f) * (1 - decay) / k)[..., 0], rtol=1e-6, atol=0)
 
 
+@pytest.mark.outcome
 def test_a_float32_solve_by_shooting_stays_float32_and_reaches_the_float64_cost():
     options = SolverOptions(method="continuous", ode_solver="exponential", rtol=1e-5, atol=1e-7)
     result = solve(pendulum_problem(dtype=torch.float32, batch=2), options=options)
