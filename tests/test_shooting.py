@@ -119,23 +119,28 @@ def test_the_pendulum_solve_by_shooting_reaches_the_tight_dopri5_cost():
 
 
 @pytest.mark.outcome
-def test_a_stiff_flight_is_integrated_by_rosenbrock23_to_its_closed_form():
-    # x' = -k (x - f) with k dt = 1e3: dopri5 would be held to |h k| < 3.3, 300 steps an
-    # interval; the integration is taken as stiff and done again by rosenbrock23. Against the
-    # closed forms x(dt) = f + (x0 - f) e^(-k dt) and int x = f dt + (x0 - f)(1 - e^(-k dt))/k.
-    k, f, dt = 1e5, 2.0, 0.01
+def test_only_the_stiff_member_is_integrated_by_rosenbrock23_and_both_meet_their_closed_forms():
+    # x' = -k (x - f) per member: k = 1 (smooth) and k = 1e5 (k dt = 1e3: dopri5 would be held
+    # to |h k| < 3.3, 300 steps an interval). The batch's dopri5 integration blows its budget,
+    # is split, and only the stiff member goes to rosenbrock23. Against the closed forms
+    # x(dt) = f + (x0 - f) e^(-k dt) and int x = f dt + (x0 - f)(1 - e^(-k dt))/k.
+    k = torch.tensor([1.0, 1e5], dtype=DT)
+    f, dt = 2.0, 0.01
     starts = torch.tensor([[[0.0], [1.0], [3.0]], [[-1.0], [2.0], [5.0]]], dtype=DT)  # (B, N, n)
 
-    def rates(s, y):
+    def rates(s, y, members):
+        rate = k if members is None else k[members]
         x = y[..., :1]
-        return torch.cat([-k * (x - f), x], dim=-1)
+        return torch.cat([-rate[:, None, None] * (x - f), x], dim=-1)
 
     options = SolverOptions(method="continuous", ode_solver="exponential", rtol=1e-8, atol=1e-10)
     ends, integrals, failed, nfe, stiff = shooting.interval_flights(rates, starts, dt, options)
-    assert stiff and not bool(failed.any()) and nfe > shooting.STIFF_EVALUATIONS
-    decay = math.exp(-k * dt)
+    assert stiff.tolist() == [False, True] and not bool(failed.any()) and nfe > shooting.STIFF_EVALUATIONS
+    decay = torch.exp(-k * dt)[:, None, None]
     torch.testing.assert_close(ends, f + (starts - f) * decay, rtol=0, atol=1e-8)
-    torch.testing.assert_close(integrals, (f * dt + (starts - f) * (1 - decay) / k)[..., 0], rtol=1e-6, atol=0)
+    exact = (f * dt + (starts - f) * (1 - decay) / k[:, None, None])[..., 0]
+    torch.testing.assert_close(integrals[0], exact[0], rtol=1e-9, atol=0)  # dopri5's, to its tolerance
+    torch.testing.assert_close(integrals[1], exact[1], rtol=1e-6, atol=0)
 
 
 @pytest.mark.outcome

@@ -129,8 +129,9 @@ def _shot_flown_nominal(
     traj = Trajectory(x, c_flown[..., :m_u], c_flown[..., m_u:])
     rest = ~done & policy.finite
     if bool(rest.any()):  # the sequential passes decide for these members, and whether they diverged
-        # by dopri5, or by rosenbrock23 where the shot flights were stiff
-        serial = dataclasses.replace(options, ode_solver="rosenbrock23" if stiff or stiff_open else "dopri5")
+        # by dopri5, or by rosenbrock23 where shooting found one of them stiff
+        found_stiff = bool(((stiff | stiff_open) & rest).any())
+        serial = dataclasses.replace(options, ode_solver="rosenbrock23" if found_stiff else "dopri5")
         flown, closed_cost, nfe_closed = policy_rollout(problem, nominal, policy, params, serial, skip=~rest)
         sequential, sequential_cost, nfe_rest = rollout(problem, nominal.x[:, 0], flown.u, flown.v, params, serial,
                                                         skip=~rest | ~torch.isfinite(closed_cost))  # fmt: skip

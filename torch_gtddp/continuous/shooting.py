@@ -20,7 +20,8 @@ of dopri5 steps, each over B*N rows.
   `MAX_INTEGRATIONS` integrations, or whose interval integration fails, is left to the
   sequential pass (`forward`), which decides whether it diverged.
 - **Stiff flights.** An integration on which dopri5 spends more than `STIFF_EVALUATIONS`
-  is done again by rosenbrock23, and so are the flight's later ones.
+  is split between halves of its members, down to the one that blows the budget alone:
+  that member is stiff and is integrated by rosenbrock23, as are its later integrations.
 """
 
 from __future__ import annotations
@@ -85,54 +86,100 @@ def newton_sweep(X: Tensor, ends: Tensor, Phi: Tensor) -> Tensor:
 
 
 def interval_flights(
-    rates: Callable[[Tensor, Tensor], Tensor], starts: Tensor, dt: float, options: SolverOptions, stiff: bool = False
-) -> tuple[Tensor, Tensor, Tensor, int, bool]:
+    rates: Callable[[Tensor, Tensor, Tensor | None], Tensor],
+    starts: Tensor,
+    dt: float,
+    options: SolverOptions,
+    stiff: Tensor | None = None,
+) -> tuple[Tensor, Tensor, Tensor, int, Tensor]:
     """Integrate [x, int L] over every interval at once from [X_k, 0]: by dopri5, or by
-    rosenbrock23 where ``stiff`` or where dopri5 needs more than `STIFF_EVALUATIONS`.
+    rosenbrock23 for the members found stiff.
+
+    A dopri5 integration that spends more than `STIFF_EVALUATIONS` is split into two halves
+    of its members, each integrated again, down to single members: one hard member (stiff, or
+    escaping, which also shrinks the shared step) then costs its own integrations, not every
+    member's accuracy. A member that blows the budget alone is stiff, and is integrated by
+    rosenbrock23 with the others found so.
 
     Args:
-        rates: (s (), y (B, N, n+1)) -> dy/dt (B, N, n+1) at t_k + s*dt in interval k.
+        rates: (s (), y (B', N, n+1), members) -> dy/dt (B', N, n+1) at t_k + s*dt in
+            interval k, for the members (indices into ``starts``' B, or None for all).
         starts: X_k (B, N, n), the states each interval starts from.
+        stiff: (B,) members known to be stiff (integrated by rosenbrock23 at once).
 
     Returns:
         the end states (B, N, n), each interval's integral of L (B, N), (B,) True where a
         member's interval failed (non-finite or beyond ``options.max_state``), the number of
-        evaluations, and whether it was integrated as stiff. Each interval gets the step
+        evaluations, and (B,) the members integrated as stiff. Each interval gets the step
         control it would get alone (`integration._worst_member_rms` over the rows).
     """
     B, N, n = starts.shape
-    y0 = torch.cat([starts, starts.new_zeros(B, N, 1)], dim=-1).reshape(B * N, n + 1)
+    stiff = torch.zeros(B, dtype=torch.bool, device=starts.device) if stiff is None else stiff.clone()
+    ends, pieces = starts.clone(), starts.new_full((B, N), torch.nan)
+    failed = torch.zeros(B, dtype=torch.bool, device=starts.device)
+    nfe, pending = 0, [(~stiff).nonzero().flatten()]
+    while pending:
+        members = pending.pop()
+        if members.numel() == 0:
+            continue
+        result, calls = _integrate_members(rates, starts, members, dt, options, budget=STIFF_EVALUATIONS)
+        nfe += calls
+        if result is None and members.numel() > 1:
+            half = members.numel() // 2
+            pending += [members[:half], members[half:]]
+        elif result is None:
+            stiff[members] = True
+        else:
+            ends[members], pieces[members], failed[members] = result
+    if bool(stiff.any()):
+        members = stiff.nonzero().flatten()
+        result, calls = _integrate_members(rates, starts, members, dt, options, budget=None)
+        nfe += calls
+        ends[members], pieces[members], failed[members] = result
+    return ends, pieces, failed, nfe, stiff
+
+
+def _integrate_members(
+    rates: Callable, starts: Tensor, members: Tensor, dt: float, options: SolverOptions, budget: int | None
+) -> tuple[tuple[Tensor, Tensor, Tensor] | None, int]:
+    """`interval_flights` for the ``members`` (indices): by dopri5 within ``budget`` evaluations
+    (None: over it), or by rosenbrock23 where ``budget`` is None.
+
+    Returns:
+        (end states (B', N, n), integrals (B', N), failed (B',)) and the evaluations.
+    """
+    n = starts.shape[-1]
+    B, N = members.numel(), starts.shape[1]
+    y0 = torch.cat([starts[members], starts.new_zeros(B, N, 1)], dim=-1).reshape(B * N, n + 1)
     span = torch.tensor([0.0, dt], dtype=torch.float64, device=starts.device)
-    budget = None if stiff else STIFF_EVALUATIONS
+    subset = None if B == starts.shape[0] else members
 
     def row_rates(tau: Tensor, y: Tensor) -> Tensor:
         if budget is not None and field.nfe > budget:
             raise _Stiff
-        return rates(tau / dt, y.reshape(B, N, n + 1)).reshape(B * N, n + 1)
+        return rates(tau / dt, y.reshape(B, N, n + 1), subset).reshape(B * N, n + 1)
 
-    nfe = 0
-    if not stiff:
-        field = _Field(row_rates, y0, options.max_state, watch=n)
+    field = _Field(row_rates, y0, options.max_state, watch=n)
+    if budget is None:
+        y = rosenbrock.integrate(field, span, options.rtol, options.atol, _worst_member_rms)[-1]
+    else:
         try:
             y = odeint(field, y0, span, method="dopri5", rtol=options.rtol, atol=options.atol,
                        options=dict(norm=_worst_member_rms, first_step=dt))[-1]  # fmt: skip
         except _Stiff:
-            stiff, budget, nfe = True, None, field.nfe
+            return None, field.nfe
         except AssertionError as error:  # a row that escapes shrinks the shared step to nothing
             if "underflow in dt" not in str(error):
                 raise
             nan = starts.new_full((B, N), torch.nan)
-            return starts, nan, torch.ones(B, dtype=torch.bool, device=starts.device), field.nfe, stiff
-    if stiff:
-        field = _Field(row_rates, y0, options.max_state, watch=n)
-        y = rosenbrock.integrate(field, span, options.rtol, options.atol, _worst_member_rms)[-1]
+            return (starts[members], nan, torch.ones(B, dtype=torch.bool, device=starts.device)), field.nfe
     failed = field.failed(y.unsqueeze(1)).reshape(B, N).any(dim=1)
     y = y.reshape(B, N, n + 1)
-    return y[..., :n], y[..., n], failed, nfe + field.nfe, stiff
+    return (y[..., :n], y[..., n], failed), field.nfe
 
 
 class _Stiff(Exception):
-    """dopri5 spent `STIFF_EVALUATIONS` on one integration of the intervals."""
+    """dopri5 spent its budget of evaluations on one integration of the intervals."""
 
 
 def defects_within_tolerance(X: Tensor, ends: Tensor, options: SolverOptions) -> Tensor:
@@ -151,7 +198,7 @@ def shoot(
     dt: float,
     options: SolverOptions,
     skip: Tensor | None = None,
-) -> tuple[Tensor, Tensor, Tensor, int, bool]:
+) -> tuple[Tensor, Tensor, Tensor, int, Tensor]:
     """The flight through the grid by shooting from ``guess`` (B, N+1, n), its first row x0.
 
     ``rates(s, y, members)``: `interval_flights`' rates of the members ``members`` (indices,
@@ -163,8 +210,8 @@ def shoot(
 
     Returns:
         x (B, N+1, n), the integral of L over the horizon (B,), converged (B,) (where False,
-        x and the integral are not to be used), the number of evaluations, and whether the
-        flight was found stiff (`interval_flights`).
+        x and the integral are not to be used), the number of evaluations, and (B,) the
+        members found stiff (`interval_flights`).
     """
     B, nfe = guess.shape[0], 0
     x_out, integral = guess.clone(), guess.new_full((B,), torch.nan)
@@ -172,11 +219,14 @@ def shoot(
     active = torch.arange(B, device=guess.device)
     if skip is not None:
         active = active[~skip]
-    X, stiff = guess[active], False
+    X = guess[active]
+    stiff_found = torch.zeros(B, dtype=torch.bool, device=guess.device)
     for attempt in range(MAX_INTEGRATIONS):
         if active.numel() == 0:
             break
-        ends, pieces, failed, calls, stiff = interval_flights(_rows(rates, active, B), X[:, :-1], dt, options, stiff)
+        ends, pieces, failed, calls, stiff = interval_flights(_rows(rates, active, B), X[:, :-1], dt, options,
+                                                              stiff_found[active])  # fmt: skip
+        stiff_found[active] = stiff
         nfe += calls
         done = defects_within_tolerance(X, ends, options) & ~failed
         x_out[active[done], 1:] = ends[done]
@@ -187,11 +237,16 @@ def shoot(
             break
         X, active = X[going], active[going]
         X = newton_sweep(X, ends[going], sensitivities(X, None if active.numel() == B else active))
-    return x_out, integral, converged, nfe, stiff
+    return x_out, integral, converged, nfe, stiff_found
 
 
 def _rows(rates: Callable, active: Tensor, B: int) -> Callable:
-    """``rates(s, y, members)`` as `interval_flights` calls it: members None for the whole batch,
-    else the indices ``active`` (B',) of the rows of y (B', N, n+1)."""
-    members = None if active.numel() == B else active
-    return lambda s, y: rates(s, y, members)
+    """``rates(s, y, members)`` of the whole batch as `interval_flights` calls it for the
+    members ``active`` (B',): its indices (into the B') mapped back to the batch's, None
+    where they are the whole batch."""
+
+    def of_active(s: Tensor, y: Tensor, members: Tensor | None) -> Tensor:
+        chosen = active if members is None else active[members]
+        return rates(s, y, None if chosen.numel() == B else chosen)
+
+    return of_active
