@@ -21,7 +21,7 @@ the policy they are given.
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from typing import Any, Callable
 
 import torch
 from torch import Tensor
@@ -95,11 +95,13 @@ def _shot_flown_nominal(
     guess = nominal.x + shooting.linear_flight(torch.zeros_like(nominal.x[:, 0]), Phi, psi)
     guess = torch.where(finite[:, None, None], guess, nominal.x)
 
-    def closed_loop(s: Tensor, y: Tensor, members: Tensor | None) -> Tensor:
+    @_once_per_position
+    def closed_law(s: Tensor) -> tuple[Tensor, ...]:  # x_bar, c_bar, l, K at s in every interval
         k, s_all = _intervals(problem, s)
-        x_bar, c_bar = path.at(k, s_all)
-        l, K = linear(l_samples, k, s_all), linear(K_samples, k, s_all)
-        x_bar, c_bar, l, K = (_rows_of(a, members) for a in (x_bar, c_bar, l, K))
+        return (*path.at(k, s_all), linear(l_samples, k, s_all), linear(K_samples, k, s_all))
+
+    def closed_loop(s: Tensor, y: Tensor, members: Tensor | None) -> Tensor:
+        x_bar, c_bar, l, K = (_rows_of(a, members) for a in closed_law(s))
         c = _affine(c_bar, l, K, y[..., : problem.n] - x_bar, gamma)
         return _interval_rates(problem, y, c, s, _rows_of(params, members))
 
@@ -113,9 +115,12 @@ def _shot_flown_nominal(
     c_flown = _affine(path.c, policy.l, policy.K, x_closed - nominal.x, gamma)
     c_samples = time_major(c_flown)
 
+    @_once_per_position
+    def open_law(s: Tensor) -> Tensor:  # the controls at s in every interval
+        return linear(c_samples, *_intervals(problem, s))
+
     def open_loop(s: Tensor, y: Tensor, members: Tensor | None) -> Tensor:
-        k, s_all = _intervals(problem, s)
-        return _interval_rates(problem, y, _rows_of(linear(c_samples, k, s_all), members), s, _rows_of(params, members))
+        return _interval_rates(problem, y, _rows_of(open_law(s), members), s, _rows_of(params, members))
 
     def open_loop_maps(X: Tensor, members: Tensor | None) -> Tensor:
         F_x, _ = _jacobians(problem, X, _rows_of(c_flown, members), _rows_of(params, members))
@@ -147,6 +152,20 @@ def _jacobians(problem: Problem, x: Tensor, c: Tensor, params: Tensor | None) ->
     F_x, F_u, F_v = dynamics_jacobians(problem.dynamics, x, c[..., : problem.m_u], c[..., problem.m_u :],
                                        problem.times, params)  # fmt: skip
     return F_x, torch.cat([F_u, F_v], dim=-1)
+
+
+def _once_per_position(law: Callable[[Tensor], Any]) -> Callable[[Tensor], Any]:
+    """``law(s)`` computed once per position s (): the stages of every Newton integration of a
+    shot flight sit at the same positions in their intervals."""
+    kept: dict[float, Any] = {}
+
+    def at(s: Tensor) -> Any:
+        key = float(s)
+        if key not in kept:
+            kept[key] = law(s)
+        return kept[key]
+
+    return at
 
 
 def _intervals(problem: Problem, s: Tensor) -> tuple[Tensor, Tensor]:
