@@ -88,12 +88,13 @@ def _shot_flown_nominal(
     m_u, gamma, dt = problem.m_u, options.gamma, problem.dt
     path = nominal_path(problem, nominal, params)
     l_samples, K_samples = time_major(policy.l), time_major(policy.K)
-    F_x, F_c = _jacobians(problem, nominal.x, path.c, params)
+    F_x, F_c = _jacobians(problem, nominal.x, path.c, problem.times, params)
     closed_b = gamma * (F_c @ policy.l.unsqueeze(-1)).squeeze(-1)
     Phi, psi = shooting.interval_propagators(F_x + F_c @ policy.K, closed_b, dt)
     finite = policy.finite & torch.isfinite(Phi).flatten(1).all(dim=1) & torch.isfinite(psi).flatten(1).all(dim=1)
     guess = nominal.x + shooting.linear_flight(torch.zeros_like(nominal.x[:, 0]), Phi, psi)
     guess = torch.where(finite[:, None, None], guess, nominal.x)
+    flow = _flow_and_cost(problem)
 
     @_once_per_position
     def closed_law(s: Tensor) -> tuple[Tensor, ...]:  # x_bar, c_bar, l, K at s in every interval
@@ -103,11 +104,12 @@ def _shot_flown_nominal(
     def closed_loop(s: Tensor, y: Tensor, members: Tensor | None) -> Tensor:
         x_bar, c_bar, l, K = (_rows_of(a, members) for a in closed_law(s))
         c = _affine(c_bar, l, K, y[..., : problem.n] - x_bar, gamma)
-        return _interval_rates(problem, y, c, s, _rows_of(params, members))
+        return _interval_rates(problem, flow, y, c, s, _rows_of(params, members))
 
     def closed_loop_maps(X: Tensor, members: Tensor | None) -> Tensor:
         c_bar, l, K, x_bar = (_rows_of(a, members) for a in (path.c, policy.l, policy.K, nominal.x))
-        F_x, F_c = _jacobians(problem, X, _affine(c_bar, l, K, X - x_bar, gamma), _rows_of(params, members))
+        c = _affine(c_bar, l, K, X - x_bar, gamma)
+        F_x, F_c = _jacobians(problem, X, c, problem.times, _rows_of(params, members))
         return shooting.interval_propagators(F_x + F_c @ K, None, dt)[0]
 
     x_closed, _, closed_ok, nfe, stiff = shooting.shoot(closed_loop, closed_loop_maps, guess, dt, options,
@@ -120,17 +122,17 @@ def _shot_flown_nominal(
         return linear(c_samples, *_intervals(problem, s))
 
     def open_loop(s: Tensor, y: Tensor, members: Tensor | None) -> Tensor:
-        return _interval_rates(problem, y, _rows_of(open_law(s), members), s, _rows_of(params, members))
+        return _interval_rates(problem, flow, y, _rows_of(open_law(s), members), s, _rows_of(params, members))
 
     def open_loop_maps(X: Tensor, members: Tensor | None) -> Tensor:
-        F_x, _ = _jacobians(problem, X, _rows_of(c_flown, members), _rows_of(params, members))
+        F_x, _ = _jacobians(problem, X, _rows_of(c_flown, members), problem.times, _rows_of(params, members))
         return shooting.interval_propagators(F_x, None, dt)[0]
 
     x, integral, done, nfe_open, stiff_open = shooting.shoot(open_loop, open_loop_maps, x_closed, dt, options,
                                                              skip=~closed_ok)  # fmt: skip
     nfe += nfe_open
     cost = integral + evaluate_over_members(problem.terminal_cost, x[:, -1], params=params)
-    cost = torch.where(done & (x.abs() <= options.max_state).flatten(1).all(dim=1), cost, torch.nan)
+    cost = torch.where(done, cost, torch.nan)  # done: every interval within max_state (`interval_flights`)
     traj = Trajectory(x, c_flown[..., :m_u], c_flown[..., m_u:])
     rest = ~done & policy.finite
     if bool(rest.any()):  # the sequential passes decide for these members, and whether they diverged
@@ -147,10 +149,10 @@ def _shot_flown_nominal(
     return traj, cost, nfe
 
 
-def _jacobians(problem: Problem, x: Tensor, c: Tensor, params: Tensor | None) -> tuple[Tensor, Tensor]:
-    """F_x (B, N+1, n, n) and F_c = [F_u, F_v] (B, N+1, n, m) at the grid times."""
-    F_x, F_u, F_v = dynamics_jacobians(problem.dynamics, x, c[..., : problem.m_u], c[..., problem.m_u :],
-                                       problem.times, params)  # fmt: skip
+def _jacobians(problem: Problem, x: Tensor, c: Tensor, t: Tensor, params: Tensor | None) -> tuple[Tensor, Tensor]:
+    """F_x (B, P, n, n) and F_c = [F_u, F_v] (B, P, n, m) at the states x (B, P, n) and controls
+    c (B, P, m) of the times t (P,)."""
+    F_x, F_u, F_v = dynamics_jacobians(problem.dynamics, x, c[..., : problem.m_u], c[..., problem.m_u :], t, params)
     return F_x, torch.cat([F_u, F_v], dim=-1)
 
 
@@ -178,11 +180,12 @@ def _rows_of(tensor: Tensor | None, members: Tensor | None) -> Tensor | None:
     return tensor if tensor is None or members is None else tensor[members]
 
 
-def _interval_rates(problem: Problem, y: Tensor, c: Tensor, s: Tensor, params: Tensor | None) -> Tensor:
-    """[F, L] (B', N, n+1) at y's states (B', N, n+1) under the controls c (B', N, m), at t_k + s dt."""
+def _interval_rates(problem: Problem, flow: Callable, y: Tensor, c: Tensor, s: Tensor, params: Tensor | None) -> Tensor:
+    """``flow`` = `_flow_and_cost`'s [F, L] (B', N, n+1) at y's states (B', N, n+1) under the
+    controls c (B', N, m), at t_k + s dt."""
     t = problem.times[:-1] + s.to(problem.times.dtype) * problem.dt
     x = y[..., : problem.n]
-    return evaluate_at_knots(_flow_and_cost(problem), x, c[..., : problem.m_u], c[..., problem.m_u :], t, params,
+    return evaluate_at_knots(flow, x, c[..., : problem.m_u], c[..., problem.m_u :], t, params,
                              batched=problem.batched)  # fmt: skip
 
 
@@ -258,9 +261,7 @@ def linearized_update(
     def linearization(t: Tensor) -> tuple[Tensor, ...]:  # F_x, F_c, l, K at times t (P,)
         k, s = path.locate(t)
         x_bar, c_bar = path.at(k, s)
-        at = (x_bar, c_bar[..., :m_u], c_bar[..., m_u:], t, params)
-        F_x, F_u, F_v = dynamics_jacobians(problem.dynamics, *at)
-        return F_x, torch.cat([F_u, F_v], dim=-1), linear(l_samples, k, s), linear(K_samples, k, s)
+        return (*_jacobians(problem, x_bar, c_bar, t, params), linear(l_samples, k, s), linear(K_samples, k, s))
 
     coefficients = StageCache(linearization, problem.times, nominal.x.dtype, reverse=False)
 
