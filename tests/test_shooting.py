@@ -20,11 +20,14 @@ DT = torch.float64
 SHOOTING = SolverOptions(method="continuous", ode_solver="exponential")
 
 
-def test_the_interval_maps_of_a_constant_diagonal_flow_are_its_closed_form():
-    a = torch.tensor([-3.0, 0.5], dtype=DT)
-    b = torch.tensor([2.0, -1.0], dtype=DT)
-    A = torch.diag(a).expand(2, 4, 2, 2)  # (B, N+1, n, n), the same at every grid time
-    Phi, psi = shooting.interval_propagators(A, b.expand(2, 4, 2), 0.1)
+def test_the_interval_maps_of_a_diagonal_flow_are_the_closed_form_of_its_interval_means():
+    # A diagonal A and b that change from one grid time to the next: each interval's map is
+    # the exact flow of the mean of its two ends' coefficients, exp(a h) and (e^(a h) - 1)/a b.
+    a_knots = torch.tensor([[-3.0, 0.5], [-1.0, 1.5], [-2.0, 0.1], [-4.0, 0.9]], dtype=DT)  # (N+1, n)
+    b_knots = torch.tensor([[2.0, -1.0], [1.0, 0.0], [3.0, -2.0], [0.5, 1.0]], dtype=DT)
+    A = torch.diag_embed(a_knots).expand(2, 4, 2, 2)  # (B, N+1, n, n)
+    Phi, psi = shooting.interval_propagators(A, b_knots.expand(2, 4, 2), 0.1)
+    a, b = 0.5 * (a_knots[:-1] + a_knots[1:]), 0.5 * (b_knots[:-1] + b_knots[1:])
     exact = torch.exp(0.1 * a)
     torch.testing.assert_close(torch.diagonal(Phi, dim1=-2, dim2=-1), exact.expand(2, 3, 2), rtol=1e-14, atol=0)
     torch.testing.assert_close(psi, ((exact - 1) / a * b).expand(2, 3, 2), rtol=1e-13, atol=0)
